@@ -1,0 +1,98 @@
+"""Correspondence search in feature space (pure torch, chunked, no faiss)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from ._checks import check_shape
+
+__all__ = ["nearest_neighbors", "match_features", "MatchMode"]
+
+MatchMode = Literal["mutual", "nn", "bidirectional"]
+
+
+@torch.no_grad()
+def nearest_neighbors(query: Tensor, reference: Tensor, *, chunk: int = 4096) -> tuple[Tensor, Tensor]:
+    """For each row of ``query`` ``(N, C)`` the index and Euclidean distance of its nearest row in ``reference``.
+
+    Runs in chunks of ``chunk`` query rows so memory stays ``O(chunk * M)``.
+
+    Returns:
+        ``(index (N,) int64, distance (N,))``.
+    """
+    idx, dist = [], []
+    for start in range(0, query.shape[0], chunk):
+        d = torch.cdist(query[start : start + chunk], reference)  # (chunk, M)
+        v, i = d.min(dim=1)
+        idx.append(i)
+        dist.append(v)
+    if not idx:
+        return query.new_zeros(0, dtype=torch.long), query.new_zeros(0)
+    return torch.cat(idx), torch.cat(dist)
+
+
+@torch.no_grad()
+def match_features(
+    src_feats: Tensor,
+    tgt_feats: Tensor,
+    *,
+    mode: MatchMode = "mutual",
+    ratio: float | None = None,
+    max_correspondences: int | None = None,
+    chunk: int = 4096,
+) -> Tensor:
+    """Match source to target points by nearest neighbour in feature space.
+
+    Args:
+        src_feats: ``(N, C)`` source features.
+        tgt_feats: ``(M, C)`` target features.
+        mode: ``"mutual"`` keeps pairs that are each other's nearest neighbour; ``"nn"`` one-way source → target
+            (DGR, PointDSC); ``"bidirectional"`` the union of both directions (DHVR).
+        ratio: optional Lowe ratio test (keep if ``d1 / d2 < ratio``, one-way source → target distances).
+        max_correspondences: keep at most this many, the best (smallest feature distance) first.
+
+    Returns:
+        ``(K, 2)`` int64 ``(source_index, target_index)``. Matching is not differentiable (indices only).
+    """
+    check_shape(src_feats, ["N", "C"], "src_feats")
+    check_shape(tgt_feats, ["M", src_feats.shape[1]], "tgt_feats")
+    device = src_feats.device
+    if src_feats.shape[0] == 0 or tgt_feats.shape[0] == 0:
+        return torch.zeros(0, 2, dtype=torch.long, device=device)
+    s2t, d_s2t = nearest_neighbors(src_feats, tgt_feats, chunk=chunk)
+    src_idx = torch.arange(src_feats.shape[0], device=device)
+    if mode == "nn":
+        corr, dist = torch.stack([src_idx, s2t], dim=1), d_s2t
+    elif mode in ("mutual", "bidirectional"):
+        t2s, d_t2s = nearest_neighbors(tgt_feats, src_feats, chunk=chunk)
+        if mode == "mutual":
+            keep = t2s[s2t] == src_idx
+            corr, dist = torch.stack([src_idx[keep], s2t[keep]], dim=1), d_s2t[keep]
+        else:
+            tgt_idx = torch.arange(tgt_feats.shape[0], device=device)
+            corr = torch.cat([torch.stack([src_idx, s2t], 1), torch.stack([t2s, tgt_idx], 1)])
+            dist = torch.cat([d_s2t, d_t2s])
+            corr, inverse = torch.unique(corr, dim=0, return_inverse=True)
+            dist = torch.full((corr.shape[0],), float("inf"), device=device, dtype=dist.dtype).scatter_reduce(
+                0, inverse, dist, reduce="amin"
+            )
+    else:
+        raise ValueError(f"mode must be 'mutual', 'nn' or 'bidirectional', got {mode!r}")
+    if ratio is not None:
+        if not 0 < ratio <= 1:
+            raise ValueError(f"ratio must be in (0, 1], got {ratio}")
+        if tgt_feats.shape[0] >= 2:
+            d2 = []
+            for start in range(0, src_feats.shape[0], chunk):
+                d = torch.cdist(src_feats[start : start + chunk], tgt_feats)
+                d2.append(d.topk(2, dim=1, largest=False).values)
+            top2 = torch.cat(d2)  # (N, 2)
+            keep = top2[corr[:, 0], 0] < ratio * top2[corr[:, 0], 1]
+            corr, dist = corr[keep], dist[keep]
+    if max_correspondences is not None and corr.shape[0] > max_correspondences:
+        order = dist.argsort()[:max_correspondences]
+        corr = corr[order]
+    return corr
