@@ -1,0 +1,299 @@
+"""Specification of pcr_tta.io: point-cloud and transform files are read exactly or rejected with the file's name."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pcr_tta.io import (
+    POINT_EXTENSIONS,
+    PointCloudFormatError,
+    read_points,
+    read_transform,
+    validate_transform,
+    write_points,
+)
+
+SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+
+
+def _cloud(n: int = 50, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).normal(size=(n, 3)).astype(np.float32)
+
+
+def _binary_ply(path: Path, pts: np.ndarray, order: str = "<", count: int | None = None) -> None:
+    fmt = "binary_little_endian" if order == "<" else "binary_big_endian"
+    header = (
+        f"ply\nformat {fmt} 1.0\nelement vertex {len(pts) if count is None else count}\n"
+        "property float x\nproperty float y\nproperty float z\nend_header\n"
+    )
+    path.write_bytes(header.encode() + pts.astype(order + "f4").tobytes())
+
+
+def _rotation_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:3, 3] = [1.0, -2.0, 0.5]
+    return T
+
+
+class TestReadPoints:
+    @pytest.mark.parametrize("ext", [".npy", ".ply", ".pcd"])
+    def test_round_trip_through_write_points(self, tmp_path, ext):
+        pts = _cloud()
+        write_points(tmp_path / f"c{ext}", pts)
+        out = read_points(tmp_path / f"c{ext}")
+        assert out.dtype == torch.float32 and out.shape == (50, 3)
+        np.testing.assert_array_equal(out.numpy(), pts)
+
+    def test_float64_and_extra_columns_become_float32_xyz(self, tmp_path):
+        arr = np.random.default_rng(1).normal(size=(10, 6))
+        np.save(tmp_path / "c.npy", arr)
+        out = read_points(tmp_path / "c.npy")
+        assert out.dtype == torch.float32
+        np.testing.assert_allclose(out.numpy(), arr[:, :3], rtol=1e-6)
+
+    def test_binary_big_endian_ply(self, tmp_path):
+        pts = _cloud()
+        _binary_ply(tmp_path / "be.ply", pts, order=">")
+        np.testing.assert_array_equal(read_points(tmp_path / "be.ply").numpy(), pts)
+
+    def test_binary_ply_with_extra_properties_and_faces(self, tmp_path):
+        pts = _cloud(4)
+        header = (
+            "ply\nformat binary_little_endian 1.0\ncomment extra props\nelement vertex 4\n"
+            "property double z\nproperty float x\nproperty uchar red\nproperty float y\n"
+            "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+        )
+        rows = b"".join(struct.pack("<dfBf", p[2], p[0], 7, p[1]) for p in pts)
+        face = struct.pack("<B3i", 3, 0, 1, 2)
+        (tmp_path / "mixed.ply").write_bytes(header.encode() + rows + face)
+        np.testing.assert_allclose(read_points(tmp_path / "mixed.ply").numpy(), pts, rtol=1e-6)
+
+    def test_ascii_ply_with_column_order_and_comments(self, tmp_path):
+        pts = _cloud(5)
+        body = "\n".join(f"{p[1]:.7g} 0.5 {p[0]:.7g} {p[2]:.7g}" for p in pts)
+        text = (
+            "ply\nformat ascii 1.0\ncomment hello\nelement vertex 5\nproperty float y\nproperty float nx\n"
+            f"property float x\nproperty float z\nend_header\n{body}\n"
+        )
+        (tmp_path / "a.ply").write_text(text)
+        np.testing.assert_allclose(read_points(tmp_path / "a.ply").numpy(), pts, rtol=1e-6)
+
+    @pytest.mark.parametrize("key", ["points", "pcd"])
+    def test_npz_named_key(self, tmp_path, key):
+        pts = _cloud()
+        np.savez(tmp_path / "c.npz", **{key: pts, "color": np.zeros((50, 3))})
+        np.testing.assert_array_equal(read_points(tmp_path / "c.npz").numpy(), pts)
+
+    def test_npz_single_array(self, tmp_path):
+        pts = _cloud()
+        np.savez(tmp_path / "c.npz", xyz=pts)
+        np.testing.assert_array_equal(read_points(tmp_path / "c.npz").numpy(), pts)
+
+    def test_npz_ambiguous_keys_raise(self, tmp_path):
+        np.savez(tmp_path / "c.npz", a=_cloud(), b=_cloud())
+        with pytest.raises(PointCloudFormatError, match=r"c\.npz.*keys"):
+            read_points(tmp_path / "c.npz")
+
+    def test_kitti_bin_drops_reflectance(self, tmp_path):
+        scan = np.random.default_rng(2).normal(size=(30, 4)).astype(np.float32)
+        scan.tofile(tmp_path / "000000.bin")
+        np.testing.assert_array_equal(read_points(tmp_path / "000000.bin").numpy(), scan[:, :3])
+
+    def test_kitti_bin_of_wrong_size_names_file(self, tmp_path):
+        (tmp_path / "bad.bin").write_bytes(b"\0" * 70)
+        with pytest.raises(PointCloudFormatError, match=r"bad\.bin.*multiple of 16"):
+            read_points(tmp_path / "bad.bin")
+
+    def test_pth_needs_trusted(self, tmp_path):
+        pts = _cloud()
+        torch.save(pts, tmp_path / "frag.pth")
+        with pytest.raises(PointCloudFormatError, match=r"frag\.pth.*trusted=True"):
+            read_points(tmp_path / "frag.pth")
+        np.testing.assert_array_equal(read_points(tmp_path / "frag.pth", trusted=True).numpy(), pts)
+
+    def test_truncated_binary_ply_names_file(self, tmp_path):
+        pts = _cloud(100)
+        _binary_ply(tmp_path / "full.ply", pts)
+        raw = (tmp_path / "full.ply").read_bytes()
+        (tmp_path / "cut.ply").write_bytes(raw[: len(raw) - 500])
+        with pytest.raises(PointCloudFormatError, match=r"cut\.ply.*truncated.*100 vertices"):
+            read_points(tmp_path / "cut.ply")
+
+    def test_truncated_ascii_ply_names_file(self, tmp_path):
+        text = "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        (tmp_path / "cut.ply").write_text(text + "end_header\n0 0 0\n1 1 1\n")
+        with pytest.raises(PointCloudFormatError, match=r"cut\.ply.*truncated"):
+            read_points(tmp_path / "cut.ply")
+
+    def test_ply_without_header_end_raises(self, tmp_path):
+        (tmp_path / "h.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\n")
+        with pytest.raises(PointCloudFormatError, match=r"h\.ply.*end_header"):
+            read_points(tmp_path / "h.ply")
+
+    def test_nan_rows_raise_by_default_and_can_be_dropped(self, tmp_path):
+        pts = _cloud(10)
+        pts[[2, 7], 1] = np.nan
+        _binary_ply(tmp_path / "nan.ply", pts)
+        with pytest.raises(PointCloudFormatError, match=r"nan\.ply.*2 of 10.*drop_nonfinite"):
+            read_points(tmp_path / "nan.ply")
+        out = read_points(tmp_path / "nan.ply", drop_nonfinite=True)
+        np.testing.assert_array_equal(out.numpy(), np.delete(pts, [2, 7], axis=0))
+
+    def test_nan_rows_in_pcd_are_seen(self, tmp_path):
+        pts = _cloud(10)
+        pts[3] = np.inf
+        write_points(tmp_path / "nan.pcd", pts)
+        with pytest.raises(PointCloudFormatError, match=r"nan\.pcd.*1 of 10"):
+            read_points(tmp_path / "nan.pcd")
+        assert read_points(tmp_path / "nan.pcd", drop_nonfinite=True).shape == (9, 3)
+
+    def test_all_nan_dropped_is_empty(self, tmp_path):
+        np.save(tmp_path / "c.npy", np.full((4, 3), np.nan, dtype=np.float32))
+        with pytest.raises(PointCloudFormatError, match=r"c\.npy.*no points"):
+            read_points(tmp_path / "c.npy", drop_nonfinite=True)
+
+    @pytest.mark.parametrize("name", ["empty.ply", "empty.npy", "empty.bin"])
+    def test_empty_cloud_names_file(self, tmp_path, name):
+        path = tmp_path / name
+        if name.endswith(".ply"):
+            _binary_ply(path, np.zeros((0, 3), np.float32))
+        elif name.endswith(".npy"):
+            np.save(path, np.zeros((0, 3), np.float32))
+        else:
+            path.write_bytes(b"")
+        with pytest.raises(PointCloudFormatError, match=rf"{name.replace('.', '[.]')}.*no points"):
+            read_points(path)
+
+    def test_three_by_n_array_hints_transpose(self, tmp_path):
+        np.save(tmp_path / "t.npy", _cloud().T)
+        with pytest.raises(PointCloudFormatError, match=r"t\.npy.*3xN"):
+            read_points(tmp_path / "t.npy")
+
+    def test_unknown_extension_names_file(self, tmp_path):
+        (tmp_path / "cloud.xyz").write_text("0 0 0\n")
+        with pytest.raises(PointCloudFormatError, match=r"cloud\.xyz.*unknown point-cloud extension"):
+            read_points(tmp_path / "cloud.xyz")
+
+    def test_missing_file(self, tmp_path):
+        with pytest.raises(FileNotFoundError, match="nothere.ply"):
+            read_points(tmp_path / "nothere.ply")
+
+    def test_error_is_a_value_error(self):
+        assert issubclass(PointCloudFormatError, ValueError)
+        assert ".ply" in POINT_EXTENSIONS and ".bin" in POINT_EXTENSIONS
+
+    @pytest.mark.shared_data
+    def test_real_3dmatch_ply_matches_uniform_copy(self):
+        ply = SHARED / "formats" / "3dmatch" / "7-scenes-redkitchen" / "cloud_bin_0.ply"
+        npy = SHARED / "pairs" / "3dmatch_redkitchen" / "bin1_to_bin0" / "target.npy"
+        if not (ply.is_file() and npy.is_file()):
+            pytest.skip("shared 3DMatch sample not available")
+        np.testing.assert_array_equal(read_points(ply).numpy(), np.load(npy))
+
+    @pytest.mark.shared_data
+    def test_real_ascii_bunny_ply_matches_open3d(self):
+        ply = SHARED / "formats" / "stanford_bunny" / "bun000.ply"
+        if not ply.is_file():
+            pytest.skip("shared bunny sample not available")
+        import open3d as o3d
+
+        ref = np.asarray(o3d.io.read_point_cloud(str(ply)).points)
+        np.testing.assert_allclose(read_points(ply).numpy(), ref, atol=1e-7)
+
+
+class TestWritePoints:
+    def test_accepts_tensor_and_writes_float32(self, tmp_path):
+        pts = torch.randn(20, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        write_points(tmp_path / "c.npy", pts)
+        arr = np.load(tmp_path / "c.npy")
+        assert arr.dtype == np.float32
+        np.testing.assert_allclose(arr, pts.numpy(), rtol=1e-6)
+
+    def test_ply_header_is_binary_little_endian(self, tmp_path):
+        write_points(tmp_path / "c.ply", _cloud(3))
+        raw = (tmp_path / "c.ply").read_bytes()
+        assert raw.startswith(b"ply\nformat binary_little_endian 1.0\n") and b"element vertex 3\n" in raw
+
+    def test_unsupported_extension(self, tmp_path):
+        with pytest.raises(PointCloudFormatError, match=r"c\.bin.*cannot write"):
+            write_points(tmp_path / "c.bin", _cloud())
+
+    def test_wrong_shape(self, tmp_path):
+        with pytest.raises(PointCloudFormatError, match=r"c\.npy.*\(N, 3\)"):
+            write_points(tmp_path / "c.npy", np.zeros((5, 2)))
+
+    def test_empty(self, tmp_path):
+        with pytest.raises(PointCloudFormatError, match="empty"):
+            write_points(tmp_path / "c.ply", np.zeros((0, 3)))
+
+
+class TestReadTransform:
+    def test_text_4x4_and_3x4_and_npy_agree(self, tmp_path):
+        T = _rotation_z(0.3)
+        np.savetxt(tmp_path / "T4.txt", T, header="T_target_source")
+        np.savetxt(tmp_path / "T3.txt", T[:3])
+        np.save(tmp_path / "T.npy", T)
+        for name in ("T4.txt", "T3.txt", "T.npy"):
+            out = read_transform(tmp_path / name)
+            assert out.dtype == np.float64 and out.shape == (4, 4)
+            np.testing.assert_allclose(out, T, atol=1e-12)
+
+    def test_3x3_file_names_file(self, tmp_path):
+        np.savetxt(tmp_path / "R.txt", np.eye(3))
+        with pytest.raises(PointCloudFormatError, match=r"R\.txt.*4x4.*\(3, 3\)"):
+            read_transform(tmp_path / "R.txt")
+
+    def test_ragged_rows(self, tmp_path):
+        (tmp_path / "T.txt").write_text("1 0 0 0\n0 1 0\n0 0 1 0\n0 0 0 1\n")
+        with pytest.raises(PointCloudFormatError, match=r"T\.txt.*same length"):
+            read_transform(tmp_path / "T.txt")
+
+    def test_nan(self, tmp_path):
+        T = np.eye(4)
+        T[0, 3] = np.nan
+        np.save(tmp_path / "T.npy", T)
+        with pytest.raises(PointCloudFormatError, match=r"T\.npy.*NaN"):
+            read_transform(tmp_path / "T.npy")
+
+    def test_missing_file(self, tmp_path):
+        with pytest.raises(FileNotFoundError, match="gone.txt"):
+            read_transform(tmp_path / "gone.txt")
+
+    @pytest.mark.shared_data
+    def test_real_ground_truth(self):
+        f = SHARED / "pairs" / "kitti_seq00" / "frame000001_to_frame000000" / "T_gt.npy"
+        if not f.is_file():
+            pytest.skip("shared KITTI pair not available")
+        T = read_transform(f)
+        assert 0.5 < T[0, 3] < 0.9  # the car drives ~0.67 m forward (velodyne x) between frames 0 and 1
+
+
+class TestValidateTransform:
+    def test_returns_float64_copy_of_valid_transform(self):
+        T = _rotation_z(1.0).astype(np.float32)
+        out = validate_transform(T)
+        assert out.dtype == np.float64
+
+    def test_bad_last_row(self):
+        T = np.eye(4)
+        T[3, 0] = 0.1
+        with pytest.raises(PointCloudFormatError, match="my.txt.*last row"):
+            validate_transform(T, "my.txt")
+
+    def test_not_orthonormal(self):
+        T = np.eye(4)
+        T[0, 0] = 1.01
+        with pytest.raises(PointCloudFormatError, match="orthonormal"):
+            validate_transform(T, "my.txt")
+        validate_transform(T, "my.txt", rotation_tol=0.05)
+
+    def test_reflection(self):
+        with pytest.raises(PointCloudFormatError, match="reflection"):
+            validate_transform(np.diag([1.0, 1.0, -1.0, 1.0]))
