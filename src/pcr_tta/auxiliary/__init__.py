@@ -1,0 +1,21 @@
+"""Self-supervised auxiliary tasks that share the registration model's encoder (Point-TTA, Sec. 3)."""
+
+from .balancing import LossBalancer
+from .base import AuxContext, AuxiliaryTask, available_tasks, build_task, register_task
+from .byol import BYOL, ViewAugmentation, normalized_mse
+from .correspondence import CorrespondenceClassification
+from .reconstruction import Reconstruction
+
+__all__ = [
+    "AuxContext",
+    "AuxiliaryTask",
+    "BYOL",
+    "CorrespondenceClassification",
+    "LossBalancer",
+    "Reconstruction",
+    "ViewAugmentation",
+    "available_tasks",
+    "build_task",
+    "normalized_mse",
+    "register_task",
+]

@@ -1,0 +1,136 @@
+"""The auxiliary-task interface and the shared pieces tasks are built from."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Callable, ClassVar, Mapping
+
+import torch
+from torch import Tensor, nn
+
+if TYPE_CHECKING:
+    from ..protocol import RegistrationModel
+
+__all__ = ["AuxiliaryTask", "AuxContext", "register_task", "build_task", "available_tasks"]
+
+
+@dataclass
+class AuxContext:
+    """What an auxiliary task may use besides the model and the two clouds (never the ground truth).
+
+    Attributes:
+        generator: source of all randomness (augmentations, subsampling, random motions).
+        reference: parameters/buffers of the *target network* keyed like the enclosing
+            :class:`~pcr_tta.TTAWrapper`'s ``named_parameters()`` — the pre-adaptation copy at test time and in the
+            meta-training inner loop, the EMA copy during joint training. ``None`` means "the current parameters,
+            detached" (stop-gradient).
+        prefixes: ``id(module) -> "dotted.prefix."`` for modules inside the wrapper, so a task can look up the
+            reference tensors of any module it holds.
+    """
+
+    generator: torch.Generator = field(default_factory=lambda: torch.Generator().manual_seed(0))
+    reference: Mapping[str, Tensor] | None = None
+    prefixes: Mapping[int, str] = field(default_factory=dict)
+
+    def reference_state(self, module: nn.Module) -> dict[str, Tensor] | None:
+        """The reference tensors of ``module`` (names relative to it), or ``None`` when there is no reference."""
+        if self.reference is None:
+            return None
+        prefix = self.prefixes.get(id(module))
+        if prefix is None:
+            return None
+        return {k[len(prefix) :]: v for k, v in self.reference.items() if k.startswith(prefix)}
+
+
+class AuxiliaryTask(nn.Module, ABC):
+    """A self-supervised task that shares the registration model's encoder.
+
+    Subclasses own their heads as child modules (so they are trained, checkpointed and adapted like any other
+    parameter) and implement :meth:`loss`. A task receives the two clouds only — never the ground-truth transform.
+
+    Attributes:
+        name: registry name, also the key of the task's weight in the loss balancer.
+    """
+
+    name: ClassVar[str] = "auxiliary"
+
+    @abstractmethod
+    def loss(
+        self, model: "RegistrationModel", source: Tensor, target: Tensor, ctx: AuxContext | None = None
+    ) -> Tensor:
+        """Scalar loss computed with the model's *current* parameters (adapted ones inside test-time adaptation).
+
+        Args:
+            model: the registration model (call ``model.encode`` / ``match`` / ``reject`` on it).
+            source: ``(N, 3)`` preprocessed source points, metres.
+            target: ``(M, 3)`` preprocessed target points, metres.
+            ctx: randomness and the target-network reference; ``None`` gives a fresh seeded context.
+        """
+
+    def forward(self, model: "RegistrationModel", source: Tensor, target: Tensor, ctx: AuxContext | None = None) -> Tensor:
+        return self.loss(model, source, target, ctx)
+
+
+_REGISTRY: dict[str, Callable[..., AuxiliaryTask]] = {}
+
+
+def register_task(name: str) -> Callable[[type[AuxiliaryTask]], type[AuxiliaryTask]]:
+    """Class decorator making a task constructible by name (``build_task(name, feature_dim=…)``)."""
+
+    def deco(cls: type[AuxiliaryTask]) -> type[AuxiliaryTask]:
+        if name in _REGISTRY:
+            raise ValueError(f"auxiliary task {name!r} is already registered")
+        _REGISTRY[name] = cls
+        return cls
+
+    return deco
+
+
+def available_tasks() -> list[str]:
+    """Names accepted by :func:`build_task` and ``TTAWrapper(aux_tasks=[...])``."""
+    return sorted(_REGISTRY)
+
+
+def build_task(name: str, **kwargs) -> AuxiliaryTask:
+    """Instantiate a registered task by name. Tasks take the encoder's ``feature_dim`` where they need it."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown auxiliary task {name!r}; available: {available_tasks()}")
+    cls = _REGISTRY[name]
+    import inspect
+
+    accepted = inspect.signature(cls).parameters
+    return cls(**{k: v for k, v in kwargs.items() if k in accepted})
+
+
+def subsample_indices(n: int, max_points: int | None, generator: torch.Generator, device: torch.device) -> Tensor:
+    """Random subset of ``range(n)`` of size ``min(n, max_points)`` (all indices, in order, when no cap)."""
+    if max_points is None or n <= max_points:
+        return torch.arange(n, device=device)
+    return torch.randperm(n, generator=generator)[:max_points].to(device)
+
+
+def point_spacing(points: Tensor, sample: int = 256) -> Tensor:
+    """Median nearest-neighbour spacing of a cloud (a detached scalar, metres), from a deterministic subset.
+
+    Augmentation strengths are expressed in multiples of the spacing so tasks work at any scale (objects in
+    centimetres, LiDAR scans in tens of metres).
+    """
+    with torch.no_grad():
+        step = max(1, points.shape[0] // sample)
+        q = points[::step]
+        d = torch.cdist(q, points)
+        d = d.topk(2, dim=1, largest=False).values[:, 1]
+        return d.median().clamp_min(1e-9)
+
+
+def mlp(sizes: list[int], *, norm: bool = True) -> nn.Sequential:
+    """Linear layers with LayerNorm + ReLU between them (LayerNorm: batch-size and norm-policy independent)."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            if norm:
+                layers.append(nn.LayerNorm(sizes[i + 1]))
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)

@@ -1,0 +1,55 @@
+"""Auxiliary task 1: point-cloud reconstruction from encoder features (L1)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .base import AuxContext, AuxiliaryTask, mlp, point_spacing, register_task, subsample_indices
+
+__all__ = ["Reconstruction"]
+
+
+@register_task("reconstruction")
+class Reconstruction(AuxiliaryTask):
+    """Reconstruct each point's local neighbourhood from its feature.
+
+    The paper reconstructs the cloud with an L1 loss. A translation-invariant encoder (FCGF, the reference model)
+    cannot know absolute coordinates, so the decoder reconstructs what a per-point feature *can* know: the offsets
+    of the point's ``k`` nearest neighbours, in units of the cloud's point spacing. The neighbours form a set, so the
+    loss is a symmetric L1 Chamfer distance between the ``k`` predicted and the ``k`` true offsets:
+    ``mean_i min_j |p_i - q_j|_1 + mean_j min_i |p_i - q_j|_1``, averaged over sampled points.
+
+    Args:
+        feature_dim: encoder output channels ``C``.
+        k: neighbours reconstructed per point.
+        hidden: decoder width.
+        max_points: points sampled per cloud per call (bounds the cost).
+    """
+
+    name = "reconstruction"
+
+    def __init__(self, feature_dim: int, k: int = 8, hidden: int = 64, max_points: int | None = 512) -> None:
+        super().__init__()
+        if k < 1:
+            raise ValueError(f"k must be >= 1, got {k}")
+        self.k = k
+        self.max_points = max_points
+        self.decoder = mlp([feature_dim, hidden, hidden, 3 * k])
+
+    def _cloud_loss(self, model, points: Tensor, ctx: AuxContext) -> Tensor:
+        feats = model.encode(points)  # (N, C)
+        idx = subsample_indices(points.shape[0], self.max_points, ctx.generator, points.device)
+        k = min(self.k, points.shape[0] - 1)
+        with torch.no_grad():
+            d = torch.cdist(points[idx], points)  # (S, N)
+            nbr = d.topk(k + 1, dim=1, largest=False).indices[:, 1:]  # (S, k), self excluded
+            scale = point_spacing(points)
+            truth = (points[nbr] - points[idx].unsqueeze(1)) / scale  # (S, k, 3)
+        pred = self.decoder(feats[idx]).reshape(-1, self.k, 3)[:, :k]  # (S, k, 3)
+        cost = (pred.unsqueeze(2) - truth.unsqueeze(1)).abs().sum(-1)  # (S, k, k) L1 distances
+        return cost.min(dim=2).values.mean() + cost.min(dim=1).values.mean()
+
+    def loss(self, model, source: Tensor, target: Tensor, ctx: AuxContext | None = None) -> Tensor:
+        ctx = ctx or AuxContext()
+        return 0.5 * (self._cloud_loss(model, source, ctx) + self._cloud_loss(model, target, ctx))

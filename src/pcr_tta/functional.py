@@ -1,0 +1,195 @@
+"""Functional parameter handling and the one inner loop shared by test-time adaptation and meta-training.
+
+Parameters are plain ``dict[str, Tensor]`` run through :func:`torch.func.functional_call`; the module itself is never
+modified. :func:`inner_loop` is the only place where adaptation steps are taken, so :class:`~pcr_tta.TTAWrapper`
+(test time, first order, no graph kept) and :class:`~pcr_tta.MetaAuxTrainer` (meta-training, second order) cannot
+drift apart.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Literal, Mapping
+
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call
+
+__all__ = [
+    "call_method",
+    "InnerLoopConfig",
+    "InnerLoopResult",
+    "inner_loop",
+    "NonFiniteLossError",
+]
+
+OptimizerName = Literal["sgd", "adam"]
+
+
+class NonFiniteLossError(FloatingPointError):
+    """The auxiliary loss became NaN or infinite during adaptation."""
+
+
+class _MethodCall(nn.Module):
+    # functional_call only runs forward(); routing through this shim lets it run any method (encode, reject, …)
+    # with substituted parameters, without touching torch's private reparametrisation helpers.
+    def __init__(self, module: nn.Module, method: str) -> None:
+        super().__init__()
+        self.module = module
+        self.method = method
+
+    def forward(self, *args: Any, **kwargs: Any) -> Any:
+        return getattr(self.module, self.method)(*args, **kwargs)
+
+
+def call_method(
+    module: nn.Module,
+    params_and_buffers: Mapping[str, Tensor],
+    method: str,
+    *args: Any,
+    **kwargs: Any,
+) -> Any:
+    """Call ``module.<method>(*args, **kwargs)`` with the given parameters/buffers substituted.
+
+    Names are those of ``module.named_parameters()`` / ``named_buffers()``; missing names fall back to the module's
+    own tensors. In-place buffer updates (BatchNorm running stats in train mode) are written into the dict passed,
+    never into the module.
+    """
+    shim = _MethodCall(module, method)
+    prefixed = {"module." + k: v for k, v in params_and_buffers.items()}
+    return functional_call(shim, prefixed, args, kwargs, strict=False, tie_weights=True)
+
+
+@dataclass(frozen=True)
+class InnerLoopConfig:
+    """Settings of the adaptation inner loop.
+
+    Attributes:
+        steps: number of gradient steps (paper: 5). ``0`` returns the initial parameters unchanged.
+        lr: step size α (paper: 2.5e-5 for SGD).
+        optimizer: ``"sgd"`` (plain gradient descent, as in the paper) or ``"adam"`` (functional Adam,
+            state reset per call).
+        betas: Adam's moment decay rates.
+        adam_eps: Adam's denominator epsilon.
+        create_graph: keep the graph of the updates (second-order MAML). Test-time adaptation uses ``False``.
+        grad_clip: optional max global gradient norm per step (``None``: no clipping).
+    """
+
+    steps: int = 5
+    lr: float = 2.5e-5
+    optimizer: OptimizerName = "sgd"
+    betas: tuple[float, float] = (0.9, 0.999)
+    adam_eps: float = 1e-8
+    create_graph: bool = False
+    grad_clip: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.steps < 0:
+            raise ValueError(f"steps must be >= 0, got {self.steps}")
+        if not (self.lr >= 0 and math.isfinite(self.lr)):
+            raise ValueError(f"lr must be a finite non-negative number, got {self.lr}")
+        if self.optimizer not in ("sgd", "adam"):
+            raise ValueError(f"optimizer must be 'sgd' or 'adam', got {self.optimizer!r}")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise ValueError(f"grad_clip must be positive or None, got {self.grad_clip}")
+
+
+@dataclass
+class InnerLoopResult:
+    """Outcome of :func:`inner_loop`.
+
+    Attributes:
+        params: adapted parameters (only the adapted names; graph-connected to the inputs when
+            ``create_graph=True``).
+        losses: total auxiliary loss before each step, plus the loss of the final parameters when
+            ``evaluate_final`` was requested (length ``steps`` or ``steps + 1``).
+        task_losses: per-task losses before each step (same length as ``losses`` minus the final entry).
+        finite: ``False`` when a non-finite loss stopped the loop early (``params`` are then the last finite ones).
+        seconds: wall time of the loop.
+    """
+
+    params: dict[str, Tensor]
+    losses: list[float] = field(default_factory=list)
+    task_losses: list[dict[str, float]] = field(default_factory=list)
+    finite: bool = True
+    seconds: float = 0.0
+
+
+LossFn = Callable[[Mapping[str, Tensor]], "tuple[Tensor, dict[str, Tensor]]"]
+
+
+def inner_loop(
+    loss_fn: LossFn,
+    params: Mapping[str, Tensor],
+    config: InnerLoopConfig,
+    *,
+    evaluate_final: bool = False,
+) -> InnerLoopResult:
+    """Take ``config.steps`` gradient steps on ``loss_fn`` starting from ``params``.
+
+    Args:
+        loss_fn: maps the current adapted parameters to ``(total_loss, per_task_losses)``. It must build the
+            loss from those tensors (e.g. via :func:`call_method`) so gradients reach them.
+        params: the parameters to adapt. For test-time adaptation pass detached leaf copies with
+            ``requires_grad=True``; for MAML pass the live parameters (graph-connected).
+        config: steps, step size, optimizer, second-order flag.
+        evaluate_final: also evaluate the loss at the final parameters (used by acceptance rules).
+
+    Returns:
+        :class:`InnerLoopResult`; a non-finite loss stops the loop, keeps the last finite parameters and sets
+        ``finite=False`` (callers decide whether to fall back).
+    """
+    t0 = time.perf_counter()
+    names = list(params)
+    current = dict(params)
+    result = InnerLoopResult(params=current)
+    m = {n: torch.zeros_like(p) for n, p in current.items()} if config.optimizer == "adam" else {}
+    v = {n: torch.zeros_like(p) for n, p in current.items()} if config.optimizer == "adam" else {}
+    for step in range(config.steps):
+        loss, per_task = loss_fn(current)
+        value = float(loss.detach())
+        result.losses.append(value)
+        result.task_losses.append({k: float(t.detach()) for k, t in per_task.items()})
+        if not math.isfinite(value):
+            result.finite = False
+            break
+        grads = torch.autograd.grad(
+            loss,
+            [current[n] for n in names],
+            create_graph=config.create_graph,
+            allow_unused=True,
+        )
+        grads = [torch.zeros_like(current[n]) if g is None else g for n, g in zip(names, grads)]
+        if not all(bool(torch.isfinite(g).all()) for g in grads):
+            result.finite = False
+            break
+        if config.grad_clip is not None:
+            norm = torch.sqrt(sum((g.detach() ** 2).sum() for g in grads))
+            scale = (config.grad_clip / (norm + 1e-12)).clamp(max=1.0)
+            grads = [g * scale for g in grads]
+        updated = {}
+        for n, g in zip(names, grads):
+            p = current[n]
+            if config.optimizer == "sgd":
+                updated[n] = p - config.lr * g
+            else:
+                b1, b2 = config.betas
+                m[n] = b1 * m[n] + (1 - b1) * g
+                v[n] = b2 * v[n] + (1 - b2) * g * g
+                m_hat = m[n] / (1 - b1 ** (step + 1))
+                v_hat = v[n] / (1 - b2 ** (step + 1))
+                updated[n] = p - config.lr * m_hat / (v_hat.sqrt() + config.adam_eps)
+        current = updated
+        result.params = current
+    if evaluate_final and result.finite:
+        with torch.no_grad() if not config.create_graph else contextlib.nullcontext():
+            loss, _ = loss_fn(current)
+        value = float(loss.detach())
+        result.losses.append(value)
+        if not math.isfinite(value):
+            result.finite = False
+    result.seconds = time.perf_counter() - t0
+    return result

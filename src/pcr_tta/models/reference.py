@@ -1,0 +1,171 @@
+"""A compact native registration model that trains on CPU in minutes (the reference for pcr-tta's loops).
+
+* encoder: a two-layer EdgeConv-style network over each point's k nearest neighbours (offsets in metres scaled by
+  a fixed ``radius``, so it is translation-invariant but, like FCGF, not rotation-invariant), BatchNorm1d, and an
+  L2-normalised output;
+* match: mutual nearest neighbours in feature space;
+* reject: a spatial-consistency network — pairwise length compatibility between correspondences (the cue PointDSC
+  builds on), its spectral (leading-eigenvector) score and sorted top-k compatibilities, refined by
+  context-normalised residual MLP blocks (PointCN-style) into one logit per correspondence;
+* procrustes: weighted Kabsch with sigmoid weights.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..data.preprocessing import voxel_downsample
+from ..protocol import RegistrationModel
+
+__all__ = ["ReferenceConfig", "ReferenceModel", "EdgeEncoder", "ConsistencyRejector", "knn_indices"]
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """Configuration that builds a :class:`ReferenceModel`.
+
+    Attributes:
+        feature_dim: descriptor channels ``C``.
+        hidden: hidden width of encoder and rejector.
+        k: neighbours per point in the encoder graph.
+        radius: metres; neighbour offsets are divided by it (sets the encoder's receptive scale).
+        voxel_size: metres; voxel downsampling in ``preprocess`` (``None``: off).
+        max_points: cap on points after downsampling (deterministic strided subset; ``None``: no cap).
+        inlier_threshold: metres; inlier labels and the initial compatibility scale of the rejector.
+        max_correspondences: cap on correspondences kept by matching (best feature distance first).
+        consistency_k: sorted top-k compatibilities fed to the rejector.
+    """
+
+    feature_dim: int = 32
+    hidden: int = 64
+    k: int = 16
+    radius: float = 0.05
+    voxel_size: float | None = None
+    max_points: int | None = 2048
+    inlier_threshold: float = 0.02
+    max_correspondences: int = 512
+    consistency_k: int = 32
+
+    def __post_init__(self) -> None:
+        for name in ("feature_dim", "hidden", "k", "max_correspondences", "consistency_k"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("radius", "inlier_threshold"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive (metres), got {getattr(self, name)}")
+
+
+def knn_indices(points: Tensor, k: int, chunk: int = 2048) -> Tensor:
+    """``(N, k)`` int64 indices of each point's ``k`` nearest neighbours (itself excluded), chunked cdist."""
+    k = min(k, points.shape[0] - 1)
+    with torch.no_grad():
+        out = []
+        for start in range(0, points.shape[0], chunk):
+            d = torch.cdist(points[start : start + chunk], points)
+            out.append(d.topk(k + 1, dim=1, largest=False).indices[:, 1:])
+        return torch.cat(out)
+
+
+class EdgeEncoder(nn.Module):
+    """Per-point descriptors from two EdgeConv layers: ``(N, 3)`` metres -> ``(N, C)`` unit vectors."""
+
+    def __init__(self, feature_dim: int = 32, hidden: int = 64, k: int = 16, radius: float = 0.05) -> None:
+        super().__init__()
+        self.k, self.radius = k, radius
+        self.edge1 = nn.Sequential(nn.Linear(3, hidden), nn.ReLU(), nn.Linear(hidden, hidden))
+        self.norm1 = nn.BatchNorm1d(hidden)
+        self.edge2 = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU(), nn.Linear(hidden, hidden))
+        self.norm2 = nn.BatchNorm1d(hidden)
+        self.head = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU(), nn.Linear(hidden, feature_dim))
+
+    def forward(self, points: Tensor) -> Tensor:
+        idx = knn_indices(points, self.k)  # (N, k)
+        offsets = (points[idx] - points.unsqueeze(1)) / self.radius  # (N, k, 3)
+        h1 = F.relu(self.norm1(self.edge1(offsets).amax(dim=1)))  # (N, H)
+        nbr = h1[idx]  # (N, k, H)
+        edge = torch.cat([nbr - h1.unsqueeze(1), h1.unsqueeze(1).expand_as(nbr)], dim=-1)  # (N, k, 2H)
+        h2 = F.relu(self.norm2(self.edge2(edge).amax(dim=1)))  # (N, H)
+        return F.normalize(self.head(torch.cat([h1, h2], dim=-1)), dim=-1)  # (N, C)
+
+
+def _context_norm(x: Tensor, eps: float = 1e-5) -> Tensor:
+    # PointCN's context normalisation: normalise each channel over the correspondences of this pair. The epsilon
+    # sits inside the square root: a constant channel has zero variance, where sqrt's gradient is infinite.
+    mean = x.mean(dim=0, keepdim=True)
+    var = ((x - mean) ** 2).mean(dim=0, keepdim=True)
+    return (x - mean) / torch.sqrt(var + eps)
+
+
+class ConsistencyRejector(nn.Module):
+    """Inlier logits ``(K,)`` from the spatial consistency of correspondences (rigid motions preserve lengths)."""
+
+    def __init__(self, hidden: int = 64, consistency_k: int = 32, sigma: float = 0.02, blocks: int = 3) -> None:
+        super().__init__()
+        self.consistency_k = consistency_k
+        self.log_sigma = nn.Parameter(torch.tensor(math.log(sigma)))
+        self.inp = nn.Linear(consistency_k + 2, hidden)
+        self.blocks = nn.ModuleList([nn.Linear(hidden, hidden) for _ in range(blocks)])
+        self.out = nn.Linear(hidden, 1)
+
+    def forward(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor) -> Tensor:
+        s, t = src_pts[corr[:, 0]], tgt_pts[corr[:, 1]]  # (K, 3)
+        K = s.shape[0]
+        length_gap = torch.cdist(s, s) - torch.cdist(t, t)  # (K, K)
+        compat = F.relu(1.0 - (length_gap / self.log_sigma.exp()) ** 2)
+        compat = compat * (1.0 - torch.eye(K, dtype=compat.dtype, device=compat.device))
+        v = torch.ones(K, 1, dtype=compat.dtype, device=compat.device)
+        for _ in range(10):  # power iteration: the leading eigenvector concentrates on the consistent set
+            v = compat @ v
+            v = v / (v.norm() + 1e-12)
+        kk = min(self.consistency_k, K)
+        top = compat.topk(kk, dim=1).values  # (K, kk)
+        if kk < self.consistency_k:
+            top = F.pad(top, (0, self.consistency_k - kk))
+        feats = torch.cat([top, compat.mean(dim=1, keepdim=True), v * math.sqrt(K)], dim=1)
+        h = F.relu(self.inp(feats))
+        for block in self.blocks:
+            h = h + F.relu(block(_context_norm(h)))
+        return self.out(h).squeeze(-1)
+
+
+class ReferenceModel(RegistrationModel):
+    """The reference :class:`~pcr_tta.RegistrationModel` (see the module docstring). Build it from a config::
+
+        model = ReferenceModel(ReferenceConfig(radius=0.05, inlier_threshold=0.02))
+    """
+
+    shared_modules = ("encoder",)
+
+    def __init__(self, config: ReferenceConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or ReferenceConfig()
+        c = self.config
+        self.feature_dim = c.feature_dim
+        self.inlier_threshold = c.inlier_threshold
+        self.max_correspondences = c.max_correspondences
+        self.encoder = EdgeEncoder(c.feature_dim, c.hidden, c.k, c.radius)
+        self.rejector = ConsistencyRejector(c.hidden, c.consistency_k, sigma=c.inlier_threshold)
+
+    def preprocess(self, points: Tensor) -> Tensor:
+        """Voxel downsampling (if configured) then a deterministic strided cap to ``max_points``."""
+        if self.config.voxel_size is not None:
+            points = voxel_downsample(points, self.config.voxel_size)
+        cap = self.config.max_points
+        if cap is not None and points.shape[0] > cap:
+            idx = torch.linspace(0, points.shape[0] - 1, cap, device=points.device).round().long()
+            points = points[idx]
+        return points
+
+    def encode(self, points: Tensor) -> Tensor:
+        return self.encoder(points)
+
+    def reject(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor) -> Tensor:
+        return self.rejector(src_pts, tgt_pts, corr)
+
+    def extra_repr(self) -> str:
+        return ", ".join(f"{k}={v}" for k, v in asdict(self.config).items())
