@@ -106,8 +106,8 @@ class TestCoordinateCache:
         assert a is b
         assert cache.num_maps() == 1
         up = cache.up_map(1, 3)
-        assert cache.num_maps() == 2  # the transposed map reuses the down map
-        assert up.in_index is cache.down_map(1, 3).out_index
+        assert up.in_index is cache.down_map(1, 3).out_index  # the transposed map reuses the down map's pairs
+        assert cache.up_map(1, 3) is up
 
     def test_rejects_duplicates_and_dtype(self):
         with pytest.raises(ValueError, match="duplicate"):
@@ -210,26 +210,59 @@ class TestSparseConvAgainstDense:
         assert out[:, 0].tolist() == [0.0, 7.0, 5.0]
 
 
+class TestSparseConvMethods:
+    @pytest.mark.parametrize("which", ["sub", "down", "up"])
+    def test_gather_equals_pairs(self, which):
+        cache = CoordinateCache(random_coords(80, 6, seed=7))
+        kmap = {"sub": cache.kernel_map(1, 3), "down": cache.down_map(1, 3), "up": cache.up_map(1, 3)}[which]
+        g = torch.Generator().manual_seed(8)
+        feats = torch.randn(kmap.n_in, 3, generator=g, dtype=torch.float64)
+        kernel = torch.randn(27, 3, 2, generator=g, dtype=torch.float64)
+        a = sparse_conv(feats, kernel, kmap, method="gather")
+        b = sparse_conv(feats, kernel, kmap, method="pairs")
+        assert a.shape == (kmap.n_out, 2)
+        torch.testing.assert_close(a, b)
+
+    def test_unknown_method(self):
+        cache = CoordinateCache(random_coords(5, 3, 0))
+        with pytest.raises(ValueError, match="method"):
+            sparse_conv(torch.randn(5, 1), torch.randn(27, 1, 1), cache.kernel_map(1, 3), method="dense")
+
+    def test_neighbour_table_marks_missing_with_n_in(self):
+        coords = torch.tensor([[0, 0, 0], [1, 0, 0]])
+        table = CoordinateCache(coords).kernel_map(1, 3).neighbour_table()
+        assert table.shape == (2, 27)
+        assert table[0, 13] == 0 and table[0, 14] == 1 and table[1, 12] == 0  # centre, +x, -x
+        assert int((table < 2).sum()) == 4
+
+
 class TestSparseConvGradcheck:
     def _case(self, seed):
-        coords = random_coords(20, 4, seed=seed)
+        coords = random_coords(14, 4, seed=seed)
         cache = CoordinateCache(coords)
         g = torch.Generator().manual_seed(seed)
-        feats = torch.randn(20, 2, generator=g, dtype=torch.float64, requires_grad=True)
+        feats = torch.randn(14, 2, generator=g, dtype=torch.float64, requires_grad=True)
         kernel = torch.randn(27, 2, 2, generator=g, dtype=torch.float64, requires_grad=True)
         return cache, feats, kernel
 
     def test_gradcheck_and_gradgradcheck_submanifold(self):
         cache, feats, kernel = self._case(0)
         kmap = cache.kernel_map(1, 3)
-        fn = lambda f, w: torch.tanh(sparse_conv(f, w, kmap))  # noqa: E731  (non-linear: exercises 2nd order)
+
+        def fn(f, w):  # tanh makes the second-order terms non-trivial
+            return torch.tanh(sparse_conv(f, w, kmap, "gather")) + torch.tanh(sparse_conv(f, w, kmap, "pairs"))
+
         assert torch.autograd.gradcheck(fn, (feats, kernel))
         assert torch.autograd.gradgradcheck(fn, (feats, kernel))
 
-    def test_gradgradcheck_down_and_up(self):
+    @pytest.mark.parametrize("method", ["gather", "pairs"])
+    def test_gradgradcheck_down_and_up(self, method):
         cache, feats, kernel = self._case(1)
         down, up = cache.down_map(1, 3), cache.up_map(1, 3)
-        fn = lambda f, w: torch.tanh(sparse_conv(torch.tanh(sparse_conv(f, w, down)), w, up))  # noqa: E731
+
+        def fn(f, w):
+            return torch.tanh(sparse_conv(torch.tanh(sparse_conv(f, w, down, method)), w, up, method))
+
         assert torch.autograd.gradcheck(fn, (feats, kernel))
         assert torch.autograd.gradgradcheck(fn, (feats, kernel))
 

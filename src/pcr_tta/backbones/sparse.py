@@ -164,6 +164,7 @@ class KernelMap:
     n_in: int
     n_out: int
     identity_offset: int | None = None
+    _derived: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def kernel_volume(self) -> int:
@@ -176,6 +177,21 @@ class KernelMap:
     def transposed(self) -> KernelMap:
         """The same pairs with input and output swapped (the map of the transposed convolution)."""
         return KernelMap(self.out_index, self.in_index, self.n_out, self.n_in, self.identity_offset)
+
+    def neighbour_table(self) -> Tensor:
+        """``(n_out, K)`` int64: the input row feeding each output through each offset, ``n_in`` where none.
+
+        Every output receives at most one input per offset in all maps built here (stride 1, strided and
+        transposed), so the table is well defined. Built once per map and kept.
+        """
+        table = self._derived.get("table")
+        if table is None:
+            device = self.in_index[0].device if self.in_index else None
+            table = torch.full((self.n_out, self.kernel_volume), self.n_in, dtype=torch.int64, device=device)
+            for k, (i_idx, o_idx) in enumerate(zip(self.in_index, self.out_index)):
+                table[o_idx, k] = i_idx
+            self._derived["table"] = table
+        return table
 
 
 def _build_map(in_index: _CoordinateIndex, queries_base: Tensor, offsets: Tensor) -> tuple[tuple, tuple]:
@@ -271,7 +287,12 @@ class CoordinateCache:
 
     def up_map(self, stride: int, kernel_size: int, factor: int = 2) -> KernelMap:
         """Map of a transposed convolution from tensor stride ``stride * factor`` back to ``stride``."""
-        return self.down_map(stride, kernel_size, factor).transposed()
+        key = ("up", stride, kernel_size, factor)
+        if key not in self._maps:
+            down = self.down_map(stride, kernel_size, factor)
+            with self._lock:
+                self._maps.setdefault(key, down.transposed())
+        return self._maps[key]
 
 
 # --------------------------------------------------------------------------------------------- tensor
@@ -326,11 +347,17 @@ def sparse_cat(*xs: SparseTensor) -> SparseTensor:
 
 
 # --------------------------------------------------------------------------------------------- convolution
-def sparse_conv(feats: Tensor, kernel: Tensor, kmap: KernelMap) -> Tensor:
+def sparse_conv(feats: Tensor, kernel: Tensor, kmap: KernelMap, method: str = "auto") -> Tensor:
     """Sparse convolution of ``feats`` ``(n_in, C_in)`` with ``kernel`` ``(K, C_in, C_out)`` along ``kmap``.
 
-    ``out[o] = sum over pairs (i, o) of offset k of feats[i] @ kernel[k]``; gather → matmul → ``index_add``,
-    all out-of-place, so it is differentiable to any order.
+    ``out[o] = sum over pairs (i, o) of offset k of feats[i] @ kernel[k]``. Two equivalent evaluations, both
+    built from differentiable-to-any-order ops (index_select, matmul, out-of-place index_add):
+
+    * ``"gather"``: gather every output's neighbourhood into an ``(n_out, K * C_in)`` matrix (missing
+      neighbours read a zero row) and do one matmul with the ``(K * C_in, C_out)`` kernel;
+    * ``"pairs"``: per offset, gather → matmul, then one ``index_add`` of all messages.
+
+    ``"auto"`` picks the one that moves fewer elements (``n_out * K * C_in`` vs ``pairs * (C_in + C_out)``).
 
     Returns:
         ``(n_out, C_out)`` features.
@@ -343,6 +370,16 @@ def sparse_conv(feats: Tensor, kernel: Tensor, kmap: KernelMap) -> Tensor:
         raise ValueError(f"feats has {feats.shape[0]} rows but the kernel map expects {kmap.n_in}")
     if feats.shape[1] != kernel.shape[1]:
         raise ValueError(f"feats has {feats.shape[1]} channels but the kernel expects {kernel.shape[1]}")
+    if method not in ("auto", "gather", "pairs"):
+        raise ValueError(f"method must be 'auto', 'gather' or 'pairs', got {method!r}")
+    c_in, c_out = kernel.shape[1], kernel.shape[2]
+    if method == "auto":
+        dense_cost = kmap.n_out * kmap.kernel_volume * c_in
+        method = "gather" if dense_cost <= kmap.num_pairs * (c_in + c_out) else "pairs"
+    if method == "gather":
+        padded = torch.cat([feats, feats.new_zeros(1, c_in)])
+        cols = padded.index_select(0, kmap.neighbour_table().reshape(-1))
+        return cols.reshape(kmap.n_out, -1) @ kernel.reshape(-1, c_out)
     msgs, rows = [], []
     out = None
     for k, (i_idx, o_idx) in enumerate(zip(kmap.in_index, kmap.out_index)):
