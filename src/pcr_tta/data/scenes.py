@@ -165,7 +165,7 @@ class Scene:
     triangles: np.ndarray
     bounds: np.ndarray
     info: dict[str, Any] = field(default_factory=dict)
-    _raycaster: Any = field(default=None, repr=False, compare=False)
+    _raycaster: Any = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def mesh(self) -> o3d.t.geometry.TriangleMesh:
