@@ -206,7 +206,7 @@ def weighted_procrustes(
     """
     if source.shape != target.shape or source.shape[-1] != 3 or source.dim() not in (2, 3):
         raise ValueError(
-            f"source and target must both be (K, 3) or (B, K, 3), got {tuple(source.shape)} and {tuple(target.shape)}"
+            f"source and target must have the same shape, (K, 3) or (B, K, 3); got {tuple(source.shape)} and {tuple(target.shape)}"
         )
     batched = source.dim() == 3
     src = source if batched else source.unsqueeze(0)  # (B, K, 3)

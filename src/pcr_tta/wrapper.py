@@ -15,6 +15,7 @@ from torch.nn.modules.batchnorm import _NormBase
 
 from ._checks import as_points_tensor, check_same_device_dtype
 from .auxiliary import AuxContext, AuxiliaryTask, LossBalancer, build_task
+from .geometry import InsufficientPointsError
 from .functional import InnerLoopConfig, InnerLoopResult, call_method, inner_loop
 from .protocol import RegistrationModel
 from .types import RegistrationPair, RegistrationResult
@@ -336,8 +337,12 @@ class TTAWrapper(nn.Module):
             diag.accepted, diag.fallback_reason = False, "non-finite auxiliary loss or gradient"
             out = self._register(src, tgt, None)
         else:
-            out = self._register(src, tgt, adaptation.params)
-            if self.accept is not None:
+            try:
+                out = self._register(src, tgt, adaptation.params)
+            except InsufficientPointsError as exc:
+                diag.accepted, diag.fallback_reason = False, f"adapted model could not register the pair: {exc}"
+                out = self._register(src, tgt, None)
+            if diag.accepted and self.accept is not None:
                 base = self._register(src, tgt, None)
                 ok, reason = self._accepts(base, out, diag)
                 if not ok:

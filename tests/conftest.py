@@ -1,0 +1,33 @@
+"""Shared fixtures: small seeded pairs and a tiny reference model, so every test runs in well under a second."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from helpers import surface_pair, tiny_model
+from pcr_tta.models.reference import ReferenceModel
+from pcr_tta.types import RegistrationPair
+
+torch.set_num_threads(1)
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+@pytest.fixture
+def pair() -> RegistrationPair:
+    return surface_pair(0)
+
+
+@pytest.fixture
+def model() -> ReferenceModel:
+    return tiny_model()
+
+
+@pytest.fixture
+def shared_data() -> Path:
+    if not SHARED_DATA.is_dir():
+        pytest.skip("../shared/data is not present")
+    return SHARED_DATA

@@ -1,0 +1,220 @@
+"""Specification of TTAWrapper: per-pair adaptation that never touches the wrapped model."""
+
+import gc
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from pcr_tta import TTAWrapper
+from pcr_tta.auxiliary import AuxiliaryTask
+from pcr_tta.types import GroundTruthAccessError, RegistrationPair
+
+from helpers import surface_pair, tiny_model
+
+
+def snapshot(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def assert_bit_identical(module: torch.nn.Module, snap: dict[str, torch.Tensor]) -> None:
+    state = module.state_dict()
+    assert state.keys() == snap.keys()
+    for k, v in state.items():
+        assert torch.equal(v, snap[k]), f"{k} changed"
+
+
+class NaNTask(AuxiliaryTask):
+    name = "nan"
+
+    def loss(self, model, source, target, ctx=None):
+        return model.encode(source).sum() * float("nan")
+
+
+class TestConstruction:
+    def test_default_tasks_by_name(self, model):
+        w = TTAWrapper(model)
+        assert list(w.aux_tasks) == ["reconstruction", "byol", "correspondence"]
+
+    def test_rejects_non_protocol_model(self):
+        with pytest.raises(TypeError, match="RegistrationModel"):
+            TTAWrapper(torch.nn.Linear(3, 3))
+
+    def test_unknown_task_and_bad_options(self, model):
+        with pytest.raises(ValueError, match="unknown auxiliary task"):
+            TTAWrapper(model, aux_tasks=["rotation"])
+        with pytest.raises(ValueError, match="task_options"):
+            TTAWrapper(model, aux_tasks=["byol"], task_options={"reconstruction": {"k": 4}})
+        with pytest.raises(ValueError, match="norm"):
+            TTAWrapper(model, norm="train")
+
+    def test_adapt_selectors(self, model):
+        enc = TTAWrapper(model, adapt="shared").adapt_names
+        assert enc and all(n.startswith("model.encoder.") for n in enc)
+        glob = TTAWrapper(model, adapt=["model.rejector.*"]).adapt_names
+        assert glob and all(n.startswith("model.rejector.") for n in glob)
+        pred = TTAWrapper(model, adapt=lambda n: n.endswith("bias")).adapt_names
+        assert pred and all(n.endswith("bias") for n in pred)
+        with pytest.raises(ValueError, match="matches no parameter"):
+            TTAWrapper(model, adapt=["model.nothing.*"])
+
+    def test_balancer_is_never_adapted(self, model):
+        w = TTAWrapper(model, adapt="all")
+        assert not any(n.startswith("balancer.") for n in w.adapt_names)
+        assert any(n.startswith("aux_tasks.") for n in w.adapt_names)
+
+
+class TestNoMutation:
+    @pytest.mark.parametrize("norm", ["frozen", "batch"])
+    @pytest.mark.parametrize("optimizer", ["sgd", "adam"])
+    def test_parameters_and_buffers_bit_identical(self, model, pair, norm, optimizer):
+        w = TTAWrapper(model, steps=2, lr=1e-2, optimizer=optimizer, norm=norm)
+        before, wrapper_before = snapshot(model), snapshot(w)
+        flags = [m.training for m in model.modules()]
+        for seed in range(3):
+            w(surface_pair(seed))
+        assert_bit_identical(model, before)
+        assert_bit_identical(w, wrapper_before)
+        assert [m.training for m in model.modules()] == flags  # mode flags restored too
+
+    def test_adapted_tensors_never_alias_the_model(self, model, pair):
+        w = TTAWrapper(model, steps=0)  # even with zero steps the copies are separate storage
+        adapted = w.adapt(pair).params
+        live = dict(w.named_parameters())
+        assert adapted.keys() == set(w.adapt_names)
+        for name, t in adapted.items():
+            assert t.data_ptr() != live[name].data_ptr(), name
+            assert torch.equal(t, live[name])
+
+    def test_adaptation_changes_the_copy(self, model, pair):
+        w = TTAWrapper(model, steps=2, lr=1e-2)
+        adapted = w.adapt(pair).params
+        live = dict(w.named_parameters())
+        assert any(not torch.equal(adapted[n], live[n]) for n in adapted)
+
+    def test_memory_flat_over_repeated_calls(self, model):
+        w = TTAWrapper(model, aux_tasks=["correspondence", "reconstruction"], steps=1, lr=1e-3)
+        pairs = [surface_pair(i, n=120) for i in range(2)]
+
+        def live_tensors() -> int:
+            gc.collect()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # touching deprecated torch module attributes warns
+                return sum(1 for o in gc.get_objects() if isinstance(o, torch.Tensor))
+
+        for p in pairs:
+            w(p)
+        start = live_tensors()
+        for i in range(30):
+            w(pairs[i % 2])
+        assert live_tensors() <= start  # nothing accumulates per call (the benchmark runs 1,000 calls)
+
+
+class TestSemantics:
+    def test_zero_steps_reproduces_base_model_exactly(self, model, pair):
+        w = TTAWrapper(model, steps=0)
+        model.eval()
+        with torch.no_grad():
+            base = model(pair.source, pair.target)
+        out = w(pair)
+        assert torch.equal(out.transform, base.transform)
+        assert torch.equal(out.inlier_logits, base.inlier_logits)
+        assert torch.equal(w.register(pair).transform, base.transform)
+
+    def test_repeatable_with_seed_and_generator(self, model, pair):
+        w = TTAWrapper(model, steps=2, lr=1e-2)
+        a, b = w(pair), w(pair)
+        assert torch.equal(a.transform, b.transform)
+        g1, g2 = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
+        assert torch.equal(w(pair, generator=g1).transform, w(pair, generator=g2).transform)
+        c = w(pair, generator=torch.Generator().manual_seed(8))
+        assert c.extras["tta"].losses != a.extras["tta"].losses
+
+    def test_register_with_adapted_params_equals_forward(self, model, pair):
+        w = TTAWrapper(model, steps=2, lr=1e-2)
+        adapted = w.adapt(pair)
+        assert torch.equal(w.register(pair, params=adapted.params).transform, w(pair).transform)
+
+    def test_diagnostics(self, model, pair):
+        out = TTAWrapper(model, steps=3, lr=1e-3)(pair)
+        diag = out.extras["tta"]
+        assert diag.steps == 3 and len(diag.losses) == 3 and len(diag.task_losses) == 3
+        assert set(diag.task_losses[0]) == {"reconstruction", "byol", "correspondence"}
+        assert diag.accepted and diag.finite and diag.fallback_reason is None
+        assert 0 < diag.adapt_seconds <= diag.total_seconds
+
+    def test_adam_lowers_the_aux_loss(self, model, pair):
+        w = TTAWrapper(model, aux_tasks=["reconstruction"], steps=8, lr=3e-3, optimizer="adam")
+        losses = w(pair).extras["tta"].losses
+        assert losses[-1] < losses[0]
+
+    def test_ground_truth_is_never_read(self, model, pair):
+        guarded = pair.without_ground_truth()
+        with pytest.raises(GroundTruthAccessError):
+            _ = guarded.T_target_source
+        out = TTAWrapper(model, steps=1, lr=1e-3)(guarded)
+        assert out.transform.shape == (4, 4)
+
+    def test_numpy_inputs_accepted(self, model, pair):
+        w = TTAWrapper(model, steps=0)
+        out = w(pair.source.numpy().astype(np.float64), pair.target.numpy())
+        assert torch.equal(out.transform, w(pair).transform)
+
+
+class TestFallback:
+    def test_non_finite_loss_falls_back_and_is_flagged(self, model, pair):
+        w = TTAWrapper(model, aux_tasks=[NaNTask()], steps=2, lr=1e-2)
+        out = w(pair)
+        diag = out.extras["tta"]
+        assert not diag.finite and not diag.accepted and "non-finite" in diag.fallback_reason
+        assert torch.equal(out.transform, w.register(pair).transform)
+
+    def test_loss_decreased_rule(self, model, pair):
+        # A huge step makes the loss explode: the rule must reject it and return the unadapted estimate.
+        w = TTAWrapper(model, aux_tasks=["reconstruction"], steps=1, lr=1e3, accept="loss_decreased")
+        out = w(pair)
+        diag = out.extras["tta"]
+        assert len(diag.losses) == 2
+        assert diag.losses[1] > diag.losses[0]
+        assert not diag.accepted and torch.equal(out.transform, w.register(pair).transform)
+        small = TTAWrapper(model, aux_tasks=["reconstruction"], steps=3, lr=3e-3, optimizer="adam", accept="loss_decreased")
+        assert small(pair).extras["tta"].accepted
+
+    def test_callable_rule(self, model, pair):
+        w = TTAWrapper(model, steps=1, lr=1e-2, accept=lambda base, adapted, diag: False)
+        out = w(pair)
+        assert out.extras["tta"].fallback_reason == "rejected by the acceptance rule"
+        assert torch.equal(out.transform, w.register(pair).transform)
+
+
+class TestBadInput:
+    @pytest.mark.parametrize(
+        "source, message",
+        [
+            (torch.rand(3, 100), "3xN"),
+            (torch.rand(100, 2), r"\(N, 3\)"),
+            (torch.rand(0, 3), "empty"),
+            (torch.rand(2, 3), "at least 3"),
+            (torch.tensor([[0.0, 0.0, float("nan")]] * 10), "NaN"),
+            (torch.tensor([[0.0, 0.0, float("inf")]] * 10), "infinite"),
+            (torch.randint(0, 5, (10, 3)), "floating-point"),
+        ],
+    )
+    def test_clear_errors(self, model, pair, source, message):
+        w = TTAWrapper(model, steps=1)
+        with pytest.raises((ValueError, TypeError), match=message):
+            w(source, pair.target)
+
+    def test_mismatched_dtype(self, model, pair):
+        w = TTAWrapper(model, steps=1)
+        with pytest.raises(ValueError, match="float64"):
+            w(pair.source.double(), pair.target)
+        with pytest.raises(ValueError, match="model's parameters"):
+            w(pair.source.double(), pair.target.double())
+
+    def test_missing_target(self, model, pair):
+        with pytest.raises(ValueError, match="target"):
+            TTAWrapper(model)(pair.source)
+        with pytest.raises(ValueError, match="not both"):
+            TTAWrapper(model)(pair, pair.target)
