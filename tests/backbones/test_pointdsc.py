@@ -378,6 +378,13 @@ class TestPointDSCModel:
             losses.append(loss.item())
         assert losses[-1] < losses[0]
 
+    def test_feature_dim_from_encoder(self):
+        enc = KnnDistanceEncoder(channels=16)
+        model = PointDSCModel(enc)
+        assert not hasattr(model, "feature_dim")
+        enc.out_channels = 16
+        assert model.feature_dim == 16
+
     def test_parameter_groups(self):
         model, *_ = model_and_pair()
         groups = model.parameter_groups()

@@ -554,6 +554,19 @@ class PointDSCModel(RegistrationModel):
         self.max_correspondences = max_correspondences
         self.inlier_threshold = self.pointdsc.inlier_threshold
 
+    @property
+    def feature_dim(self) -> int:
+        """Encoder output channels ``C`` (read from ``encoder.feature_dim`` / ``out_channels`` / ``out_dim``).
+
+        Auxiliary tasks built by name need it; an encoder exposing none of these attributes raises
+        ``AttributeError`` (so ``hasattr(model, "feature_dim")`` is ``False``).
+        """
+        for name in ("feature_dim", "out_channels", "out_dim"):
+            value = getattr(self.encoder, name, None)
+            if isinstance(value, int):
+                return value
+        raise AttributeError(f"{type(self.encoder).__name__} exposes no feature_dim/out_channels/out_dim attribute")
+
     # ------------------------------------------------------------------------------------------- stages
     def preprocess(self, points: Tensor) -> Tensor:
         """Voxel downsampling at :attr:`voxel_size` (first point per voxel): ``(N, 3) -> (N', 3)``."""
