@@ -12,7 +12,8 @@ Meta-auxiliary training (Point-TTA, Algorithm 1), per batch of pairs ``b``:
 Distributed: under ``torchrun`` (any backend, e.g. gloo on CPU) every rank iterates the *same* global batches and
 processes the items ``rank, rank + world, …``; gradients are summed across ranks with ``all_reduce`` and divided by
 the global batch size — the same averaging DistributedDataParallel performs — so N processes give the result of
-one process on the same total batch. (DDP's module wrapper is not used because its reducer hooks assume one
+one process on the same total batch. BatchNorm running statistics updated in train mode (joint phase) are not
+averaged: rank 0's are broadcast after each step, as DDP does. (DDP's module wrapper is not used because its reducer hooks assume one
 ``.backward()`` per forward, which functional inner loops with ``autograd.grad`` do not follow.)
 """
 
@@ -30,7 +31,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from .auxiliary import AuxContext
-from .functional import InnerLoopConfig, call_method, inner_loop
+from .functional import InnerLoopConfig, NonFiniteLossError, call_method, inner_loop
 from .geometry import InsufficientPointsError
 from .types import RegistrationPair
 from .wrapper import TTAWrapper
@@ -230,7 +231,7 @@ class MetaAuxTrainer:
                 start = {n: live[n] for n in w.adapt_names}
                 inner = inner_loop(loss_fn, start, self.inner_config)
                 if not inner.finite:
-                    raise FloatingPointError(f"non-finite auxiliary loss in the inner loop on pair {pair.name!r}")
+                    raise NonFiniteLossError(f"non-finite auxiliary loss in the inner loop on pair {pair.name!r}")
                 try:
                     pri, _ = call_method(w, {**live, **buffers, **inner.params}, "primary_objective", src, tgt, T)
                 except InsufficientPointsError:

@@ -8,6 +8,11 @@
   builds on), its spectral (leading-eigenvector) score and sorted top-k compatibilities, refined by
   context-normalised residual MLP blocks (PointCN-style) into one logit per correspondence;
 * procrustes: weighted Kabsch with sigmoid weights.
+
+Its primary loss adds a descriptor term to the protocol's default (inlier BCE + pose error): matching indices are
+not differentiable, so without it the encoder would receive no supervised gradient at all — FCGF is likewise
+trained with its own metric-learning loss. The term is an InfoNCE loss over ground-truth positives (each sampled
+source point must pick its true target neighbour among all target descriptors).
 """
 
 from __future__ import annotations
@@ -20,7 +25,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..data.preprocessing import voxel_downsample
+from ..geometry import apply_transform
+from ..matching import nearest_neighbors
 from ..protocol import RegistrationModel
+from ..types import RegistrationResult
 
 __all__ = ["ReferenceConfig", "ReferenceModel", "EdgeEncoder", "ConsistencyRejector", "knn_indices"]
 
@@ -39,6 +47,9 @@ class ReferenceConfig:
         inlier_threshold: metres; inlier labels and the initial compatibility scale of the rejector.
         max_correspondences: cap on correspondences kept by matching (best feature distance first).
         consistency_k: sorted top-k compatibilities fed to the rejector.
+        descriptor_weight: weight of the InfoNCE descriptor term in the primary loss.
+        descriptor_samples: positives sampled per pair for that term.
+        temperature: InfoNCE temperature.
     """
 
     feature_dim: int = 32
@@ -50,6 +61,9 @@ class ReferenceConfig:
     inlier_threshold: float = 0.02
     max_correspondences: int = 512
     consistency_k: int = 32
+    descriptor_weight: float = 1.0
+    descriptor_samples: int = 128
+    temperature: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("feature_dim", "hidden", "k", "max_correspondences", "consistency_k"):
@@ -166,6 +180,32 @@ class ReferenceModel(RegistrationModel):
 
     def reject(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor) -> Tensor:
         return self.rejector(src_pts, tgt_pts, corr)
+
+    def primary_loss(
+        self, source: Tensor, target: Tensor, result: RegistrationResult, T_target_source: Tensor
+    ) -> Tensor:
+        """Protocol loss (inlier BCE + pose error) + ``descriptor_weight`` x :meth:`descriptor_loss`."""
+        loss = super().primary_loss(source, target, result, T_target_source)
+        if self.config.descriptor_weight > 0:
+            loss = loss + self.config.descriptor_weight * self.descriptor_loss(result, T_target_source)
+        return loss
+
+    def descriptor_loss(self, result: RegistrationResult, T_target_source: Tensor) -> Tensor:
+        """InfoNCE over ground-truth positives: source point ``i`` whose transformed position lies within
+        ``inlier_threshold`` of target point ``j`` must rank ``j`` first among all target descriptors."""
+        src, tgt = result.source_points, result.target_points
+        f_src, f_tgt = result.extras["source_features"], result.extras["target_features"]
+        with torch.no_grad():
+            moved = apply_transform(T_target_source.to(src.dtype), src)
+            j, dist = nearest_neighbors(moved, tgt)
+            positives = (dist < self.config.inlier_threshold).nonzero().squeeze(1)
+            if positives.numel() == 0:
+                return f_src.sum() * 0.0
+            # Evenly spaced positives: deterministic, and spread over the cloud.
+            n = min(self.config.descriptor_samples, positives.numel())
+            pick = positives[torch.linspace(0, positives.numel() - 1, n, device=src.device).round().long()]
+        logits = f_src[pick] @ f_tgt.T / self.config.temperature  # (n, M)
+        return F.cross_entropy(logits, j[pick])
 
     def extra_repr(self) -> str:
         return ", ".join(f"{k}={v}" for k, v in asdict(self.config).items())

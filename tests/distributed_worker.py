@@ -1,0 +1,40 @@
+"""One joint step and, from a fresh model, two meta steps on a 4-pair global batch (test_trainer.TestDistributed).
+
+Joint and meta runs start from fresh models because BatchNorm running statistics updated in train mode are not
+averaged across ranks (rank 0's are broadcast, as DDP does); parameters and gradients are what must match.
+
+Under torchrun the gloo process group is initialised from the environment; alone it runs single-process.
+Rank 0 writes the final parameters to argv[1].
+"""
+
+import os
+import sys
+
+import torch
+import torch.distributed as dist
+
+from helpers import surface_pair, tiny_model
+from pcr_tta import MetaAuxTrainer, TTAWrapper
+
+
+def main(out: str) -> None:
+    if "RANK" in os.environ:
+        dist.init_process_group("gloo")
+    torch.set_num_threads(1)
+    batch = [surface_pair(i, n=100) for i in range(4)]
+    result = {}
+    for phase, steps in (("joint", 1), ("meta", 2)):
+        w = TTAWrapper(tiny_model(max_points=100), aux_tasks=["reconstruction", "correspondence"], steps=1, lr=1e-3)
+        tr = MetaAuxTrainer(w, inner_steps=1, inner_lr=1e-3, outer_lr=1e-3, joint_lr=1e-3)
+        for _ in range(steps):
+            getattr(tr, f"{phase}_step")(batch)
+        result.update({f"{phase}/{n}": p.detach().clone() for n, p in w.named_parameters()})
+        result[f"{phase}/loss"] = torch.tensor(tr.history[-1]["primary_loss"])
+    if tr.rank == 0:
+        torch.save(result, out)
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
