@@ -169,6 +169,11 @@ class DGRAdapter(RegistrationModel):
         """Voxel size of the pipeline, metres."""
         return self.model.voxel_size
 
+    @property
+    def feature_dim(self) -> int:
+        """Encoder output channels (AttributeError when the encoder does not say)."""
+        return self.model.feature_dim
+
     # ------------------------------------------------------------------------------------------- stages
     def preprocess(self, points: Tensor) -> Tensor:
         return self.model.preprocess(points)

@@ -151,6 +151,11 @@ class DHVRAdapter(RegistrationModel):
         """Voxel size of the pipeline, metres."""
         return self.model.voxel_size
 
+    @property
+    def feature_dim(self) -> int:
+        """Encoder output channels (AttributeError when the encoder does not say)."""
+        return self.model.feature_dim
+
     # ------------------------------------------------------------------------------------------- stages
     def preprocess(self, points: Tensor) -> Tensor:
         return self.model.preprocess(points)

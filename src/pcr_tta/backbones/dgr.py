@@ -47,6 +47,7 @@ __all__ = [
     "knn_graph",
     "ransac_on_correspondences",
     "icp_point_to_point",
+    "infer_feature_dim",
     "rotation_error_rad",
 ]
 
@@ -273,6 +274,7 @@ class FPFHEncoder(nn.Module):
         if not voxel_size > 0:
             raise ValueError(f"voxel_size must be positive, got {voxel_size}")
         self.voxel_size = voxel_size
+        self.out_dim = out_dim
         self.projection = nn.Linear(33, out_dim)
         with torch.no_grad():
             if out_dim == 33:
@@ -294,6 +296,21 @@ class FPFHEncoder(nn.Module):
 
 
 # -------------------------------------------------------------------------------------------------- model
+def infer_feature_dim(encoder: nn.Module) -> int:
+    """The encoder's output channels ``C`` from ``feature_dim`` / ``out_channels`` / ``out_dim``.
+
+    Raises:
+        AttributeError: the encoder exposes none of them (pass ``feature_dim=`` to the model instead).
+    """
+    for name in ("feature_dim", "out_channels", "out_dim"):
+        value = getattr(encoder, name, None)
+        if isinstance(value, int):
+            return value
+    raise AttributeError(
+        f"cannot tell the feature dimension of {type(encoder).__name__}; pass feature_dim=... to the model"
+    )
+
+
 @dataclass
 class DGRConfig:
     """DGR settings; distances are multiples of the model's ``voxel_size`` unless noted.
@@ -365,6 +382,7 @@ class DGRModel(RegistrationModel):
         inlier_net: correspondence classifier on ``(K, 6)`` coordinates (default: a fresh :class:`DGRInlierNet`).
         voxel_size: metres (DGR: 0.05 indoor, 0.3 outdoor).
         config: :class:`DGRConfig`.
+        feature_dim: encoder output channels (default: read from the encoder, see :func:`infer_feature_dim`).
     """
 
     shared_modules = ("encoder",)
@@ -376,6 +394,8 @@ class DGRModel(RegistrationModel):
         inlier_net: nn.Module | None = None,
         voxel_size: float = 0.05,
         config: DGRConfig | None = None,
+        *,
+        feature_dim: int | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(encoder, nn.Module):
@@ -390,6 +410,12 @@ class DGRModel(RegistrationModel):
         self.weight_threshold = self.config.weight_threshold
         self.inlier_threshold = self.config.label_multiplier * self.voxel_size
         self.translation_loss_weight = self.config.trans_weight
+        self._feature_dim = feature_dim
+
+    @property
+    def feature_dim(self) -> int:
+        """Encoder output channels ``C`` (needed by auxiliary tasks built by name); AttributeError if unknown."""
+        return self._feature_dim if self._feature_dim is not None else infer_feature_dim(self.encoder)
 
     # ------------------------------------------------------------------------------------------- stages
     def preprocess(self, points: Tensor) -> Tensor:

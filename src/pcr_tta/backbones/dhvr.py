@@ -41,7 +41,7 @@ from ..data.preprocessing import voxel_downsample
 from ..geometry import InsufficientPointsError, apply_transform, axis_angle_to_matrix, make_transform, weighted_procrustes
 from ..protocol import RegistrationModel
 from ..types import RegistrationResult
-from .dgr import _context_norm, knn_graph
+from .dgr import _context_norm, infer_feature_dim, knn_graph
 
 __all__ = [
     "DHVRConfig",
@@ -378,6 +378,8 @@ class DHVRModel(RegistrationModel):
         refiner: vote-space refiner ``(coords (B, 6), counts (B,)) -> (B,)`` (default: :class:`HoughRefiner`).
         voxel_size: metres (DHVR: 0.05).
         config: :class:`DHVRConfig`.
+        feature_dim: encoder output channels (default: read from the encoder's ``feature_dim`` / ``out_channels``
+            / ``out_dim``).
     """
 
     shared_modules = ("encoder",)
@@ -389,6 +391,8 @@ class DHVRModel(RegistrationModel):
         refiner: nn.Module | None = None,
         voxel_size: float = 0.05,
         config: DHVRConfig | None = None,
+        *,
+        feature_dim: int | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(encoder, nn.Module):
@@ -401,6 +405,12 @@ class DHVRModel(RegistrationModel):
         self.config = config if config is not None else DHVRConfig()
         self.max_correspondences = self.config.max_correspondences
         self.inlier_threshold = self.config.inlier_threshold * self.voxel_size
+        self._feature_dim = feature_dim
+
+    @property
+    def feature_dim(self) -> int:
+        """Encoder output channels ``C`` (needed by auxiliary tasks built by name); AttributeError if unknown."""
+        return self._feature_dim if self._feature_dim is not None else infer_feature_dim(self.encoder)
 
     # ------------------------------------------------------------------------------------------- stages
     def preprocess(self, points: Tensor) -> Tensor:
