@@ -56,9 +56,10 @@ def main() -> None:
     except ImportError as exc:
         print(f"TTA skipped: pcr_tta.TTAWrapper is not available in this installation ({exc})")
     else:
-        # The correspondence task trains on DHVR's pseudo logits (agreement with the Hough estimate); they carry no
-        # gradient themselves, so adaptation acts on the encoder through the auxiliary head only.
-        wrapper = TTAWrapper(model, aux_tasks=["correspondence"], steps=5, lr=1e-3)
+        # DHVR's pseudo inlier logits carry no gradient (argmax peak, hard inlier set), so the "correspondence"
+        # task, which backpropagates through reject(), has nothing to adapt here. The feature-level tasks reach
+        # the encoder directly.
+        wrapper = TTAWrapper(model, aux_tasks=["reconstruction", "byol"], steps=5, lr=1e-3)
         t0 = time.perf_counter()
         adapted = wrapper(src, tgt)
         report("TTA", adapted, T_gt, time.perf_counter() - t0)
