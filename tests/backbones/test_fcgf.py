@@ -18,6 +18,15 @@ from pcr_tta.backbones.fcgf import (
 from pcr_tta.backbones.sparse import SparseTensor, voxelize
 
 
+@pytest.fixture(autouse=True)
+def seeded_init():
+    """Parameter initialisation draws from torch's global generator: fork and seed it so every test is
+    deterministic without leaking state to other tests."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        yield
+
+
 def fake_official_state_dict(conv1_k: int = 7, seed: int = 0) -> dict[str, torch.Tensor]:
     """Random tensors with exactly the names/shapes of an official MinkowskiEngine ResUNetBN2C checkpoint.
 

@@ -25,6 +25,14 @@ from pcr_tta.backbones.sparse import (
 
 
 # ----------------------------------------------------------------------------------------------- helpers
+@pytest.fixture(autouse=True)
+def seeded_init():
+    """Module initialisation uses torch's global generator: fork and seed it so each test is deterministic."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        yield
+
+
 def random_coords(n: int, extent: int, seed: int, offset: int = -5) -> torch.Tensor:
     """``n`` unique integer coordinates in a cube, including negative ones (floor division must be right)."""
     g = torch.Generator().manual_seed(seed)

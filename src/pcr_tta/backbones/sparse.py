@@ -178,6 +178,20 @@ class KernelMap:
         """The same pairs with input and output swapped (the map of the transposed convolution)."""
         return KernelMap(self.out_index, self.in_index, self.n_out, self.n_in, self.identity_offset)
 
+    def _pair_lists(self) -> tuple[list[int], Tensor, Tensor, list[int]]:
+        """Non-empty, non-identity offsets with their concatenated in/out indices and per-offset sizes (cached)."""
+        lists = self._derived.get("pairs")
+        if lists is None:
+            ks = [k for k, i in enumerate(self.in_index) if i.numel() and k != self.identity_offset]
+            if ks:
+                in_all = torch.cat([self.in_index[k] for k in ks])
+                out_all = torch.cat([self.out_index[k] for k in ks])
+            else:
+                in_all = out_all = torch.zeros(0, dtype=torch.int64)
+            lists = (ks, in_all, out_all, [int(self.in_index[k].numel()) for k in ks])
+            self._derived["pairs"] = lists
+        return lists
+
     def neighbour_table(self) -> Tensor:
         """``(n_out, K)`` int64: the input row feeding each output through each offset, ``n_in`` where none.
 
@@ -380,18 +394,18 @@ def sparse_conv(feats: Tensor, kernel: Tensor, kmap: KernelMap, method: str = "a
         padded = torch.cat([feats, feats.new_zeros(1, c_in)])
         cols = padded.index_select(0, kmap.neighbour_table().reshape(-1))
         return cols.reshape(kmap.n_out, -1) @ kernel.reshape(-1, c_out)
-    msgs, rows = [], []
-    out = None
-    for k, (i_idx, o_idx) in enumerate(zip(kmap.in_index, kmap.out_index)):
-        if k == kmap.identity_offset:
-            out = feats @ kernel[k]
-        elif i_idx.numel():
-            msgs.append(feats.index_select(0, i_idx) @ kernel[k])
-            rows.append(o_idx)
-    if out is None:
-        out = feats.new_zeros(kmap.n_out, kernel.shape[2])
-    if msgs:
-        out = out.index_add(0, torch.cat(rows), torch.cat(msgs))
+    # One gather and one index_add for all offsets (their backward is then one scatter and one gather), and
+    # unbind instead of kernel[k]: per-offset indexing would make backward materialise K full-size zero grads.
+    offsets, in_all, out_all, sizes = kmap._pair_lists()
+    weights = kernel.unbind(0)
+    if kmap.identity_offset is not None:
+        out = feats @ weights[kmap.identity_offset]
+    else:
+        out = feats.new_zeros(kmap.n_out, c_out)
+    if offsets:
+        gathered = feats.index_select(0, in_all).split(sizes)
+        msgs = torch.cat([chunk @ weights[k] for k, chunk in zip(offsets, gathered)])
+        out = out.index_add(0, out_all, msgs)
     return out
 
 
@@ -412,8 +426,12 @@ class _SparseConvBase(nn.Module):
         # MinkowskiEngine stores kernel-size-1 kernels 2-D, so official state dicts load unchanged.
         shape = (volume, in_channels, out_channels) if volume > 1 else (in_channels, out_channels)
         self.kernel = nn.Parameter(torch.empty(shape))
-        self.bias = nn.Parameter(torch.zeros(1, out_channels)) if bias else None
+        self.bias = nn.Parameter(torch.empty(1, out_channels)) if bias else None
+        # Uniform(+-1/sqrt(fan_in)) for kernel and bias, like MinkowskiEngine; a zero bias would leave voxels whose
+        # inputs are all zero with a zero (un-normalisable) output.
         _init_kernel(self.kernel, in_channels * volume)
+        if self.bias is not None:
+            _init_kernel(self.bias, in_channels * volume)
 
     def extra_repr(self) -> str:
         return (

@@ -1,0 +1,201 @@
+"""Speed of the pure-PyTorch sparse convolution and of FCGF's ResUNetBN2C on it.
+
+Usage::
+
+    python benchmarks/bench_sparse_conv.py [--device cpu|cuda] [--threads N] [--repeat R] [--quick]
+
+Prints two tables:
+
+1. one 3x3x3 sparse convolution 32 -> 32 channels at ~20k voxels (forward, forward + backward), on several
+   occupancy patterns, side by side with ``torch.nn.functional.conv3d`` on the dense bounding grid where that
+   grid is small enough (<= ``--max-dense`` cells), and the dense / sparse time ratio;
+2. the full ResUNetBN2C encoder (official widths, conv1 kernel 7) at 5k and 20k points: first call (voxelisation
+   and kernel maps built), cached inference, cached forward + backward.
+
+A real 3DMatch fragment from ``../shared/data`` is used when present, synthetic clouds otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from pcr_tta.backbones.fcgf import FCGFConfig, FCGFEncoder
+from pcr_tta.backbones.sparse import CoordinateCache, SparseConv3d, SparseTensor, unique_coordinates
+from pcr_tta.data.preprocessing import voxel_downsample
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def best_of(fn, repeat: int, device: torch.device) -> float:
+    """Minimum wall time in milliseconds over ``repeat`` calls (after one warm-up)."""
+    fn()
+    sync(device)
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        sync(device)
+        times.append(time.perf_counter() - start)
+    return 1e3 * min(times)
+
+
+def real_fragment() -> torch.Tensor | None:
+    path = DATA / "pairs" / "3dmatch_redkitchen"
+    files = sorted(path.glob("*/source.npy")) if path.is_dir() else []
+    return torch.from_numpy(np.load(files[0])).float() if files else None
+
+
+def occupancy_cases(gen: torch.Generator, n: int, fragment: torch.Tensor | None) -> list[tuple[str, torch.Tensor]]:
+    cases = []
+    side = 32
+    flat = torch.randperm(side**3, generator=gen)[:n]
+    cases.append((f"random {n} of {side}^3 grid", torch.stack([flat % side, (flat // side) % side, flat // side**2], 1)))
+    # A sphere shell: the surface-like occupancy of real scans.
+    d = torch.randn(4 * n, 3, generator=gen)
+    shell = torch.floor(d / d.norm(dim=1, keepdim=True) * 40.0).long()
+    shell = unique_coordinates(shell)[0]
+    cases.append(("sphere shell r=40 voxels", shell[torch.randperm(shell.shape[0], generator=gen)[:n]]))
+    if fragment is not None:
+        for voxel in (0.05, 0.025):
+            c, _ = unique_coordinates(torch.floor(fragment / voxel).long())
+            if c.shape[0] >= n:
+                perm = torch.randperm(c.shape[0], generator=gen)[:n]
+                cases.append((f"3DMatch fragment @{voxel * 100:g} cm, {n} random voxels", c[perm]))
+                break
+            cases.append((f"3DMatch fragment @{voxel * 100:g} cm (all voxels)", c))
+    return cases
+
+
+def bench_single_conv(args, device: torch.device) -> None:
+    gen = torch.Generator().manual_seed(0)
+    print(f"\n## One 3x3x3 sparse conv, {args.channels} -> {args.channels} channels ({device}, "
+          f"{torch.get_num_threads()} threads, best of {args.repeat})\n")
+    print("| occupancy | voxels | grid cells | pairs/voxel | maps ms | sparse fwd ms | sparse f+b ms | "
+          "dense fwd ms | dense f+b ms | dense/sparse fwd | dense/sparse f+b |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    c = args.channels
+    for name, coords in occupancy_cases(gen, args.voxels, real_fragment()):
+        coords = (coords - coords.min(dim=0).values).to(device)
+        n = coords.shape[0]
+        extent = (coords.max(dim=0).values + 1).tolist()
+        cells = int(np.prod(extent))
+        feats = torch.randn(n, c, generator=gen).to(device).requires_grad_(True)
+        conv = SparseConv3d(c, c, 3).to(device)
+
+        start = time.perf_counter()
+        cache = CoordinateCache(coords)
+        kmap = cache.kernel_map(1, 3)
+        kmap.neighbour_table()
+        sync(device)
+        maps_ms = 1e3 * (time.perf_counter() - start)
+        x = SparseTensor.from_cache(feats, cache)
+
+        def sparse_fwd():
+            with torch.no_grad():
+                conv(x)
+
+        def sparse_fb():
+            conv(x).feats.sum().backward()
+
+        s_f = best_of(sparse_fwd, args.repeat, device)
+        s_fb = best_of(sparse_fb, args.repeat, device)
+        d_f = d_fb = float("nan")
+        if cells <= args.max_dense:
+            dense = torch.zeros(1, c, *extent, device=device)
+            dense[0, :, coords[:, 0], coords[:, 1], coords[:, 2]] = feats.detach().T
+            dense.requires_grad_(True)
+            weight = torch.randn(c, c, 3, 3, 3, generator=gen).to(device).requires_grad_(True)
+
+            def dense_fwd():
+                with torch.no_grad():
+                    F.conv3d(dense, weight, padding=1)
+
+            def dense_fb():
+                F.conv3d(dense, weight, padding=1).sum().backward()
+
+            d_f = best_of(dense_fwd, args.repeat, device)
+            d_fb = best_of(dense_fb, args.repeat, device)
+        fmt = lambda v: "-" if v != v else f"{v:.1f}"  # noqa: E731
+        ratio = lambda a, b: "-" if a != a else f"{a / b:.2f}x"  # noqa: E731
+        print(f"| {name} | {n} | {cells} ({'x'.join(map(str, extent))}) | {kmap.num_pairs / n:.1f} | "
+              f"{maps_ms:.1f} | {s_f:.1f} | {s_fb:.1f} | {fmt(d_f)} | {fmt(d_fb)} | {ratio(d_f, s_f)} | "
+              f"{ratio(d_fb, s_fb)} |")
+
+
+def encoder_points(n: int, gen: torch.Generator, fragment: torch.Tensor | None, voxel: float) -> tuple[str, torch.Tensor]:
+    if fragment is not None:
+        down = voxel_downsample(fragment, voxel)
+        if down.shape[0] >= n:
+            return f"3DMatch fragment @{voxel * 100:g} cm", down[torch.randperm(down.shape[0], generator=gen)[:n]]
+    pts = torch.rand(n, 3, generator=gen) * torch.tensor([3.0, 3.0, 0.1])
+    return "synthetic 3x3x0.1 m slab", voxel_downsample(pts, voxel)
+
+
+def bench_encoder(args, device: torch.device) -> None:
+    gen = torch.Generator().manual_seed(1)
+    fragment = real_fragment()
+    print(f"\n## ResUNetBN2C encoder (official widths, conv1 kernel 7, 32-dim out; {device}, "
+          f"{torch.get_num_threads()} threads, best of {args.repeat})\n")
+    print("| cloud | points | first call ms (maps + fwd) | cached inference ms | cached train fwd+bwd ms |")
+    print("|---|---|---|---|---|")
+    for n in args.encoder_points:
+        name, pts = encoder_points(n, gen, fragment, args.voxel)
+        pts = pts.to(device)
+        enc = FCGFEncoder(FCGFConfig(voxel_size=args.voxel)).to(device)
+        enc.eval()
+        start = time.perf_counter()
+        with torch.no_grad():
+            enc(pts)
+        sync(device)
+        first = 1e3 * (time.perf_counter() - start)
+
+        def infer():
+            with torch.no_grad():
+                enc(pts)
+
+        inf = best_of(infer, args.repeat, device)
+        enc.train()
+
+        def train():
+            enc(pts).pow(2).sum().backward()
+
+        tr = best_of(train, args.repeat, device)
+        print(f"| {name} | {pts.shape[0]} | {first:.0f} | {inf:.0f} | {tr:.0f} |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--voxels", type=int, default=20000)
+    parser.add_argument("--channels", type=int, default=32)
+    parser.add_argument("--voxel", type=float, default=0.025, help="encoder voxel size, metres")
+    parser.add_argument("--encoder-points", type=int, nargs="+", default=[5000, 20000])
+    parser.add_argument("--max-dense", type=int, default=600_000, help="largest dense grid (cells) to run conv3d on")
+    parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.quick:
+        args.voxels, args.encoder_points, args.repeat, args.max_dense = 2000, [1000], 1, 50_000
+    device = torch.device(args.device)
+    print(f"torch {torch.__version__}, device {device}"
+          + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
+    bench_single_conv(args, device)
+    bench_encoder(args, device)
+
+
+if __name__ == "__main__":
+    main()
