@@ -133,13 +133,16 @@ def bench_single_conv(args, device: torch.device) -> None:
               f"{ratio(d_fb, s_fb)} |")
 
 
-def encoder_points(n: int, gen: torch.Generator, fragment: torch.Tensor | None, voxel: float) -> tuple[str, torch.Tensor]:
+def encoder_points(n: int, gen: torch.Generator, fragment: torch.Tensor | None, voxel: float) -> tuple[str, float, torch.Tensor]:
+    """``n`` voxel-downsampled points (one per voxel, as a model's preprocess() leaves them) and the voxel size."""
     if fragment is not None:
-        down = voxel_downsample(fragment, voxel)
-        if down.shape[0] >= n:
-            return f"3DMatch fragment @{voxel * 100:g} cm", down[torch.randperm(down.shape[0], generator=gen)[:n]]
-    pts = torch.rand(n, 3, generator=gen) * torch.tensor([3.0, 3.0, 0.1])
-    return "synthetic 3x3x0.1 m slab", voxel_downsample(pts, voxel)
+        for v in (voxel, 0.8 * voxel, 0.6 * voxel):
+            down = voxel_downsample(fragment, v)
+            if down.shape[0] >= n:
+                return f"3DMatch fragment @{v * 100:g} cm", v, down[torch.randperm(down.shape[0], generator=gen)[:n]]
+    pts = torch.rand(4 * n, 3, generator=gen) * torch.tensor([3.0, 3.0, 0.1])
+    down = voxel_downsample(pts, voxel)
+    return "synthetic 3x3x0.1 m slab", voxel, down[torch.randperm(down.shape[0], generator=gen)[:n]]
 
 
 def bench_encoder(args, device: torch.device) -> None:
@@ -150,9 +153,9 @@ def bench_encoder(args, device: torch.device) -> None:
     print("| cloud | points | first call ms (maps + fwd) | cached inference ms | cached train fwd+bwd ms |")
     print("|---|---|---|---|---|")
     for n in args.encoder_points:
-        name, pts = encoder_points(n, gen, fragment, args.voxel)
+        name, voxel, pts = encoder_points(n, gen, fragment, args.voxel)
         pts = pts.to(device)
-        enc = FCGFEncoder(FCGFConfig(voxel_size=args.voxel)).to(device)
+        enc = FCGFEncoder(FCGFConfig(voxel_size=voxel)).to(device)
         enc.eval()
         start = time.perf_counter()
         with torch.no_grad():
