@@ -60,7 +60,8 @@ def occupancy_cases(gen: torch.Generator, n: int, fragment: torch.Tensor | None)
     cases = []
     side = 32
     flat = torch.randperm(side**3, generator=gen)[:n]
-    cases.append((f"random {n} of {side}^3 grid", torch.stack([flat % side, (flat // side) % side, flat // side**2], 1)))
+    grid = torch.stack([flat % side, (flat // side) % side, flat // side**2], 1)
+    cases.append((f"random {n} of {side}^3 grid", grid))
     # A sphere shell: the surface-like occupancy of real scans.
     d = torch.randn(4 * n, 3, generator=gen)
     shell = torch.floor(d / d.norm(dim=1, keepdim=True) * 40.0).long()
@@ -133,7 +134,9 @@ def bench_single_conv(args, device: torch.device) -> None:
               f"{ratio(d_fb, s_fb)} |")
 
 
-def encoder_points(n: int, gen: torch.Generator, fragment: torch.Tensor | None, voxel: float) -> tuple[str, float, torch.Tensor]:
+def encoder_points(
+    n: int, gen: torch.Generator, fragment: torch.Tensor | None, voxel: float
+) -> tuple[str, float, torch.Tensor]:
     """``n`` voxel-downsampled points (one per voxel, as a model's preprocess() leaves them) and the voxel size."""
     if fragment is not None:
         for v in (voxel, 0.8 * voxel, 0.6 * voxel):

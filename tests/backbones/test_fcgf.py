@@ -174,6 +174,20 @@ class TestResUNetBN2C:
         assert torch.isfinite(second).all() and second.abs().sum() > 0
 
 
+    def test_maml_step_through_functional_call(self):
+        # One inner SGD step with torch.func.functional_call, then the outer gradient through it.
+        enc = FCGFEncoder(FCGFConfig.tiny()).double()
+        pts = slab(300, 4).double()
+        vox = enc.voxelize(pts)
+        params = dict(enc.named_parameters())
+        inner = torch.func.functional_call(enc, params, (pts,), {"voxelization": vox}).pow(3).sum()
+        grads = torch.autograd.grad(inner, list(params.values()), create_graph=True)
+        fast = {k: p - 0.1 * g for (k, p), g in zip(params.items(), grads)}
+        outer = torch.func.functional_call(enc, fast, (pts,), {"voxelization": vox})[:, 0].sum()
+        meta = torch.autograd.grad(outer, enc.net.conv1.kernel)[0]
+        assert torch.isfinite(meta).all() and meta.abs().sum() > 0
+
+
 class TestFCGFConfig:
     def test_scaled_and_validation(self):
         cfg = FCGFConfig().scaled(0.25)

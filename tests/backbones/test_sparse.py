@@ -311,7 +311,8 @@ class TestSparseConvModules:
 
 class TestSparseBatchNorm:
     def test_normalises_active_sites(self):
-        x = SparseTensor(random_coords(40, 4, 0), 3.0 + 2.0 * torch.randn(40, 3, generator=torch.Generator().manual_seed(0)))
+        feats = 3.0 + 2.0 * torch.randn(40, 3, generator=torch.Generator().manual_seed(0))
+        x = SparseTensor(random_coords(40, 4, 0), feats)
         y = SparseBatchNorm(3)(x)
         torch.testing.assert_close(y.feats.mean(0), torch.zeros(3), atol=1e-5, rtol=0)
         assert y.cache is x.cache

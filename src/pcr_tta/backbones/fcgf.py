@@ -91,7 +91,7 @@ class FCGFConfig:
 
 
 class BasicBlockBN(nn.Module):
-    """FCGF's residual block: conv3 → BN → ReLU → conv3 → BN → (+ input) → ReLU (no biases, like the original)."""
+    """FCGF's residual block: conv3 → BN → ReLU → conv3 → BN → (+ input) → ReLU; no biases, like the original."""
 
     def __init__(self, channels: int, bn_momentum: float = 0.05) -> None:
         super().__init__()
