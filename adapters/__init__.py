@@ -6,8 +6,7 @@ each adapter class is loaded on first attribute access.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from pcr_tta._lazy import lazy_exports
 
 __all__ = ["PointDSCAdapter", "DGRAdapter", "DHVRAdapter"]
 
@@ -17,13 +16,4 @@ _LOCATIONS = {
     "DHVRAdapter": ".dhvr",
 }
 
-
-def __getattr__(name: str) -> Any:
-    if name in _LOCATIONS:
-        module = importlib.import_module(_LOCATIONS[name], __name__)
-        return getattr(module, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(list(globals()) + __all__)
+__getattr__, __dir__ = lazy_exports(__name__, _LOCATIONS)

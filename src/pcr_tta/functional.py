@@ -156,12 +156,15 @@ def inner_loop(
         if not math.isfinite(value):
             result.finite = False
             break
-        grads = torch.autograd.grad(
-            loss,
-            [current[n] for n in names],
-            create_graph=config.create_graph,
-            allow_unused=True,
-        )
+        if loss.requires_grad:
+            grads = torch.autograd.grad(
+                loss,
+                [current[n] for n in names],
+                create_graph=config.create_graph,
+                allow_unused=True,
+            )
+        else:  # no task loss depends on the adapted parameters (e.g. a non-differentiable rejector)
+            grads = [None] * len(names)
         grads = [torch.zeros_like(current[n]) if g is None else g for n, g in zip(names, grads)]
         if not all(bool(torch.isfinite(g).all()) for g in grads):
             result.finite = False
@@ -181,7 +184,10 @@ def inner_loop(
                 v[n] = b2 * v[n] + (1 - b2) * g * g
                 m_hat = m[n] / (1 - b1 ** (step + 1))
                 v_hat = v[n] / (1 - b2 ** (step + 1))
-                updated[n] = p - config.lr * m_hat / (v_hat.sqrt() + config.adam_eps)
+                # sqrt(v + tiny) instead of sqrt(v): at v = 0 (a parameter with zero gradient) sqrt has an infinite
+                # derivative, which turns second-order meta-gradients into NaN. The forward value is unchanged
+                # to ~1e-14.
+                updated[n] = p - config.lr * m_hat / (torch.sqrt(v_hat + 1e-30) + config.adam_eps)
         current = updated
         result.params = current
     if evaluate_final and result.finite:

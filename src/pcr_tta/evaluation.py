@@ -1,0 +1,127 @@
+"""Scoring registration methods on pairs with the standard protocol (RR, RE/TE over successful pairs, time)."""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Iterable, Sequence
+
+from tqdm.auto import tqdm
+
+from .metrics import INDOOR, RecallThresholds, rotation_error, translation_error
+from .types import RegistrationPair, RegistrationResult
+
+__all__ = ["PairScore", "Summary", "score_method", "summarize", "format_table"]
+
+Method = Callable[[RegistrationPair], RegistrationResult]
+
+
+@dataclass
+class PairScore:
+    """One pair's outcome. ``rotation_error`` in degrees, ``translation_error`` in metres, ``seconds`` wall time."""
+
+    method: str
+    pair: str
+    scene: str
+    rotation_error: float
+    translation_error: float
+    success: bool
+    seconds: float
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    def as_row(self) -> dict[str, Any]:
+        row = asdict(self)
+        row.update(row.pop("extras"))
+        return row
+
+
+@dataclass(frozen=True)
+class Summary:
+    """Aggregate over pairs: recall over pairs and averaged over scenes; RE/TE means over *successful* pairs
+    (as DGR and PointDSC report); median seconds per pair."""
+
+    method: str
+    pairs: int
+    recall: float
+    scene_recall: float
+    mean_re: float
+    mean_te: float
+    seconds_per_pair: float
+
+
+def score_method(
+    name: str,
+    method: Method,
+    pairs: Iterable[RegistrationPair],
+    thresholds: RecallThresholds = INDOOR,
+    *,
+    progress: bool = True,
+    total: int | None = None,
+) -> list[PairScore]:
+    """Run ``method`` on every pair (ground truth is hidden from it) and score the result."""
+    scores = []
+    for pair in tqdm(pairs, desc=name, total=total, disable=not progress, dynamic_ncols=True):
+        T_gt = pair.T_target_source
+        if T_gt is None:
+            raise ValueError(f"pair {pair.name!r} has no ground truth; cannot score it")
+        t0 = time.perf_counter()
+        result = method(pair.without_ground_truth())
+        seconds = time.perf_counter() - t0
+        T = result.transform.detach().double().cpu()
+        re = float(rotation_error(T, T_gt.double()))
+        te = float(translation_error(T, T_gt.double()))
+        extras = {}
+        diag = result.extras.get("tta")
+        if diag is not None:
+            extras = {
+                "tta_accepted": diag.accepted,
+                "tta_loss_first": diag.losses[0] if diag.losses else math.nan,
+                "tta_loss_last": diag.losses[-1] if diag.losses else math.nan,
+                "tta_fallback": diag.fallback_reason or "",
+            }
+        scores.append(
+            PairScore(
+                method=name,
+                pair=pair.name,
+                scene=str(pair.meta.get("scene", pair.meta.get("domain", ""))),
+                rotation_error=re,
+                translation_error=te,
+                success=re < thresholds.rotation_deg and te < thresholds.translation_m,
+                seconds=seconds,
+                extras=extras,
+            )
+        )
+    return scores
+
+
+def summarize(scores: Sequence[PairScore]) -> Summary:
+    """Aggregate :class:`PairScore` rows of one method."""
+    if not scores:
+        raise ValueError("no scores to summarise")
+    ok = [s for s in scores if s.success]
+    scenes: dict[str, list[bool]] = {}
+    for s in scores:
+        scenes.setdefault(s.scene, []).append(s.success)
+    return Summary(
+        method=scores[0].method,
+        pairs=len(scores),
+        recall=len(ok) / len(scores),
+        scene_recall=statistics.fmean(sum(v) / len(v) for v in scenes.values()),
+        mean_re=statistics.fmean(s.rotation_error for s in ok) if ok else math.nan,
+        mean_te=statistics.fmean(s.translation_error for s in ok) if ok else math.nan,
+        seconds_per_pair=statistics.median(s.seconds for s in scores),
+    )
+
+
+def format_table(summaries: Sequence[Summary]) -> str:
+    """A fixed-width text table: method, pairs, RR (%), scene RR (%), RE (deg), TE (cm), seconds per pair."""
+    header = f"{'method':<28} {'pairs':>5} {'RR %':>6} {'sceneRR %':>9} {'RE deg':>7} {'TE cm':>7} {'s/pair':>7}"
+    lines = [header, "-" * len(header)]
+    for s in summaries:
+        lines.append(
+            f"{s.method:<28} {s.pairs:>5d} {100 * s.recall:>6.1f} {100 * s.scene_recall:>9.1f} "
+            f"{s.mean_re:>7.2f} {100 * s.mean_te:>7.2f} {s.seconds_per_pair:>7.3f}"
+        )
+    return "\n".join(lines)
