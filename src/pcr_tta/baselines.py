@@ -1,0 +1,262 @@
+"""Classical registration baselines with Open3D: FPFH + RANSAC, Fast Global Registration, ICP refinement.
+
+All functions take ``(N, 3)`` source and ``(M, 3)`` target clouds (metres; torch tensors or numpy arrays) and return
+a :class:`~pcr_tta.types.RegistrationResult` whose ``transform`` is the float64 4x4 ``T_target_source`` (column
+convention ``y = R x + t``, mapping source into the target frame).
+
+Settings follow the common FPFH protocol of FCGF/DGR/PointDSC (see :data:`BASELINE_PRESETS` and ``docs/cli.md``):
+voxel 5 cm indoor / 30 cm outdoor, normal radius ``2 * voxel`` (30 neighbours max), FPFH radius ``5 * voxel``
+(100 neighbours max), RANSAC inlier distance ``1.5 * voxel`` indoor (FCGF's 3DMatch setting) and ``1.0 * voxel``
+outdoor (so 30 cm on KITTI, well inside the 60 cm success threshold), mutual filter off.
+
+Open3D's RANSAC draws from Open3D's *global* RNG; ``seed=...`` calls ``o3d.utility.random.seed`` (which changes
+that global state for the whole process) right before the call, so a seeded call is repeatable. With
+``seed=None`` the global RNG is left alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ._checks import check_points
+from .types import RegistrationResult
+
+__all__ = ["BaselineConfig", "BASELINE_PRESETS", "fpfh_ransac", "fgr", "icp_refine", "compute_fpfh"]
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    """Per-preset classical settings. All lengths in metres; multipliers are of ``voxel_size``.
+
+    Attributes:
+        voxel_size: voxel grid edge used before normals/FPFH.
+        normal_radius_mult: normal estimation radius / voxel.
+        feature_radius_mult: FPFH radius / voxel.
+        ransac_distance_mult: RANSAC (and FGR) inlier distance / voxel.
+        icp_distance_mult: ICP max correspondence distance / voxel.
+    """
+
+    voxel_size: float
+    normal_radius_mult: float = 2.0
+    feature_radius_mult: float = 5.0
+    ransac_distance_mult: float = 1.5
+    icp_distance_mult: float = 1.5
+
+
+BASELINE_PRESETS: dict[str, BaselineConfig] = {
+    "indoor": BaselineConfig(voxel_size=0.05, ransac_distance_mult=1.5, icp_distance_mult=1.5),
+    "outdoor": BaselineConfig(voxel_size=0.30, ransac_distance_mult=1.0, icp_distance_mult=1.0),
+}
+
+
+def _o3d() -> Any:
+    import open3d as o3d  # imported lazily: Open3D is slow to import and not needed by the learned models
+
+    return o3d
+
+
+def _as_numpy(points: Tensor | np.ndarray, name: str) -> np.ndarray:
+    if isinstance(points, np.ndarray):
+        points = torch.from_numpy(np.ascontiguousarray(points))
+    if not isinstance(points, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor or numpy array of shape (N, 3), got {type(points).__name__}")
+    check_points(points, name)
+    return points.detach().cpu().to(torch.float64).numpy()
+
+
+def _check_voxel(voxel_size: float) -> float:
+    if isinstance(voxel_size, bool) or not isinstance(voxel_size, (int, float)) or not np.isfinite(voxel_size) \
+            or voxel_size <= 0:
+        raise ValueError(f"voxel_size must be a positive finite number of metres, got {voxel_size!r}")
+    return float(voxel_size)
+
+
+def _cloud(points: np.ndarray, voxel_size: float, config: BaselineConfig) -> Any:
+    o3d = _o3d()
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd = pcd.voxel_down_sample(voxel_size)
+    pcd.estimate_normals(
+        o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius_mult * voxel_size, max_nn=30)
+    )
+    return pcd
+
+
+def compute_fpfh(points: Tensor | np.ndarray, *, voxel_size: float,
+                 config: BaselineConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Voxelise, estimate normals and compute 33-d FPFH descriptors.
+
+    Args:
+        points: ``(N, 3)`` cloud, metres.
+        voxel_size: voxel edge in metres.
+        config: radius multipliers (default: :class:`BaselineConfig` defaults).
+
+    Returns:
+        ``(points (N', 3) float64, features (N', 33) float64)`` of the voxelised cloud.
+    """
+    voxel_size = _check_voxel(voxel_size)
+    config = config or BaselineConfig(voxel_size=voxel_size)
+    pcd = _cloud(_as_numpy(points, "points"), voxel_size, config)
+    feat = _fpfh(pcd, voxel_size, config)
+    return np.asarray(pcd.points), np.asarray(feat.data).T.copy()
+
+
+def _fpfh(pcd: Any, voxel_size: float, config: BaselineConfig) -> Any:
+    o3d = _o3d()
+    return o3d.pipelines.registration.compute_fpfh_feature(
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=config.feature_radius_mult * voxel_size, max_nn=100)
+    )
+
+
+def _prepare(source: Any, target: Any, voxel_size: float, config: BaselineConfig | None) -> tuple[Any, ...]:
+    voxel_size = _check_voxel(voxel_size)
+    config = config or BaselineConfig(voxel_size=voxel_size)
+    src = _cloud(_as_numpy(source, "source"), voxel_size, config)
+    tgt = _cloud(_as_numpy(target, "target"), voxel_size, config)
+    for name, pcd in (("source", src), ("target", tgt)):
+        if len(pcd.points) < 3:
+            raise ValueError(
+                f"{name} has {len(pcd.points)} points after {voxel_size:g} m voxelisation; need at least 3 "
+                "(is voxel_size in metres?)"
+            )
+    return voxel_size, config, src, tgt, _fpfh(src, voxel_size, config), _fpfh(tgt, voxel_size, config)
+
+
+def _result(o3d_result: Any, src: Any, tgt: Any, *, mark_inliers: bool, extras: dict[str, Any]) -> RegistrationResult:
+    T = torch.tensor(np.array(o3d_result.transformation, dtype=np.float64))
+    corr = torch.tensor(np.array(o3d_result.correspondence_set, dtype=np.int64)).reshape(-1, 2)
+    logits = torch.ones(corr.shape[0], dtype=torch.float32) if mark_inliers else torch.zeros(corr.shape[0])
+    extras = {"fitness": float(o3d_result.fitness), "inlier_rmse": float(o3d_result.inlier_rmse), **extras}
+    return RegistrationResult(
+        transform=T,
+        correspondences=corr,
+        inlier_logits=logits,
+        source_points=torch.tensor(np.array(src.points, dtype=np.float32)),
+        target_points=torch.tensor(np.array(tgt.points, dtype=np.float32)),
+        extras=extras,
+    )
+
+
+def fpfh_ransac(
+    source: Tensor | np.ndarray,
+    target: Tensor | np.ndarray,
+    *,
+    voxel_size: float,
+    max_iterations: int = 1_000_000,
+    confidence: float = 0.999,
+    seed: int | None = None,
+    mutual_filter: bool = False,
+    config: BaselineConfig | None = None,
+) -> RegistrationResult:
+    """FPFH feature matching + RANSAC (Open3D ``registration_ransac_based_on_feature_matching``).
+
+    Args:
+        source: ``(N, 3)`` source cloud, metres.
+        target: ``(M, 3)`` target cloud, metres.
+        voxel_size: voxel edge in metres (5 cm indoor, 30 cm outdoor); radii scale with it.
+        max_iterations: RANSAC iterations (1M is the common setting; "4M" variants use 4_000_000).
+        confidence: early-stop confidence of Open3D's RANSAC.
+        seed: if given, ``o3d.utility.random.seed(seed)`` is called first (Open3D's global RNG!) for
+            repeatability.
+        mutual_filter: keep only mutual nearest feature matches.
+        config: radius/distance multipliers (default: :class:`BaselineConfig` defaults, i.e. indoor ones).
+
+    Returns:
+        :class:`RegistrationResult` with float64 ``(4, 4)`` ``T_target_source``, ``correspondences`` ``(K, 2)``
+        int64 = RANSAC inlier set (indices into the voxelised ``source_points`` / ``target_points``),
+        ``inlier_logits`` all ``+1``.
+
+    Raises:
+        ValueError: bad shapes/NaN, non-positive voxel size, too few points after voxelisation, bad iterations.
+    """
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) or max_iterations < 1:
+        raise ValueError(f"max_iterations must be a positive integer, got {max_iterations!r}")
+    if not 0.0 < confidence <= 1.0:
+        raise ValueError(f"confidence must be in (0, 1], got {confidence!r}")
+    o3d = _o3d()
+    reg = o3d.pipelines.registration
+    voxel_size, config, src, tgt, fs, ft = _prepare(source, target, voxel_size, config)
+    distance = config.ransac_distance_mult * voxel_size
+    if seed is not None:
+        o3d.utility.random.seed(int(seed))
+    out = reg.registration_ransac_based_on_feature_matching(
+        src, tgt, fs, ft, mutual_filter, distance,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(distance)],
+        reg.RANSACConvergenceCriteria(max_iterations, confidence),
+    )
+    return _result(out, src, tgt, mark_inliers=True,
+                   extras={"method": "fpfh-ransac", "voxel_size": voxel_size, "max_iterations": max_iterations})
+
+
+def fgr(
+    source: Tensor | np.ndarray,
+    target: Tensor | np.ndarray,
+    *,
+    voxel_size: float,
+    config: BaselineConfig | None = None,
+) -> RegistrationResult:
+    """Fast Global Registration (Zhou et al. 2016) on FPFH matches.
+
+    Args:
+        source: ``(N, 3)`` source cloud, metres.
+        target: ``(M, 3)`` target cloud, metres.
+        voxel_size: voxel edge in metres; the FGR maximum correspondence distance is
+            ``config.ransac_distance_mult * voxel_size``.
+        config: radius/distance multipliers.
+
+    Returns:
+        :class:`RegistrationResult` with float64 ``T_target_source`` and FGR's final correspondence set (logits 0:
+        FGR does not label inliers).
+    """
+    o3d = _o3d()
+    reg = o3d.pipelines.registration
+    voxel_size, config, src, tgt, fs, ft = _prepare(source, target, voxel_size, config)
+    option = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=config.ransac_distance_mult * voxel_size)
+    out = reg.registration_fgr_based_on_feature_matching(src, tgt, fs, ft, option)
+    return _result(out, src, tgt, mark_inliers=False, extras={"method": "fgr", "voxel_size": voxel_size})
+
+
+def icp_refine(
+    source: Tensor | np.ndarray,
+    target: Tensor | np.ndarray,
+    init: Tensor | np.ndarray,
+    *,
+    voxel_size: float,
+    point_to_plane: bool = True,
+    max_iterations: int = 50,
+    config: BaselineConfig | None = None,
+) -> RegistrationResult:
+    """Refine an initial ``T_target_source`` with ICP (point-to-plane by default) on voxelised clouds.
+
+    Args:
+        source: ``(N, 3)`` source cloud, metres.
+        target: ``(M, 3)`` target cloud, metres.
+        init: ``(4, 4)`` initial ``T_target_source`` (source → target, ``y = R x + t``).
+        voxel_size: voxel edge in metres; max correspondence distance ``config.icp_distance_mult * voxel_size``.
+        point_to_plane: point-to-plane (needs target normals, estimated here) or point-to-point.
+        max_iterations: ICP iterations.
+        config: multipliers.
+
+    Returns:
+        :class:`RegistrationResult` with the refined float64 transform and ICP's inlier correspondences (logits
+        ``+1``).
+    """
+    init_np = np.asarray(init.detach().cpu().double().numpy() if isinstance(init, Tensor) else init, dtype=np.float64)
+    if init_np.shape != (4, 4) or not np.isfinite(init_np).all():
+        raise ValueError(f"init must be a finite (4, 4) transform, got shape {init_np.shape}")
+    voxel_size = _check_voxel(voxel_size)
+    config = config or BaselineConfig(voxel_size=voxel_size)
+    o3d = _o3d()
+    reg = o3d.pipelines.registration
+    src = _cloud(_as_numpy(source, "source"), voxel_size, config)
+    tgt = _cloud(_as_numpy(target, "target"), voxel_size, config)
+    estimation = (reg.TransformationEstimationPointToPlane() if point_to_plane
+                  else reg.TransformationEstimationPointToPoint(False))
+    out = reg.registration_icp(src, tgt, config.icp_distance_mult * voxel_size, init_np, estimation,
+                               reg.ICPConvergenceCriteria(max_iteration=max_iterations))
+    return _result(out, src, tgt, mark_inliers=True, extras={"method": "icp", "voxel_size": voxel_size})

@@ -1,0 +1,213 @@
+"""A registry of registration methods under one names API (used by the ``pcr-tta`` CLI).
+
+Every method is built as ``build_method(name, preset=..., checkpoint=..., tta=..., **options)`` and returns a
+callable ``pair -> RegistrationResult`` whose ``transform`` is ``T_target_source`` (4x4, ``y = R x + t``, source →
+target). The callable never reads ``pair.T_target_source`` (the evaluator hides it anyway).
+
+Registered names: ``fpfh-ransac`` (1M iterations), ``fpfh-ransac-4m`` (4M), ``fgr``, ``fpfh-ransac-icp`` and
+``reference`` (the library's :class:`~pcr_tta.models.ReferenceModel` inside a :class:`~pcr_tta.TTAWrapper`).
+
+Note:
+    The learned backbones of :mod:`pcr_tta.backbones` (PointDSC, DGR, DHVR) can be added with
+    :func:`register_method` once their checkpoint loading is settled; they are not registered yet.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from typing import Any, Callable
+
+from .metrics import PRESETS
+from .types import RegistrationPair, RegistrationResult
+
+__all__ = ["Method", "build_method", "available_methods", "register_method", "method_voxel_size"]
+
+Method = Callable[[RegistrationPair], RegistrationResult]
+_Builder = Callable[..., Method]
+_REGISTRY: dict[str, _Builder] = {}
+_CLASSICAL: set[str] = set()
+
+
+def register_method(name: str, *, classical: bool = False) -> Callable[[_Builder], _Builder]:
+    """Decorator registering ``builder(*, preset, checkpoint, tta, **options) -> Method`` under ``name``.
+
+    Args:
+        name: the public method name (lower case, dashes).
+        classical: the method has no learned weights and is safe to run in worker processes.
+
+    Raises:
+        ValueError: ``name`` is already registered.
+    """
+
+    def decorate(builder: _Builder) -> _Builder:
+        if name in _REGISTRY:
+            raise ValueError(f"method {name!r} is already registered")
+        _REGISTRY[name] = builder
+        if classical:
+            _CLASSICAL.add(name)
+        return builder
+
+    return decorate
+
+
+def available_methods() -> list[str]:
+    """Sorted names accepted by :func:`build_method`."""
+    return sorted(_REGISTRY)
+
+
+def is_classical(name: str) -> bool:
+    """Whether ``name`` is a classical (weight-free, process-parallel-safe) method."""
+    return name in _CLASSICAL
+
+
+def _check_preset(preset: str) -> None:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+
+
+def method_voxel_size(preset: str, voxel_size: float | None = None) -> float:
+    """The classical voxel size for ``preset`` (5 cm indoor, 30 cm outdoor) unless ``voxel_size`` overrides it."""
+    from .baselines import BASELINE_PRESETS
+
+    _check_preset(preset)
+    return float(voxel_size) if voxel_size is not None else BASELINE_PRESETS[preset].voxel_size
+
+
+def build_method(
+    name: str,
+    *,
+    preset: str = "indoor",
+    checkpoint: str | os.PathLike[str] | None = None,
+    tta: bool = False,
+    **options: Any,
+) -> Method:
+    """Build a registration callable by name.
+
+    Args:
+        name: one of :func:`available_methods`.
+        preset: ``"indoor"`` or ``"outdoor"`` (voxel sizes and distances, see :data:`pcr_tta.baselines.BASELINE_PRESETS`).
+        checkpoint: weights for learned methods (a :class:`~pcr_tta.MetaAuxTrainer` checkpoint); classical
+            methods reject it.
+        tta: adapt per pair (learned methods only; classical ones reject ``tta=True``).
+        **options: method-specific keywords, e.g. ``voxel_size=``, ``seed=``, ``max_iterations=`` for classical
+            methods, ``steps=``, ``lr=`` for ``reference``.
+
+    Returns:
+        A callable ``RegistrationPair -> RegistrationResult``.
+
+    Raises:
+        ValueError: unknown name (the message lists the known ones) or preset, or an option the method rejects.
+    """
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown method {name!r}; available methods: {', '.join(available_methods())}")
+    _check_preset(preset)
+    return _REGISTRY[name](preset=preset, checkpoint=checkpoint, tta=tta, **options)
+
+
+# ------------------------------------------------------------------------------------------------ classical
+
+
+class _Classical:
+    """Picklable callable (so ``multiprocessing`` workers can receive it)."""
+
+    def __init__(self, kind: str, preset: str, voxel_size: float | None, seed: int | None,
+                 max_iterations: int, icp: bool) -> None:
+        from .baselines import BASELINE_PRESETS, BaselineConfig
+
+        base = BASELINE_PRESETS[preset]
+        self.voxel_size = method_voxel_size(preset, voxel_size)
+        self.config = BaselineConfig(
+            voxel_size=self.voxel_size,
+            normal_radius_mult=base.normal_radius_mult,
+            feature_radius_mult=base.feature_radius_mult,
+            ransac_distance_mult=base.ransac_distance_mult,
+            icp_distance_mult=base.icp_distance_mult,
+        )
+        self.kind, self.seed, self.max_iterations, self.icp = kind, seed, max_iterations, icp
+
+    def __call__(self, pair: RegistrationPair) -> RegistrationResult:
+        from . import baselines
+
+        if self.kind == "fgr":
+            result = baselines.fgr(pair.source, pair.target, voxel_size=self.voxel_size, config=self.config)
+        else:
+            seed = self.seed
+            if seed is not None:
+                # A per-pair seed keeps results independent of pair order and of how pairs are split over workers.
+                seed = (int(seed) * 1_000_003 + _stable_hash(pair.name)) % (2**31 - 1)
+            result = baselines.fpfh_ransac(pair.source, pair.target, voxel_size=self.voxel_size,
+                                           max_iterations=self.max_iterations, seed=seed, config=self.config)
+        if self.icp:
+            coarse = result.transform
+            result = baselines.icp_refine(pair.source, pair.target, coarse, voxel_size=self.voxel_size,
+                                          config=self.config)
+            result.extras["coarse_transform"] = coarse
+        return result
+
+
+def _stable_hash(text: str) -> int:
+    import zlib
+
+    return zlib.crc32(text.encode("utf-8"))
+
+
+def _classical_builder(kind: str, iterations: int, icp: bool) -> _Builder:
+    def build(*, preset: str, checkpoint: Any, tta: bool, voxel_size: float | None = None, seed: int | None = 0,
+              max_iterations: int | None = None) -> Method:
+        if checkpoint is not None:
+            raise ValueError("classical methods take no checkpoint")
+        if tta:
+            raise ValueError("classical methods have no parameters to adapt; use tta=False")
+        return _Classical(kind, preset, voxel_size, seed, max_iterations or iterations, icp)
+
+    return build
+
+
+register_method("fpfh-ransac", classical=True)(_classical_builder("ransac", 1_000_000, False))
+register_method("fpfh-ransac-4m", classical=True)(_classical_builder("ransac", 4_000_000, False))
+register_method("fgr", classical=True)(_classical_builder("fgr", 0, False))
+register_method("fpfh-ransac-icp", classical=True)(_classical_builder("ransac", 1_000_000, True))
+
+
+# ------------------------------------------------------------------------------------------------ learned
+
+
+@register_method("reference")
+def _build_reference(*, preset: str, checkpoint: str | os.PathLike[str] | None, tta: bool,
+                     voxel_size: float | None = None, seed: int | None = 0, **wrapper_options: Any) -> Method:
+    import torch
+
+    from .models.reference import ReferenceConfig, ReferenceModel
+    from .wrapper import TTAWrapper
+
+    model = ReferenceModel(ReferenceConfig(voxel_size=voxel_size))
+    wrapper = TTAWrapper(model, seed=0 if seed is None else int(seed), **wrapper_options)
+    if checkpoint is None:
+        warnings.warn(
+            "method 'reference' without --checkpoint: using an UNTRAINED model (random weights); its numbers are "
+            "meaningless except as a smoke test",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    else:
+        path = os.fspath(checkpoint)
+        if not os.path.isfile(path):
+            raise ValueError(f"checkpoint {path!r} does not exist")
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # noqa: BLE001 - re-raised with the file name
+            raise ValueError(f"cannot read checkpoint {path!r}: {exc}") from exc
+        if not isinstance(state, dict) or "wrapper" not in state:
+            raise ValueError(f"{path!r} is not a pcr_tta MetaAuxTrainer checkpoint (no 'wrapper' key)")
+        try:
+            wrapper.load_state_dict(state["wrapper"])
+        except RuntimeError as exc:
+            raise ValueError(f"checkpoint {path!r} does not fit the reference model: {exc}") from exc
+    wrapper.eval()
+
+    def run(pair: RegistrationPair) -> RegistrationResult:
+        return wrapper(pair) if tta else wrapper.register(pair)
+
+    run.wrapper = wrapper  # type: ignore[attr-defined]
+    return run

@@ -1,0 +1,111 @@
+"""Specification of pcr_tta.baselines: classical FPFH+RANSAC, FGR and ICP recover known transforms."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pcr_tta.baselines import BASELINE_PRESETS, compute_fpfh, fgr, fpfh_ransac, icp_refine
+from pcr_tta.data.synthetic import make_pair
+from pcr_tta.metrics import rotation_error, translation_error
+from pcr_tta.types import RegistrationResult
+
+VOXEL = 0.005  # the synthetic objects are 10-50 cm across; the 5 cm indoor voxel would leave ~30 points
+
+
+@pytest.fixture(scope="module")
+def obj():
+    return make_pair("object", 0)
+
+
+def errors(result: RegistrationResult, pair) -> tuple[float, float]:
+    return (float(rotation_error(result.transform, pair.T_target_source)),
+            float(translation_error(result.transform, pair.T_target_source)))
+
+
+class TestPresets:
+    def test_indoor_and_outdoor_voxels(self):
+        assert BASELINE_PRESETS["indoor"].voxel_size == pytest.approx(0.05)
+        assert BASELINE_PRESETS["outdoor"].voxel_size == pytest.approx(0.30)
+        assert BASELINE_PRESETS["indoor"].ransac_distance_mult == pytest.approx(1.5)
+
+
+class TestFpfhRansac:
+    def test_recovers_known_transform(self, obj):
+        result = fpfh_ransac(obj.source, obj.target, voxel_size=VOXEL, max_iterations=50_000, seed=0)
+        re, te = errors(result, obj)
+        assert re < 15.0 and te < 0.1
+
+    def test_output_types(self, obj):
+        result = fpfh_ransac(obj.source, obj.target, voxel_size=VOXEL, max_iterations=5_000, seed=0)
+        assert result.transform.dtype == torch.float64 and result.transform.shape == (4, 4)
+        assert result.correspondences.dtype == torch.int64 and result.correspondences.shape[1] == 2
+        assert result.inlier_logits.shape == (result.correspondences.shape[0],)
+        assert torch.all(result.inlier_logits == 1)
+        assert int(result.correspondences[:, 0].max()) < result.source_points.shape[0]
+
+    def test_seed_is_repeatable(self, obj):
+        a = fpfh_ransac(obj.source, obj.target, voxel_size=VOXEL, max_iterations=2_000, seed=7)
+        b = fpfh_ransac(obj.source, obj.target, voxel_size=VOXEL, max_iterations=2_000, seed=7)
+        assert torch.equal(a.transform, b.transform)
+
+    def test_accepts_numpy(self, obj):
+        result = fpfh_ransac(obj.source.numpy(), obj.target.numpy(), voxel_size=VOXEL, max_iterations=1_000, seed=0)
+        assert result.transform.shape == (4, 4)
+
+    @pytest.mark.parametrize("voxel", [0.0, -1.0, float("nan")])
+    def test_bad_voxel(self, obj, voxel):
+        with pytest.raises(ValueError, match="voxel_size"):
+            fpfh_ransac(obj.source, obj.target, voxel_size=voxel)
+
+    def test_too_coarse_voxel(self, obj):
+        with pytest.raises(ValueError, match="after"):
+            fpfh_ransac(obj.source, obj.target, voxel_size=100.0)
+
+    def test_bad_shape(self, obj):
+        with pytest.raises(ValueError, match="source"):
+            fpfh_ransac(obj.source[:, :2], obj.target, voxel_size=VOXEL)
+
+    def test_nan_points(self, obj):
+        src = obj.source.clone()
+        src[0, 0] = float("nan")
+        with pytest.raises(ValueError):
+            fpfh_ransac(src, obj.target, voxel_size=VOXEL)
+
+    def test_bad_iterations(self, obj):
+        with pytest.raises(ValueError, match="max_iterations"):
+            fpfh_ransac(obj.source, obj.target, voxel_size=VOXEL, max_iterations=0)
+
+
+class TestFgr:
+    def test_runs_and_returns_float64(self, obj):
+        result = fgr(obj.source, obj.target, voxel_size=VOXEL)
+        assert result.transform.dtype == torch.float64
+        assert torch.all(result.inlier_logits == 0)
+        # FGR on these small partial scans is weak; it must at least return a rigid transform.
+        R = result.transform[:3, :3]
+        assert torch.allclose(R @ R.T, torch.eye(3, dtype=torch.float64), atol=1e-6)
+
+
+class TestIcpRefine:
+    def test_refines_perturbed_ground_truth(self, obj):
+        T0 = obj.T_target_source.clone()
+        T0[:3, 3] += torch.tensor([0.01, -0.01, 0.005], dtype=torch.float64)
+        result = icp_refine(obj.source, obj.target, T0, voxel_size=VOXEL)
+        re, te = errors(result, obj)
+        assert te < 0.008 and re < 2.0
+
+    def test_point_to_point(self, obj):
+        result = icp_refine(obj.source, obj.target, obj.T_target_source, voxel_size=VOXEL, point_to_plane=False)
+        assert errors(result, obj)[1] < 0.01
+
+    def test_bad_init(self, obj):
+        with pytest.raises(ValueError, match="init"):
+            icp_refine(obj.source, obj.target, np.eye(3), voxel_size=VOXEL)
+
+
+class TestComputeFpfh:
+    def test_shapes(self, obj):
+        pts, feat = compute_fpfh(obj.source, voxel_size=VOXEL)
+        assert pts.shape[1] == 3 and feat.shape == (pts.shape[0], 33)

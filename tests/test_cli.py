@@ -1,0 +1,110 @@
+"""Specification of the pcr-tta command line (eval / register / demo)."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pcr_tta import cli
+from pcr_tta.data.synthetic import make_pair
+
+EVAL = ["eval", "--method", "fpfh-ransac", "--data", "object", "--pairs", "2", "--voxel-size", "0.005",
+        "--max-iterations", "20000", "--no-progress"]
+
+
+def rows(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+class TestEval:
+    def test_writes_outputs_and_resumes(self, tmp_path, capsys, monkeypatch):
+        out = tmp_path / "run"
+        assert cli.main(EVAL + ["--out", str(out)]) == 0
+        printed = capsys.readouterr().out
+        assert "fpfh-ransac" in printed and "RR %" in printed
+        first = rows(out / "scores.csv")
+        assert [r["pair"] for r in first] == ["object-0", "object-1"]
+        assert (out / "recall_curves.png").stat().st_size > 1000
+        doc = json.loads((out / "scores.json").read_text())
+        assert len(doc["pairs"]) == 2 and doc["summaries"][0]["method"] == "fpfh-ransac"
+
+        calls = []
+        real = cli.score_method
+        monkeypatch.setattr(cli, "score_method", lambda *a, **k: calls.append(a[0]) or real(*a, **k))
+        assert cli.main(EVAL[:6] + ["3"] + EVAL[7:] + ["--out", str(out)]) == 0
+        assert len(calls) == 1  # only the new pair object-2 is scored
+        second = rows(out / "scores.csv")
+        assert len(second) == 3 and second[:2] == first
+
+    def test_workers_match_sequential(self, tmp_path):
+        cli.main(EVAL + ["--out", str(tmp_path / "a")])
+        cli.main(EVAL + ["--out", str(tmp_path / "b"), "--workers", "2"])
+        a, b = rows(tmp_path / "a" / "scores.csv"), rows(tmp_path / "b" / "scores.csv")
+        assert [r["rotation_error"] for r in a] == [r["rotation_error"] for r in b]
+
+    def test_unknown_method(self, tmp_path, capsys):
+        with pytest.raises(SystemExit):
+            cli.main(["eval", "--method", "magic", "--data", "object", "--out", str(tmp_path)])
+        assert "unknown method 'magic'" in capsys.readouterr().err
+
+    def test_unknown_domain_or_path(self, tmp_path, capsys):
+        with pytest.raises(SystemExit):
+            cli.main(["eval", "--method", "fgr", "--data", "no-such-domain", "--out", str(tmp_path)])
+        assert "neither a synthetic domain" in capsys.readouterr().err
+
+    def test_classical_with_tta_on(self, tmp_path, capsys):
+        with pytest.raises(SystemExit):
+            cli.main(["eval", "--method", "fgr", "--data", "object", "--tta", "on", "--out", str(tmp_path)])
+        assert "nothing to adapt" in capsys.readouterr().err
+
+    def test_folder_data(self, tmp_path, capsys):
+        pair = make_pair("object", 3)
+        folder = tmp_path / "pairs" / "mine" / "p0"
+        folder.mkdir(parents=True)
+        np.save(folder / "source.npy", pair.source.numpy())
+        np.save(folder / "target.npy", pair.target.numpy())
+        np.save(folder / "T_gt.npy", pair.T_target_source.numpy())
+        assert cli.main(["eval", "--method", "fpfh-ransac-icp", "--data", str(tmp_path / "pairs"), "--voxel-size",
+                         "0.005", "--max-iterations", "20000", "--no-progress", "--out", str(tmp_path / "o")]) == 0
+        assert rows(tmp_path / "o" / "scores.csv")[0]["pair"] == "mine/p0"
+
+
+class TestReadScores:
+    def test_rejects_foreign_csv(self, tmp_path):
+        path = tmp_path / "x.csv"
+        path.write_text("a,b\n1,2\n")
+        with pytest.raises(ValueError, match="missing columns"):
+            cli.read_scores(path)
+
+
+class TestRegister:
+    def test_prints_transform(self, tmp_path, capsys):
+        pair = make_pair("object", 0)
+        np.save(tmp_path / "s.npy", pair.source.numpy())
+        np.save(tmp_path / "t.npy", pair.target.numpy())
+        png = tmp_path / "reg.png"
+        assert cli.main(["register", str(tmp_path / "s.npy"), str(tmp_path / "t.npy"), "--voxel-size", "0.005",
+                         "--png", str(png)]) == 0
+        out = capsys.readouterr().out
+        assert "into" in out and "frame" in out
+        matrix = [line.split() for line in out.splitlines() if len(line.split()) == 4]
+        T = torch.tensor([[float(v) for v in r] for r in matrix[:4]], dtype=torch.float64)
+        assert T.shape == (4, 4) and torch.allclose(T[3], torch.tensor([0, 0, 0, 1.0], dtype=torch.float64))
+        assert torch.allclose(T[:3, 3], pair.T_target_source[:3, 3], atol=0.02)
+        assert png.stat().st_size > 1000
+
+    def test_missing_file(self, tmp_path, capsys):
+        with pytest.raises(SystemExit):
+            cli.main(["register", str(tmp_path / "nope.npy"), str(tmp_path / "nope2.npy")])
+        assert "no such file" in capsys.readouterr().err
+
+
+class TestDemo:
+    def test_mentions_make_demo(self, capsys):
+        assert cli.main(["demo"]) == 0
+        assert "make demo" in capsys.readouterr().out
