@@ -29,9 +29,20 @@ __all__ = [
     "random_transform",
     "axis_angle_to_matrix",
     "weighted_procrustes",
+    "pairwise_distances",
     "ProcrustesResult",
     "InsufficientPointsError",
 ]
+
+
+def pairwise_distances(a: Tensor, b: Tensor) -> Tensor:
+    """Exact Euclidean distances ``(…, N, M)`` between point sets ``(…, N, D)`` and ``(…, M, D)``; differentiable.
+
+    ``torch.cdist`` switches to the ``|a|² + |b|² − 2ab`` matrix-product form for large inputs, which cancels
+    catastrophically for clouds far from the origin (a 2.5 mm spacing 1 m from the sensor, or LiDAR points 50 m
+    out, get wrong neighbours in float32). Coordinates always go through this exact form.
+    """
+    return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist")
 
 
 class InsufficientPointsError(ValueError):

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from ._checks import check_shape
+from .geometry import pairwise_distances
 
 __all__ = ["nearest_neighbors", "match_features", "MatchMode"]
 
@@ -15,17 +16,22 @@ MatchMode = Literal["mutual", "nn", "bidirectional"]
 
 
 @torch.no_grad()
-def nearest_neighbors(query: Tensor, reference: Tensor, *, chunk: int = 4096) -> tuple[Tensor, Tensor]:
+def nearest_neighbors(
+    query: Tensor, reference: Tensor, *, chunk: int = 4096, exact: bool = True
+) -> tuple[Tensor, Tensor]:
     """For each row of ``query`` ``(N, C)`` the index and Euclidean distance of its nearest row in ``reference``.
 
-    Runs in chunks of ``chunk`` query rows so memory stays ``O(chunk * M)``.
+    Runs in chunks of ``chunk`` query rows so memory stays ``O(chunk * M)``. ``exact=True`` (use for coordinates)
+    avoids the matrix-product distance form that loses precision far from the origin; descriptors, which are
+    unit-norm, can use the faster ``exact=False``.
 
     Returns:
         ``(index (N,) int64, distance (N,))``.
     """
     idx, dist = [], []
     for start in range(0, query.shape[0], chunk):
-        d = torch.cdist(query[start : start + chunk], reference)  # (chunk, M)
+        q = query[start : start + chunk]
+        d = pairwise_distances(q, reference) if exact else torch.cdist(q, reference)  # (chunk, M)
         v, i = d.min(dim=1)
         idx.append(i)
         dist.append(v)
@@ -62,12 +68,12 @@ def match_features(
     device = src_feats.device
     if src_feats.shape[0] == 0 or tgt_feats.shape[0] == 0:
         return torch.zeros(0, 2, dtype=torch.long, device=device)
-    s2t, d_s2t = nearest_neighbors(src_feats, tgt_feats, chunk=chunk)
+    s2t, d_s2t = nearest_neighbors(src_feats, tgt_feats, chunk=chunk, exact=False)
     src_idx = torch.arange(src_feats.shape[0], device=device)
     if mode == "nn":
         corr, dist = torch.stack([src_idx, s2t], dim=1), d_s2t
     elif mode in ("mutual", "bidirectional"):
-        t2s, d_t2s = nearest_neighbors(tgt_feats, src_feats, chunk=chunk)
+        t2s, d_t2s = nearest_neighbors(tgt_feats, src_feats, chunk=chunk, exact=False)
         if mode == "mutual":
             keep = t2s[s2t] == src_idx
             corr, dist = torch.stack([src_idx[keep], s2t[keep]], dim=1), d_s2t[keep]

@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING, Callable, ClassVar, Mapping
 import torch
 from torch import Tensor, nn
 
+from ..geometry import pairwise_distances
+
 if TYPE_CHECKING:
     from ..protocol import RegistrationModel
 
@@ -119,7 +121,7 @@ def point_spacing(points: Tensor, sample: int = 256) -> Tensor:
     with torch.no_grad():
         step = max(1, points.shape[0] // sample)
         q = points[::step]
-        d = torch.cdist(q, points)
+        d = pairwise_distances(q, points)
         d = d.topk(2, dim=1, largest=False).values[:, 1]
         return d.median().clamp_min(1e-9)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ..geometry import pairwise_distances
 from .base import AuxContext, AuxiliaryTask, mlp, point_spacing, register_task, subsample_indices
 
 __all__ = ["Reconstruction"]
@@ -42,7 +43,7 @@ class Reconstruction(AuxiliaryTask):
         idx = subsample_indices(points.shape[0], self.max_points, ctx.generator, points.device)
         k = min(self.k, points.shape[0] - 1)
         with torch.no_grad():
-            d = torch.cdist(points[idx], points)  # (S, N)
+            d = pairwise_distances(points[idx], points)  # (S, N)
             nbr = d.topk(k + 1, dim=1, largest=False).indices[:, 1:]  # (S, k), self excluded
             scale = point_spacing(points)
             truth = (points[nbr] - points[idx].unsqueeze(1)) / scale  # (S, k, 3)

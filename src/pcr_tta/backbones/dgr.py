@@ -34,7 +34,7 @@ from torch import Tensor, nn
 
 from .._checks import check_points, check_same_device_dtype, check_shape, check_transform
 from ..data.preprocessing import voxel_downsample
-from ..geometry import InsufficientPointsError, weighted_procrustes
+from ..geometry import InsufficientPointsError, pairwise_distances, weighted_procrustes
 from ..protocol import RegistrationModel, inlier_labels
 from ..types import RegistrationResult
 
@@ -67,7 +67,7 @@ def knn_graph(x: Tensor, k: int, *, chunk: int = 2048) -> Tensor:
     chunk = max(1, min(chunk, (1 << 22) // max(x.shape[0], 1)))
     out = []
     for start in range(0, x.shape[0], chunk):
-        d = torch.cdist(x[start : start + chunk], x)
+        d = pairwise_distances(x[start : start + chunk], x)
         out.append(d.topk(kk, dim=1, largest=False).indices)
     return torch.cat(out) if out else torch.zeros(0, kk, dtype=torch.long, device=x.device)
 

@@ -30,7 +30,7 @@ from torch import Tensor, nn
 
 from .._checks import check_points, check_same_device_dtype, check_shape, check_transform
 from ..data.preprocessing import voxel_downsample
-from ..geometry import InsufficientPointsError, weighted_procrustes
+from ..geometry import InsufficientPointsError, pairwise_distances, weighted_procrustes
 from ..matching import MatchMode
 from ..protocol import RegistrationModel, inlier_labels
 from ..types import RegistrationResult
@@ -60,7 +60,7 @@ def spatial_compatibility(src_keypts: Tensor, tgt_keypts: Tensor, sigma_d: float
     Returns:
         ``(B, N, N)`` compatibility in ``[0, 1]`` (1 on the diagonal).
     """
-    d = torch.cdist(src_keypts, src_keypts) - torch.cdist(tgt_keypts, tgt_keypts)
+    d = pairwise_distances(src_keypts, src_keypts) - pairwise_distances(tgt_keypts, tgt_keypts)
     return torch.clamp(1.0 - d**2 / sigma_d**2, min=0.0)
 
 
@@ -449,7 +449,7 @@ class PointDSC(nn.Module):
         max_num = max(1, int(num_corr * self.ratio))
         if testing:
             with torch.no_grad():
-                seeds = self.pick_seeds(torch.cdist(src_keypts, src_keypts), confidence.detach(), self.nms_radius, max_num)
+                seeds = self.pick_seeds(pairwise_distances(src_keypts, src_keypts), confidence.detach(), self.nms_radius, max_num)
         else:
             seeds = torch.argsort(confidence.detach(), dim=1, descending=True)[:, :max_num]
         final_trans = self.select_hypothesis(
@@ -677,6 +677,6 @@ class PointDSCModel(RegistrationModel):
     def _solve(self, s: Tensor, t: Tensor, feats: Tensor, scores: Tensor) -> Tensor:
         p = self.pointdsc
         n = s.shape[1]
-        seeds = p.pick_seeds(torch.cdist(s, s), scores, p.nms_radius, max(1, int(n * p.ratio)))
+        seeds = p.pick_seeds(pairwise_distances(s, s), scores, p.nms_radius, max(1, int(n * p.ratio)))
         T = p.select_hypothesis(p.cal_seed_trans(seeds, feats, s, t), s, t)
         return p.post_refinement(T, s, t)

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..data.preprocessing import voxel_downsample
-from ..geometry import apply_transform
+from ..geometry import apply_transform, pairwise_distances
 from ..matching import nearest_neighbors
 from ..protocol import RegistrationModel
 from ..types import RegistrationResult
@@ -80,7 +80,7 @@ def knn_indices(points: Tensor, k: int, chunk: int = 2048) -> Tensor:
     with torch.no_grad():
         out = []
         for start in range(0, points.shape[0], chunk):
-            d = torch.cdist(points[start : start + chunk], points)
+            d = pairwise_distances(points[start : start + chunk], points)
             out.append(d.topk(k + 1, dim=1, largest=False).indices[:, 1:])
         return torch.cat(out)
 
@@ -129,7 +129,7 @@ class ConsistencyRejector(nn.Module):
     def forward(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor) -> Tensor:
         s, t = src_pts[corr[:, 0]], tgt_pts[corr[:, 1]]  # (K, 3)
         K = s.shape[0]
-        length_gap = torch.cdist(s, s) - torch.cdist(t, t)  # (K, K)
+        length_gap = pairwise_distances(s, s) - pairwise_distances(t, t)  # (K, K)
         compat = F.relu(1.0 - (length_gap / self.log_sigma.exp()) ** 2)
         compat = compat * (1.0 - torch.eye(K, dtype=compat.dtype, device=compat.device))
         v = torch.ones(K, 1, dtype=compat.dtype, device=compat.device)

@@ -1,0 +1,53 @@
+"""Specification of feature matching: mutual / one-way / bidirectional nearest neighbours, ratio test, cap."""
+
+import pytest
+import torch
+
+from pcr_tta.matching import match_features, nearest_neighbors
+
+
+def feats():
+    g = torch.Generator().manual_seed(0)
+    f = torch.randn(50, 8, generator=g)
+    perm = torch.randperm(50, generator=g)
+    return f, f[perm] + 0.01 * torch.randn(50, 8, generator=g), perm
+
+
+class TestNearestNeighbors:
+    def test_chunking_does_not_change_results(self):
+        a, b, _ = feats()
+        i1, d1 = nearest_neighbors(a, b, chunk=7)
+        i2, d2 = nearest_neighbors(a, b)
+        assert torch.equal(i1, i2) and torch.allclose(d1, d2, atol=1e-6)
+
+
+class TestMatchFeatures:
+    def test_mutual_recovers_permutation(self):
+        a, b, perm = feats()
+        corr = match_features(a, b, mode="mutual")
+        inverse = torch.argsort(perm)
+        assert corr.shape == (50, 2) and torch.equal(corr[:, 1], inverse[corr[:, 0]])
+
+    def test_modes(self):
+        a, b, _ = feats()
+        b2 = torch.cat([b, b[:5] + 1e-3])  # duplicates break mutuality for 5 points
+        nn = match_features(a, b2, mode="nn")
+        mutual = match_features(a, b2, mode="mutual")
+        both = match_features(a, b2, mode="bidirectional")
+        assert nn.shape[0] == 50 and mutual.shape[0] <= 50 and both.shape[0] >= nn.shape[0]
+        assert len({tuple(r) for r in both.tolist()}) == both.shape[0]  # no duplicates
+
+    def test_ratio_and_cap(self):
+        a, b, _ = feats()
+        assert match_features(a, b, ratio=0.5).shape[0] <= 50
+        capped = match_features(a, b, max_correspondences=10)
+        assert capped.shape == (10, 2)
+
+    def test_empty_and_errors(self):
+        assert match_features(torch.zeros(0, 4), torch.zeros(3, 4)).shape == (0, 2)
+        with pytest.raises(ValueError, match="tgt_feats"):
+            match_features(torch.zeros(3, 4), torch.zeros(3, 5))
+        with pytest.raises(ValueError, match="mode"):
+            match_features(torch.zeros(3, 4), torch.zeros(3, 4), mode="best")
+        with pytest.raises(ValueError, match="ratio"):
+            match_features(torch.zeros(3, 4), torch.zeros(3, 4), ratio=2.0)
