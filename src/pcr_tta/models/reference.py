@@ -1,8 +1,11 @@
 """A compact native registration model that trains on CPU in minutes (the reference for pcr-tta's loops).
 
-* encoder: a two-layer EdgeConv-style network over each point's k nearest neighbours (offsets in metres scaled by
-  a fixed ``radius``, so it is translation-invariant but, like FCGF, not rotation-invariant), BatchNorm1d, and an
-  L2-normalised output;
+* encoder: a two-layer EdgeConv-style network over each point's k nearest neighbours, BatchNorm1d, and an
+  L2-normalised output. Its edge inputs are point-pair features (PPF-FoldNet style): the neighbour distance in units
+  of ``radius`` and the absolute cosines between the two PCA normals and the edge, plus the neighbour's local
+  curvature — invariant to rotation, translation and normal sign. Unlike FCGF it therefore needs no rotation
+  augmentation, which is what lets it train in minutes on a CPU; noise, density and outliers still change its
+  inputs, which is the shift test-time adaptation has to absorb;
 * match: mutual nearest neighbours in feature space;
 * reject: a spatial-consistency network — pairwise length compatibility between correspondences (the cue PointDSC
   builds on), its spectral (leading-eigenvector) score and sorted top-k compatibilities, refined by
@@ -30,7 +33,7 @@ from ..matching import nearest_neighbors
 from ..protocol import RegistrationModel
 from ..types import RegistrationResult
 
-__all__ = ["ReferenceConfig", "ReferenceModel", "EdgeEncoder", "ConsistencyRejector", "knn_indices"]
+__all__ = ["ReferenceConfig", "ReferenceModel", "EdgeEncoder", "ConsistencyRejector", "knn_indices", "local_geometry"]
 
 
 @dataclass(frozen=True)
@@ -85,23 +88,53 @@ def knn_indices(points: Tensor, k: int, chunk: int = 2048) -> Tensor:
         return torch.cat(out)
 
 
+def local_geometry(points: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
+    """PCA normals ``(N, 3)`` (unit, arbitrary sign) and curvature ``(N, 2)`` (``λ0/Σλ``, ``λ1/Σλ``, ascending
+    eigenvalues) of each point's neighbourhood ``idx`` ``(N, k)``. Not differentiated (pure geometry)."""
+    with torch.no_grad():
+        nbr = points[idx]  # (N, k, 3)
+        centred = nbr - nbr.mean(dim=1, keepdim=True)
+        cov = centred.transpose(1, 2) @ centred / idx.shape[1]  # (N, 3, 3)
+        evals, evecs = torch.linalg.eigh(cov.double())
+        evals = evals.clamp_min(0.0)
+        curvature = (evals[:, :2] / evals.sum(dim=1, keepdim=True).clamp_min(1e-18)).to(points.dtype)
+        return evecs[:, :, 0].to(points.dtype), curvature
+
+
 class EdgeEncoder(nn.Module):
-    """Per-point descriptors from two EdgeConv layers: ``(N, 3)`` metres -> ``(N, C)`` unit vectors."""
+    """Per-point descriptors from two EdgeConv layers over rotation-invariant point-pair features:
+    ``(N, 3)`` metres -> ``(N, C)`` unit vectors."""
 
     def __init__(self, feature_dim: int = 32, hidden: int = 64, k: int = 16, radius: float = 0.05) -> None:
         super().__init__()
         self.k, self.radius = k, radius
-        self.edge1 = nn.Sequential(nn.Linear(3, hidden), nn.ReLU(), nn.Linear(hidden, hidden))
+        self.edge1 = nn.Sequential(nn.Linear(6, hidden), nn.ReLU(), nn.Linear(hidden, hidden))
         self.norm1 = nn.BatchNorm1d(hidden)
         self.edge2 = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU(), nn.Linear(hidden, hidden))
         self.norm2 = nn.BatchNorm1d(hidden)
         self.head = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU(), nn.Linear(hidden, feature_dim))
 
     def forward(self, points: Tensor) -> Tensor:
-        idx = knn_indices(points, self.k)  # (N, k)
-        offsets = (points[idx] - points.unsqueeze(1)) / self.radius  # (N, k, 3)
-        h1 = F.relu(self.norm1(self.edge1(offsets).amax(dim=1)))  # (N, H)
-        nbr = h1[idx]  # (N, k, H)
+        wide = knn_indices(points, 2 * self.k)  # (N, 2k)
+        idx = wide[:, : self.k]  # (N, k) nearest: local point-pair features
+        dilated = wide[:, ::2]  # (N, k) every other of the 2k nearest: doubles the second layer's reach
+        normals, curvature = local_geometry(points, idx)  # (N, 3), (N, 2)
+        offsets = points[idx] - points.unsqueeze(1)  # (N, k, 3)
+        dist = offsets.norm(dim=-1, keepdim=True)  # (N, k, 1)
+        direction = offsets / dist.clamp_min(1e-12)
+        n_i, n_j = normals.unsqueeze(1), normals[idx]  # (N, 1, 3), (N, k, 3)
+        edge_inputs = torch.cat(
+            [
+                dist / self.radius,
+                (n_i * direction).sum(-1, keepdim=True).abs(),
+                (n_j * direction).sum(-1, keepdim=True).abs(),
+                (n_i * n_j).sum(-1, keepdim=True).abs(),
+                curvature[idx],
+            ],
+            dim=-1,
+        )  # (N, k, 6)
+        h1 = F.relu(self.norm1(self.edge1(edge_inputs).amax(dim=1)))  # (N, H)
+        nbr = h1[dilated]  # (N, k, H)
         edge = torch.cat([nbr - h1.unsqueeze(1), h1.unsqueeze(1).expand_as(nbr)], dim=-1)  # (N, k, 2H)
         h2 = F.relu(self.norm2(self.edge2(edge).amax(dim=1)))  # (N, H)
         return F.normalize(self.head(torch.cat([h1, h2], dim=-1)), dim=-1)  # (N, C)
@@ -181,6 +214,10 @@ class ReferenceModel(RegistrationModel):
     def reject(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor) -> Tensor:
         return self.rejector(src_pts, tgt_pts, corr)
 
+    # Only likely inliers (sigmoid > 0.5) enter the fit: with ~10% inliers, many small outlier weights would
+    # otherwise outweigh the few confident inliers. Fewer than 3 fall back to the top-weighted matches.
+    weight_threshold = 0.5
+
     def primary_loss(
         self, source: Tensor, target: Tensor, result: RegistrationResult, T_target_source: Tensor
     ) -> Tensor:
@@ -192,19 +229,25 @@ class ReferenceModel(RegistrationModel):
 
     def descriptor_loss(self, result: RegistrationResult, T_target_source: Tensor) -> Tensor:
         """InfoNCE over ground-truth positives: source point ``i`` whose transformed position lies within
-        ``inlier_threshold`` of target point ``j`` must rank ``j`` first among all target descriptors."""
+        ``inlier_threshold`` of target point ``j`` must rank ``j`` above every target point farther than the
+        threshold. Other targets inside the threshold are masked out rather than pushed away: they are equally
+        valid matches (FCGF's hardest-contrastive loss drops such false negatives the same way)."""
         src, tgt = result.source_points, result.target_points
         f_src, f_tgt = result.extras["source_features"], result.extras["target_features"]
+        thr = self.config.inlier_threshold
         with torch.no_grad():
             moved = apply_transform(T_target_source.to(src.dtype), src)
             j, dist = nearest_neighbors(moved, tgt)
-            positives = (dist < self.config.inlier_threshold).nonzero().squeeze(1)
+            positives = (dist < thr).nonzero().squeeze(1)
             if positives.numel() == 0:
                 return f_src.sum() * 0.0
             # Evenly spaced positives: deterministic, and spread over the cloud.
             n = min(self.config.descriptor_samples, positives.numel())
             pick = positives[torch.linspace(0, positives.numel() - 1, n, device=src.device).round().long()]
+            near = pairwise_distances(moved[pick], tgt) < thr  # (n, M)
+            near[torch.arange(n, device=src.device), j[pick]] = False
         logits = f_src[pick] @ f_tgt.T / self.config.temperature  # (n, M)
+        logits = logits.masked_fill(near, float("-inf"))
         return F.cross_entropy(logits, j[pick])
 
     def extra_repr(self) -> str:
