@@ -53,7 +53,9 @@ class DomainShiftConfig:
     joint_lr: float = 2e-3
     outer_lr: float = 2e-4
     first_order: bool = False
-    model: ReferenceConfig = field(default_factory=lambda: ReferenceConfig(radius=0.05, inlier_threshold=0.02, max_points=512))
+    model: ReferenceConfig = field(
+        default_factory=lambda: ReferenceConfig(k=32, radius=0.05, inlier_threshold=0.02, max_points=512)
+    )
     seed: int = 0
     thresholds: RecallThresholds = INDOOR
 
