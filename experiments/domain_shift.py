@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> None:
     kwargs = {f.name: getattr(args, f.name) for f in dataclasses.fields(DomainShiftConfig) if hasattr(args, f.name)}
     config = DomainShiftConfig(**kwargs)
     t0 = time.perf_counter()
-    report = run_domain_shift(config, progress=not args.no_progress)
+    report = run_domain_shift(config, progress=not args.no_progress, checkpoint_dir=args.out.with_suffix(""))
     print(f"\ntrain {config.train_domain} -> test {config.test_domain} ({config.test_pairs} pairs, "
           f"{config.num_points} points, TTA {config.tta_steps} x {config.tta_optimizer} lr {config.tta_lr})")
     print(report.table())

@@ -181,16 +181,8 @@ def _build_reference(*, preset: str, checkpoint: str | os.PathLike[str] | None, 
     from .models.reference import ReferenceConfig, ReferenceModel
     from .wrapper import TTAWrapper
 
-    model = ReferenceModel(ReferenceConfig(voxel_size=voxel_size))
-    wrapper = TTAWrapper(model, seed=0 if seed is None else int(seed), **wrapper_options)
-    if checkpoint is None:
-        warnings.warn(
-            "method 'reference' without --checkpoint: using an UNTRAINED model (random weights); its numbers are "
-            "meaningless except as a smoke test",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-    else:
+    state = None
+    if checkpoint is not None:
         path = os.fspath(checkpoint)
         if not os.path.isfile(path):
             raise ValueError(f"checkpoint {path!r} does not exist")
@@ -200,6 +192,23 @@ def _build_reference(*, preset: str, checkpoint: str | os.PathLike[str] | None, 
             raise ValueError(f"cannot read checkpoint {path!r}: {exc}") from exc
         if not isinstance(state, dict) or "wrapper" not in state:
             raise ValueError(f"{path!r} is not a pcr_tta MetaAuxTrainer checkpoint (no 'wrapper' key)")
+    # A trainer checkpoint records the model configuration, the tasks and the TTA settings it was trained with.
+    saved_config = dict((state or {}).get("model_config") or {})
+    if voxel_size is not None:
+        saved_config["voxel_size"] = voxel_size
+    options = {**dict((state or {}).get("tta") or {}), **wrapper_options}
+    if (state or {}).get("aux_tasks"):
+        options.setdefault("aux_tasks", list(state["aux_tasks"]))
+    model = ReferenceModel(ReferenceConfig(**saved_config))
+    wrapper = TTAWrapper(model, seed=0 if seed is None else int(seed), **options)
+    if state is None:
+        warnings.warn(
+            "method 'reference' without --checkpoint: using an UNTRAINED model (random weights); its numbers are "
+            "meaningless except as a smoke test",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    else:
         try:
             wrapper.load_state_dict(state["wrapper"])
         except RuntimeError as exc:

@@ -6,8 +6,10 @@ both run the same code. Models and loops stay separate: this module only wires t
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from .data.synthetic import SyntheticPairs, shift
@@ -78,9 +80,15 @@ def _batches(dataset, batch_size: int, limit: int | None = None) -> list[list]:
     return [items[i : i + batch_size] for i in range(0, n, batch_size)]
 
 
-def run_domain_shift(config: DomainShiftConfig = DomainShiftConfig(), *, progress: bool = True) -> DomainShiftReport:
+def run_domain_shift(
+    config: DomainShiftConfig = DomainShiftConfig(),
+    *,
+    progress: bool = True,
+    checkpoint_dir: str | os.PathLike | None = None,
+) -> DomainShiftReport:
     """Train the reference model jointly, then meta-auxiliary; score four settings on the shifted test domain:
-    joint / no TTA, joint / TTA, meta / no TTA, meta / TTA."""
+    joint / no TTA, joint / TTA, meta / no TTA, meta / TTA. With ``checkpoint_dir``, trainer checkpoints
+    ``joint.pt`` and ``meta.pt`` are written there (usable with ``pcr-tta eval --method reference --checkpoint``)."""
     train = SyntheticPairs(shift(config.train_domain, num_points=config.num_points), config.train_pairs, seed=config.seed)
     test = SyntheticPairs(shift(config.test_domain, num_points=config.num_points), config.test_pairs, seed=config.seed + 1)
     train_batches = _batches(train, config.batch_size)
@@ -101,6 +109,9 @@ def run_domain_shift(config: DomainShiftConfig = DomainShiftConfig(), *, progres
     t0 = time.perf_counter()
     trainer.fit_joint(train_batches, epochs=config.joint_epochs, progress=progress)
     seconds["joint"] = time.perf_counter() - t0
+    if checkpoint_dir is not None:
+        Path(checkpoint_dir).mkdir(parents=True, exist_ok=True)
+        trainer.save_checkpoint(Path(checkpoint_dir) / "joint.pt")
 
     def evaluate(label: str) -> list[PairScore]:
         plain = score_method(f"{label} / no TTA", wrapper.register, test_pairs, config.thresholds, progress=progress)
@@ -111,6 +122,8 @@ def run_domain_shift(config: DomainShiftConfig = DomainShiftConfig(), *, progres
     t0 = time.perf_counter()
     trainer.fit_meta(_batches(train, config.batch_size, config.meta_pairs), epochs=config.meta_epochs, progress=progress)
     seconds["meta"] = time.perf_counter() - t0
+    if checkpoint_dir is not None:
+        trainer.save_checkpoint(Path(checkpoint_dir) / "meta.pt")
     scores += evaluate("meta-aux")
     by_method: dict[str, list[PairScore]] = {}
     for s in scores:

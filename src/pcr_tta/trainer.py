@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, is_dataclass
 from typing import Any, Iterable, Literal, Sequence
 
 import torch
@@ -300,8 +300,17 @@ class MetaAuxTrainer:
 
     # ------------------------------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to resume: model + aux heads + balancer, optimizer, EMA target, step, history."""
+        """Everything needed to resume: model + aux heads + balancer, optimizer, EMA target, step, history.
+
+        Also records how to rebuild the wrapper for inference: ``model_config`` (the model's ``config`` dataclass,
+        when it has one), ``aux_tasks`` and the ``tta`` settings (steps, lr, optimizer, norm policy).
+        """
+        model_config = getattr(self.wrapper.model, "config", None)
+        w = self.wrapper
         return {
+            "model_config": asdict(model_config) if is_dataclass(model_config) else None,
+            "aux_tasks": list(w.aux_tasks),
+            "tta": {"steps": w.config.steps, "lr": w.config.lr, "optimizer": w.config.optimizer, "norm": w.norm},
             "format": "pcr_tta.MetaAuxTrainer/1",
             "wrapper": self.wrapper.state_dict(),
             "optimizer": None if self.optimizer is None else self.optimizer.state_dict(),
