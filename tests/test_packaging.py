@@ -1,0 +1,23 @@
+"""The wheel's package list covers every package in the tree (a forgotten sub-package would ship broken)."""
+
+import tomllib
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_every_package_is_listed():
+    config = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(config["packages"])
+    found = {".".join(p.parent.relative_to(REPO / "src").parts) for p in (REPO / "src").rglob("__init__.py")}
+    found.add("pcr_tta.adapters")
+    assert config["package-dir"]["pcr_tta.adapters"] == "adapters"
+    assert found == listed, f"unlisted: {sorted(found - listed)}, stale: {sorted(listed - found)}"
+
+
+def test_console_script_entry_point_exists():
+    config = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
+    module, func = config["pcr-tta"].split(":")
+    import importlib
+
+    assert callable(getattr(importlib.import_module(module), func))
