@@ -23,15 +23,14 @@ from collections.abc import Mapping
 from os import PathLike
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
 from pcr_tta.backbones.dgr import DGRConfig, DGRInlierNet, DGRModel
-from pcr_tta.protocol import RegistrationModel
 from pcr_tta.types import RegistrationResult
 
 from ._checkpoint import CheckpointError, load_checkpoint
+from ._common import DelegatingAdapter, has_minkowski_kernels, load_graph_net, official_transform
 
 __all__ = ["DGRAdapter", "is_minkowski_module", "import_minkowski"]
 
@@ -106,7 +105,7 @@ def _cfg_get(cfg: Any, key: str, default: Any = None) -> Any:
     return getattr(cfg, key, default)
 
 
-class DGRAdapter(RegistrationModel):
+class DGRAdapter(DelegatingAdapter):
     """DGR on pcr-tta's protocol (native :class:`~pcr_tta.backbones.dgr.DGRModel` or an official-interface object).
 
     All stages delegate to an inner :class:`DGRModel` (``self.model``); its ``encoder`` is the ``"shared"``
@@ -123,7 +122,6 @@ class DGRAdapter(RegistrationModel):
         TypeError: ``model`` is neither, or its networks are not ``nn.Module`` s.
     """
 
-    shared_modules = ("model.encoder",)
     match_mode = "nn"
 
     def __init__(
@@ -164,32 +162,7 @@ class DGRAdapter(RegistrationModel):
         self.inlier_threshold = inner.inlier_threshold
         self.translation_loss_weight = inner.translation_loss_weight
 
-    @property
-    def voxel_size(self) -> float:
-        """Voxel size of the pipeline, metres."""
-        return self.model.voxel_size
-
-    @property
-    def feature_dim(self) -> int:
-        """Encoder output channels (AttributeError when the encoder does not say)."""
-        return self.model.feature_dim
-
     # ------------------------------------------------------------------------------------------- stages
-    def preprocess(self, points: Tensor) -> Tensor:
-        return self.model.preprocess(points)
-
-    def encode(self, points: Tensor) -> Tensor:
-        return self.model.encode(points)
-
-    def match(self, src_feats: Tensor, tgt_feats: Tensor) -> Tensor:
-        return self.model.match(src_feats, tgt_feats)
-
-    def reject(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor) -> Tensor:
-        return self.model.reject(src_pts, tgt_pts, corr)
-
-    def procrustes(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor, weights: Tensor) -> Tensor:
-        return self.model.procrustes(src_pts, tgt_pts, corr, weights)
-
     def forward(self, source: Tensor, target: Tensor) -> RegistrationResult:
         """Register ``source`` ``(N, 3)`` onto ``target`` ``(M, 3)`` with pcr-tta's DGR pipeline."""
         return self.model(source, target)
@@ -197,9 +170,6 @@ class DGRAdapter(RegistrationModel):
     def refine(self, result: RegistrationResult, source: Tensor | None = None, target: Tensor | None = None) -> RegistrationResult:
         """ICP refinement (non-differentiable), see :meth:`DGRModel.refine`."""
         return self.model.refine(result, source, target)
-
-    def primary_loss(self, source: Tensor, target: Tensor, result: RegistrationResult, T_target_source: Tensor) -> Tensor:
-        return self.model.primary_loss(source, target, result, T_target_source)
 
     def adaptable_modules(self) -> dict[str, nn.Module]:
         """The networks test-time adaptation may update: ``{"encoder": FCGF, "inlier": inlier net}``.
@@ -214,15 +184,8 @@ class DGRAdapter(RegistrationModel):
         For a native model this is ``forward(...).transform`` (detached, float64).
         """
         if self.official is None:
-            src = torch.as_tensor(np.asarray(xyz0, dtype=np.float32)) if not isinstance(xyz0, Tensor) else xyz0
-            tgt = torch.as_tensor(np.asarray(xyz1, dtype=np.float32)) if not isinstance(xyz1, Tensor) else xyz1
-            with torch.no_grad():
-                return self.model(src, tgt).transform.detach().to(torch.float64)
-        T = self.official.register(xyz0, xyz1)
-        T = torch.as_tensor(np.asarray(T.detach().cpu() if isinstance(T, Tensor) else T, dtype=np.float64))
-        if T.shape != (4, 4):
-            raise ValueError(f"official register returned shape {tuple(T.shape)}, expected (4, 4)")
-        return T
+            return self._native_register(xyz0, xyz1)
+        return official_transform(self.official.register(xyz0, xyz1))
 
     # ------------------------------------------------------------------------------------------ checkpoints
     def checkpoint_dict(self) -> dict[str, Any]:
@@ -302,28 +265,22 @@ class DGRAdapter(RegistrationModel):
 
 
 def _load_inlier(state_dict: Mapping[str, Any], cfg: Any, path: Any) -> DGRInlierNet:
-    if any(str(k).endswith(".kernel") for k in state_dict):
+    if has_minkowski_kernels(state_dict):
         raise CheckpointError(
             f"{path}: 'state_dict_inlier' holds DGR's official 6-D sparse ConvNet weights (MinkowskiEngine "
             "'*.kernel' tensors). They cannot be loaded into pcr-tta's DGRInlierNet, a k-NN graph approximation "
             "with a different architecture. Pass inlier_net=... (e.g. a DGRInlierNet to train) to use the "
             "checkpoint's FCGF weights, or run the official DeepGlobalRegistration object through DGRAdapter(obj)."
         )
-    if "stem.weight" not in state_dict:
-        raise CheckpointError(f"{path}: 'state_dict_inlier' is neither a DGRInlierNet nor an official DGR state_dict")
-    channels = int(state_dict["stem.weight"].shape[0])
-    num_layers = len({k.split(".")[1] for k in state_dict if str(k).startswith("blocks.")})
-    net = DGRInlierNet(
-        channels=channels,
-        num_layers=num_layers,
+    return load_graph_net(
+        state_dict,
+        DGRInlierNet,
+        path=path,
+        what="'state_dict_inlier'",
+        official="an official DGR state_dict",
         k=int(_cfg_get(cfg, "inlier_k", 16)),
         offset_scale=float(_cfg_get(cfg, "inlier_offset_scale", 4.0)),
     )
-    try:
-        net.load_state_dict(dict(state_dict))
-    except RuntimeError as exc:
-        raise CheckpointError(f"{path}: 'state_dict_inlier' does not fit DGRInlierNet: {exc}") from exc
-    return net
 
 
 def _load_fcgf(state_dict: Mapping[str, Any], cfg: Any, path: Any) -> nn.Module:

@@ -28,10 +28,10 @@ from torch import Tensor, nn
 
 from pcr_tta.backbones.dhvr import DHVRConfig, DHVRModel, HoughRefiner
 from pcr_tta.matching import nearest_neighbors
-from pcr_tta.protocol import RegistrationModel
 from pcr_tta.types import RegistrationResult
 
 from ._checkpoint import CheckpointError, load_checkpoint, strip_prefix
+from ._common import DelegatingAdapter, has_minkowski_kernels, load_graph_net, official_transform
 from .dgr import import_minkowski, is_minkowski_module
 
 __all__ = ["DHVRAdapter"]
@@ -89,7 +89,7 @@ def _unwrap(module: nn.Module) -> nn.Module:
     return module
 
 
-class DHVRAdapter(RegistrationModel):
+class DHVRAdapter(DelegatingAdapter):
     """DHVR on pcr-tta's protocol (native :class:`~pcr_tta.backbones.dhvr.DHVRModel` or an official object).
 
     All stages delegate to an inner :class:`DHVRModel` (``self.model``); its ``encoder`` is the ``"shared"`` group.
@@ -103,7 +103,6 @@ class DHVRAdapter(RegistrationModel):
             ``num_trial``, ``r_binsize`` and ``t_binsize`` read from the object when present).
     """
 
-    shared_modules = ("model.encoder",)
     match_mode = "bidirectional"
 
     def __init__(self, model: Any, *, voxel_size: float | None = None, config: DHVRConfig | None = None) -> None:
@@ -146,38 +145,10 @@ class DHVRAdapter(RegistrationModel):
         self.max_correspondences = inner.max_correspondences
         self.inlier_threshold = inner.inlier_threshold
 
-    @property
-    def voxel_size(self) -> float:
-        """Voxel size of the pipeline, metres."""
-        return self.model.voxel_size
-
-    @property
-    def feature_dim(self) -> int:
-        """Encoder output channels (AttributeError when the encoder does not say)."""
-        return self.model.feature_dim
-
     # ------------------------------------------------------------------------------------------- stages
-    def preprocess(self, points: Tensor) -> Tensor:
-        return self.model.preprocess(points)
-
-    def encode(self, points: Tensor) -> Tensor:
-        return self.model.encode(points)
-
-    def match(self, src_feats: Tensor, tgt_feats: Tensor) -> Tensor:
-        return self.model.match(src_feats, tgt_feats)
-
-    def reject(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor) -> Tensor:
-        return self.model.reject(src_pts, tgt_pts, corr)
-
-    def procrustes(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor, weights: Tensor) -> Tensor:
-        return self.model.procrustes(src_pts, tgt_pts, corr, weights)
-
     def forward(self, source: Tensor, target: Tensor, generator: torch.Generator | None = None) -> RegistrationResult:
         """Register ``source`` ``(N, 3)`` onto ``target`` ``(M, 3)`` with pcr-tta's Hough pipeline."""
         return self.model(source, target, generator)
-
-    def primary_loss(self, source: Tensor, target: Tensor, result: RegistrationResult, T_target_source: Tensor) -> Tensor:
-        return self.model.primary_loss(source, target, result, T_target_source)
 
     def adaptable_modules(self) -> dict[str, nn.Module]:
         """The networks adaptation may update: ``{"encoder": feature network, "refiner": vote refiner}``."""
@@ -189,17 +160,11 @@ class DHVRAdapter(RegistrationModel):
         Beware: the official ``register`` enters ``pdb.set_trace()`` on any exception (blocking a batch job).
         """
         if self.official is None:
-            src = pcd0 if isinstance(pcd0, Tensor) else torch.as_tensor(np.asarray(pcd0, dtype=np.float32))
-            tgt = pcd1 if isinstance(pcd1, Tensor) else torch.as_tensor(np.asarray(pcd1, dtype=np.float32))
-            with torch.no_grad():
-                return self.model(src, tgt).transform.detach().to(torch.float64)
+            return self._native_register(pcd0, pcd1)
         T = self.official.register(pcd0, pcd1)
         if isinstance(T, tuple):  # DHVR's training module expects (T, time); tolerate both
             T = T[0]
-        T = torch.as_tensor(np.asarray(T.detach().cpu() if isinstance(T, Tensor) else T, dtype=np.float64))
-        if T.shape != (4, 4):
-            raise ValueError(f"official register returned shape {tuple(T.shape)}, expected (4, 4)")
-        return T
+        return official_transform(T)
 
     # ------------------------------------------------------------------------------------------ checkpoints
     def checkpoint_dict(self) -> dict[str, Any]:
@@ -242,19 +207,13 @@ class DHVRAdapter(RegistrationModel):
         sd = strip_prefix(sd, "model.", drop_others=True)
         if not sd:
             raise CheckpointError(f"{path}: no 'model.'-prefixed keys; not a DHVR Lightning checkpoint")
-        if any(k.endswith(".kernel") for k in sd):
+        if has_minkowski_kernels(sd):
             raise CheckpointError(
                 f"{path}: holds DHVR's official 6-D sparse ConvNet refiner (MinkowskiEngine '*.kernel' tensors). "
                 "It cannot be loaded into pcr-tta's HoughRefiner, a k-NN graph approximation with a different "
                 "architecture; run the official DHVR object through DHVRAdapter(obj) instead."
             )
-        if "stem.weight" not in sd:
-            raise CheckpointError(f"{path}: the refiner state_dict is neither a HoughRefiner nor an official DHVR one")
-        channels = int(sd["stem.weight"].shape[0])
-        num_layers = len({k.split(".")[1] for k in sd if k.startswith("blocks.")})
-        refiner = HoughRefiner(channels=channels, num_layers=num_layers)
-        try:
-            refiner.load_state_dict(sd)
-        except RuntimeError as exc:
-            raise CheckpointError(f"{path}: the refiner state_dict does not fit HoughRefiner: {exc}") from exc
+        refiner = load_graph_net(
+            sd, HoughRefiner, path=path, what="the refiner state_dict", official="an official DHVR one"
+        )
         return cls(DHVRModel(encoder, refiner, voxel_size=voxel_size, config=config))

@@ -101,16 +101,8 @@ class RegistrationModel(nn.Module):
     # ---------------------------------------------------------------------------------------------- forward
     def forward(self, source: Tensor, target: Tensor) -> RegistrationResult:
         """Register ``source`` ``(N, 3)`` onto ``target`` ``(M, 3)`` (metres); returns ``T_target_source``."""
-        check_points(source, "source")
-        check_points(target, "target")
-        check_same_device_dtype(source, target, "source", "target")
-        with torch.no_grad():
-            src = self.preprocess(source)
-            tgt = self.preprocess(target)
-        f_src, f_tgt = self.encode(src), self.encode(tgt)
-        corr = self.match(f_src, f_tgt)
-        if corr.shape[0] < 3:
-            raise InsufficientPointsError(f"feature matching produced {corr.shape[0]} correspondences; need >= 3")
+        src, tgt = self._checked_preprocess_pair(source, target)
+        f_src, f_tgt, corr = self._encode_and_match(src, tgt)
         logits = self.reject(src, tgt, corr)
         T = self.procrustes(src, tgt, corr, torch.sigmoid(logits))
         return RegistrationResult(
@@ -121,6 +113,23 @@ class RegistrationModel(nn.Module):
             target_points=tgt,
             extras={"source_features": f_src, "target_features": f_tgt},
         )
+
+    def _checked_preprocess_pair(self, source: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
+        """Validate ``(N, 3)`` / ``(M, 3)`` inputs and preprocess both outside autograd (the start of every forward)."""
+        check_points(source, "source")
+        check_points(target, "target")
+        check_same_device_dtype(source, target, "source", "target")
+        # Preprocessing selects points; no parameter should receive gradient through it.
+        with torch.no_grad():
+            return self.preprocess(source), self.preprocess(target)
+
+    def _encode_and_match(self, src: Tensor, tgt: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Features of both clouds and their correspondences ``(K, 2)``, requiring ``K >= 3`` (enough to fit)."""
+        f_src, f_tgt = self.encode(src), self.encode(tgt)
+        corr = self.match(f_src, f_tgt)
+        if corr.shape[0] < 3:
+            raise InsufficientPointsError(f"feature matching produced {corr.shape[0]} correspondences; need >= 3")
+        return f_src, f_tgt, corr
 
     # ----------------------------------------------------------------------------------------------- losses
     def primary_loss(

@@ -32,11 +32,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .._checks import check_points, check_same_device_dtype, check_shape, check_transform
-from ..data.preprocessing import voxel_downsample
+from .._checks import check_points, check_shape, check_transform
 from ..geometry import InsufficientPointsError, pairwise_distances, weighted_procrustes
-from ..protocol import RegistrationModel, inlier_labels
+from ..protocol import inlier_labels
 from ..types import RegistrationResult
+from ._common import VoxelEncoderModel, infer_feature_dim
 
 __all__ = [
     "DGRConfig",
@@ -296,21 +296,6 @@ class FPFHEncoder(nn.Module):
 
 
 # -------------------------------------------------------------------------------------------------- model
-def infer_feature_dim(encoder: nn.Module) -> int:
-    """The encoder's output channels ``C`` from ``feature_dim`` / ``out_channels`` / ``out_dim``.
-
-    Raises:
-        AttributeError: the encoder exposes none of them (pass ``feature_dim=`` to the model instead).
-    """
-    for name in ("feature_dim", "out_channels", "out_dim"):
-        value = getattr(encoder, name, None)
-        if isinstance(value, int):
-            return value
-    raise AttributeError(
-        f"cannot tell the feature dimension of {type(encoder).__name__}; pass feature_dim=... to the model"
-    )
-
-
 @dataclass
 class DGRConfig:
     """DGR settings; distances are multiples of the model's ``voxel_size`` unless noted.
@@ -365,7 +350,7 @@ class DGRConfig:
             raise ValueError(f"ransac_n must be >= 3, got {self.ransac_n}")
 
 
-class DGRModel(RegistrationModel):
+class DGRModel(VoxelEncoderModel):
     """DGR-style registration model (see the module docstring for the pipeline).
 
     Returns ``T_target_source`` (4x4, ``y = R x + t``, source -> target, metres). ``result.extras`` holds
@@ -385,7 +370,6 @@ class DGRModel(RegistrationModel):
         feature_dim: encoder output channels (default: read from the encoder, see :func:`infer_feature_dim`).
     """
 
-    shared_modules = ("encoder",)
     match_mode = "nn"
 
     def __init__(
@@ -397,39 +381,15 @@ class DGRModel(RegistrationModel):
         *,
         feature_dim: int | None = None,
     ) -> None:
-        super().__init__()
-        if not isinstance(encoder, nn.Module):
-            raise TypeError(f"encoder must be a torch.nn.Module mapping (N, 3) -> (N, C), got {type(encoder).__name__}")
-        if not voxel_size > 0:
-            raise ValueError(f"voxel_size must be positive (metres), got {voxel_size}")
-        self.encoder = encoder
+        super().__init__(encoder, voxel_size, feature_dim=feature_dim)
         self.inlier_net = inlier_net if inlier_net is not None else DGRInlierNet()
-        self.voxel_size = float(voxel_size)
         self.config = config if config is not None else DGRConfig()
         self.max_correspondences = self.config.max_correspondences
         self.weight_threshold = self.config.weight_threshold
         self.inlier_threshold = self.config.label_multiplier * self.voxel_size
         self.translation_loss_weight = self.config.trans_weight
-        self._feature_dim = feature_dim
-
-    @property
-    def feature_dim(self) -> int:
-        """Encoder output channels ``C`` (needed by auxiliary tasks built by name); AttributeError if unknown."""
-        return self._feature_dim if self._feature_dim is not None else infer_feature_dim(self.encoder)
 
     # ------------------------------------------------------------------------------------------- stages
-    def preprocess(self, points: Tensor) -> Tensor:
-        """Voxel downsampling at ``voxel_size`` (first point per voxel): ``(N, 3) -> (N', 3)``."""
-        return voxel_downsample(points, self.voxel_size)
-
-    def encode(self, points: Tensor) -> Tensor:
-        """Encoder features ``(N, C)`` for ``(N, 3)`` points."""
-        feats = self.encoder(points)
-        if not isinstance(feats, Tensor) or feats.dim() != 2 or feats.shape[0] != points.shape[0]:
-            got = tuple(feats.shape) if isinstance(feats, Tensor) else type(feats).__name__
-            raise ValueError(f"encoder must return ({points.shape[0]}, C) features for {points.shape[0]} points, got {got}")
-        return feats
-
     def reject(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor) -> Tensor:
         """Inlier logits ``(K,)`` from the inlier network on the 6-D correspondence coordinates."""
         coords = correspondence_coordinates(src_pts, tgt_pts, corr, self.voxel_size)
@@ -489,21 +449,8 @@ class DGRModel(RegistrationModel):
     # ------------------------------------------------------------------------------------------ forward
     def forward(self, source: Tensor, target: Tensor) -> RegistrationResult:
         """Register ``source`` ``(N, 3)`` onto ``target`` ``(M, 3)`` (metres); returns ``T_target_source``."""
-        check_points(source, "source")
-        check_points(target, "target")
-        check_same_device_dtype(source, target, "source", "target")
-        with torch.no_grad():
-            src = self.preprocess(source)
-            tgt = self.preprocess(target)
-        if src.shape[0] < 3 or tgt.shape[0] < 3:
-            raise InsufficientPointsError(
-                f"after voxel downsampling at {self.voxel_size} m the clouds have {src.shape[0]} and {tgt.shape[0]} "
-                "points; need >= 3 each (use a smaller voxel_size for small objects)"
-            )
-        f_src, f_tgt = self.encode(src), self.encode(tgt)
-        corr = self.match(f_src, f_tgt)
-        if corr.shape[0] < 3:
-            raise InsufficientPointsError(f"feature matching produced {corr.shape[0]} correspondences; need >= 3")
+        src, tgt = self._voxelised_pair(source, target)
+        f_src, f_tgt, corr = self._encode_and_match(src, tgt)
         logits = self.reject(src, tgt, corr)
         weights = self.prune_weights(logits)
         wsum = float(weights.detach().sum())

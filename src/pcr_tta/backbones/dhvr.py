@@ -36,12 +36,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .._checks import check_points, check_same_device_dtype, check_shape, check_transform
-from ..data.preprocessing import voxel_downsample
+from .._checks import check_shape, check_transform
 from ..geometry import InsufficientPointsError, apply_transform, axis_angle_to_matrix, make_transform, weighted_procrustes
-from ..protocol import RegistrationModel
 from ..types import RegistrationResult
-from .dgr import _context_norm, infer_feature_dim, knn_graph
+from ._common import VoxelEncoderModel
+from .dgr import _context_norm, knn_graph
 
 __all__ = [
     "DHVRConfig",
@@ -364,7 +363,7 @@ class DHVRConfig:
             raise ValueError(f"refine_iterations must be >= 0, got {self.refine_iterations}")
 
 
-class DHVRModel(RegistrationModel):
+class DHVRModel(VoxelEncoderModel):
     """DHVR-style registration model (see the module docstring for the pipeline and what is differentiable).
 
     Returns ``T_target_source`` (4x4, ``y = R x + t``, source -> target, metres). ``result.inlier_logits`` are pseudo
@@ -382,7 +381,6 @@ class DHVRModel(RegistrationModel):
             / ``out_dim``).
     """
 
-    shared_modules = ("encoder",)
     match_mode = "bidirectional"
 
     def __init__(
@@ -394,37 +392,13 @@ class DHVRModel(RegistrationModel):
         *,
         feature_dim: int | None = None,
     ) -> None:
-        super().__init__()
-        if not isinstance(encoder, nn.Module):
-            raise TypeError(f"encoder must be a torch.nn.Module mapping (N, 3) -> (N, C), got {type(encoder).__name__}")
-        if not voxel_size > 0:
-            raise ValueError(f"voxel_size must be positive (metres), got {voxel_size}")
-        self.encoder = encoder
+        super().__init__(encoder, voxel_size, feature_dim=feature_dim)
         self.refiner = refiner if refiner is not None else HoughRefiner()
-        self.voxel_size = float(voxel_size)
         self.config = config if config is not None else DHVRConfig()
         self.max_correspondences = self.config.max_correspondences
         self.inlier_threshold = self.config.inlier_threshold * self.voxel_size
-        self._feature_dim = feature_dim
-
-    @property
-    def feature_dim(self) -> int:
-        """Encoder output channels ``C`` (needed by auxiliary tasks built by name); AttributeError if unknown."""
-        return self._feature_dim if self._feature_dim is not None else infer_feature_dim(self.encoder)
 
     # ------------------------------------------------------------------------------------------- stages
-    def preprocess(self, points: Tensor) -> Tensor:
-        """Voxel downsampling at ``voxel_size`` (first point per voxel)."""
-        return voxel_downsample(points, self.voxel_size)
-
-    def encode(self, points: Tensor) -> Tensor:
-        """Encoder features ``(N, C)`` for ``(N, 3)`` points."""
-        feats = self.encoder(points)
-        if not isinstance(feats, Tensor) or feats.dim() != 2 or feats.shape[0] != points.shape[0]:
-            got = tuple(feats.shape) if isinstance(feats, Tensor) else type(feats).__name__
-            raise ValueError(f"encoder must return ({points.shape[0]}, C) features for {points.shape[0]} points, got {got}")
-        return feats
-
     def hough(
         self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor, generator: torch.Generator | None = None
     ) -> dict[str, Any]:
@@ -479,21 +453,8 @@ class DHVRModel(RegistrationModel):
         ``generator`` drives triplet sampling; without one a fresh generator seeded with ``config.seed`` is used,
         so repeated calls on the same input give the same result.
         """
-        check_points(source, "source")
-        check_points(target, "target")
-        check_same_device_dtype(source, target, "source", "target")
-        with torch.no_grad():
-            src = self.preprocess(source)
-            tgt = self.preprocess(target)
-        if src.shape[0] < 3 or tgt.shape[0] < 3:
-            raise InsufficientPointsError(
-                f"after voxel downsampling at {self.voxel_size} m the clouds have {src.shape[0]} and {tgt.shape[0]} "
-                "points; need >= 3 each (use a smaller voxel_size for small objects)"
-            )
-        f_src, f_tgt = self.encode(src), self.encode(tgt)
-        corr = self.match(f_src, f_tgt)
-        if corr.shape[0] < 3:
-            raise InsufficientPointsError(f"feature matching produced {corr.shape[0]} correspondences; need >= 3")
+        src, tgt = self._voxelised_pair(source, target)
+        f_src, f_tgt, corr = self._encode_and_match(src, tgt)
         h = self.hough(src, tgt, corr, generator)
         extras = {k: v for k, v in h.items() if k not in ("transform", "inlier_logits")}
         extras.update(source_features=f_src, target_features=f_tgt)

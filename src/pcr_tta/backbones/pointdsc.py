@@ -28,12 +28,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .._checks import check_points, check_same_device_dtype, check_shape, check_transform
-from ..data.preprocessing import voxel_downsample
+from .._checks import check_points, check_shape, check_transform
 from ..geometry import InsufficientPointsError, pairwise_distances, weighted_procrustes
 from ..matching import MatchMode
-from ..protocol import RegistrationModel, inlier_labels
+from ..protocol import inlier_labels
 from ..types import RegistrationResult
+from ._common import VoxelEncoderModel
 
 __all__ = [
     "PointDSC",
@@ -507,7 +507,7 @@ def _residuals(T: Tensor, src: Tensor, tgt: Tensor) -> Tensor:
 
 
 # ------------------------------------------------------------------------------------------ the protocol
-class PointDSCModel(RegistrationModel):
+class PointDSCModel(VoxelEncoderModel):
     """Feature encoder + 1-NN matching + PointDSC, as a :class:`~pcr_tta.protocol.RegistrationModel`.
 
     Stages: ``preprocess`` voxel-downsamples (first point per voxel); ``encode`` runs ``encoder`` ((N, 3) points
@@ -526,9 +526,9 @@ class PointDSCModel(RegistrationModel):
         voxel_size: preprocessing voxel, metres (0.05 indoor, 0.30 outdoor).
         match_mode: ``"nn"`` (official), ``"mutual"`` or ``"bidirectional"``.
         max_correspondences: cap on correspondences (5000 by default; the official KITTI test uses 12000).
+        feature_dim: encoder output channels (default: read from the encoder's ``feature_dim`` / ``out_channels``
+            / ``out_dim``, see :func:`~pcr_tta.backbones.dgr.infer_feature_dim`).
     """
-
-    shared_modules = ("encoder",)
 
     def __init__(
         self,
@@ -537,49 +537,20 @@ class PointDSCModel(RegistrationModel):
         voxel_size: float = 0.05,
         match_mode: MatchMode = "nn",
         max_correspondences: int | None = 5000,
+        *,
+        feature_dim: int | None = None,
     ) -> None:
-        super().__init__()
-        if not isinstance(encoder, nn.Module):
-            raise TypeError(f"encoder must be an nn.Module mapping (N, 3) points to (N, C) features, got {type(encoder).__name__}")
-        if not voxel_size > 0:
-            raise ValueError(f"voxel_size must be positive (metres), got {voxel_size}")
+        super().__init__(encoder, voxel_size, feature_dim=feature_dim)
         if match_mode not in ("nn", "mutual", "bidirectional"):
             raise ValueError(f"match_mode must be 'nn', 'mutual' or 'bidirectional', got {match_mode!r}")
         if max_correspondences is not None and max_correspondences < 3:
             raise ValueError(f"max_correspondences must be >= 3 or None, got {max_correspondences}")
-        self.encoder = encoder
         self.pointdsc = pointdsc if pointdsc is not None else PointDSC()
-        self.voxel_size = voxel_size
         self.match_mode = match_mode
         self.max_correspondences = max_correspondences
         self.inlier_threshold = self.pointdsc.inlier_threshold
 
-    @property
-    def feature_dim(self) -> int:
-        """Encoder output channels ``C`` (read from ``encoder.feature_dim`` / ``out_channels`` / ``out_dim``).
-
-        Auxiliary tasks built by name need it; an encoder exposing none of these attributes raises
-        ``AttributeError`` (so ``hasattr(model, "feature_dim")`` is ``False``).
-        """
-        for name in ("feature_dim", "out_channels", "out_dim"):
-            value = getattr(self.encoder, name, None)
-            if isinstance(value, int):
-                return value
-        raise AttributeError(f"{type(self.encoder).__name__} exposes no feature_dim/out_channels/out_dim attribute")
-
     # ------------------------------------------------------------------------------------------- stages
-    def preprocess(self, points: Tensor) -> Tensor:
-        """Voxel downsampling at :attr:`voxel_size` (first point per voxel): ``(N, 3) -> (N', 3)``."""
-        return voxel_downsample(points, self.voxel_size)
-
-    def encode(self, points: Tensor) -> Tensor:
-        """``encoder(points)``: ``(N, 3)`` metres -> ``(N, C)``."""
-        feats = self.encoder(points)
-        if not isinstance(feats, Tensor) or feats.dim() != 2 or feats.shape[0] != points.shape[0]:
-            shape = tuple(feats.shape) if isinstance(feats, Tensor) else type(feats).__name__
-            raise ValueError(f"encoder must return (N, C) features for {points.shape[0]} points, got {shape}")
-        return feats
-
     def reject(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor) -> Tensor:
         """PointDSC confidence logits ``(K,)`` for correspondences ``corr`` ``(K, 2)`` (differentiable)."""
         s, t = self._keypoints(src_pts, tgt_pts, corr)
@@ -605,12 +576,7 @@ class PointDSCModel(RegistrationModel):
         (PointDSC features, differentiable, for :meth:`primary_loss`), ``seeds`` and ``final_labels`` (0/1 inliers
         under the refined transform).
         """
-        check_points(source, "source")
-        check_points(target, "target")
-        check_same_device_dtype(source, target, "source", "target")
-        with torch.no_grad():
-            src = self.preprocess(source)
-            tgt = self.preprocess(target)
+        src, tgt = self._checked_preprocess_pair(source, target)
         f_src, f_tgt = self.encode(src), self.encode(tgt)
         corr = self.match(f_src, f_tgt)
         result = self.register_correspondences(src, tgt, corr)
