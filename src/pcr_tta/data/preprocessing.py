@@ -36,7 +36,11 @@ def voxel_downsample(points: Tensor, voxel_size: float, *, return_index: bool = 
     """
     check_points(points, "points", min_points=1)
     coords = voxel_coordinates(points, voxel_size)
-    _, inverse = torch.unique(coords, dim=0, return_inverse=True)
+    # One int64 key per voxel: a 1-D unique is several times faster than torch.unique(dim=0) on rows.
+    coords = coords - coords.min(dim=0).values
+    extent = coords.max(dim=0).values + 1
+    keys = (coords[:, 0] * extent[1] + coords[:, 1]) * extent[2] + coords[:, 2]
+    _, inverse = torch.unique(keys, return_inverse=True)
     n = points.shape[0]
     order = torch.arange(n, device=points.device)
     first = torch.full((int(inverse.max()) + 1,), n, dtype=torch.long, device=points.device)
