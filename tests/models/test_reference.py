@@ -52,3 +52,30 @@ class TestConsistencyRejector:
         m = tiny_model(max_points=50)
         pts = torch.rand(200, 3, generator=torch.Generator().manual_seed(0))
         assert torch.equal(m.preprocess(pts), m.preprocess(pts)) and m.preprocess(pts).shape == (50, 3)
+
+
+class TestReferenceProcrustes:
+    def test_hypotheses_recover_the_transform_among_70_percent_outliers(self):
+        g = torch.Generator().manual_seed(2)
+        m = tiny_model(inlier_threshold=0.02)
+        src = torch.rand(100, 3, generator=g)
+        T = random_transform(g, max_angle_deg=90.0, max_translation=0.5)
+        tgt = apply_transform(T, src)
+        tgt[30:] = torch.rand(70, 3, generator=g)  # 70 % outliers
+        corr = torch.stack([torch.arange(100), torch.arange(100)], 1)
+        # A weak rejector: inliers score only slightly higher on average, outliers often outrank them.
+        weights = torch.rand(100, generator=g) * 0.7
+        weights[:30] += 0.2
+        est = m.procrustes(src, tgt, corr, weights)
+        assert torch.allclose(est, T, atol=1e-4)
+        # a plain weighted fit over the same weights is pulled away by the outliers
+        from pcr_tta.geometry import weighted_procrustes
+
+        assert not torch.allclose(weighted_procrustes(src, tgt, weights).transform, T, atol=1e-2)
+
+    def test_final_fit_is_differentiable_in_the_weights(self):
+        m = tiny_model()
+        pair = surface_pair(5)
+        res = m(pair.source, pair.target)
+        res.transform.sum().backward()
+        assert m.rejector.out.weight.grad is not None

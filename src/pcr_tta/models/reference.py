@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..data.preprocessing import voxel_downsample
-from ..geometry import apply_transform, pairwise_distances
+from ..geometry import apply_transform, pairwise_distances, weighted_procrustes
 from ..matching import nearest_neighbors
 from ..protocol import RegistrationModel
 from ..types import RegistrationResult
@@ -214,9 +214,46 @@ class ReferenceModel(RegistrationModel):
     def reject(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor) -> Tensor:
         return self.rejector(src_pts, tgt_pts, corr)
 
-    # Only likely inliers (sigmoid > 0.5) enter the fit: with ~10% inliers, many small outlier weights would
-    # otherwise outweigh the few confident inliers. Fewer than 3 fall back to the top-weighted matches.
-    weight_threshold = 0.5
+    def procrustes(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor, weights: Tensor) -> Tensor:
+        """Seeded hypotheses, then a weighted fit on the winner's inliers (PointDSC's recipe, simplified).
+
+        A plain weighted fit fails when the rejector is unsure: many small outlier weights outweigh the few
+        inliers. Instead the ``num_seeds`` highest-weighted correspondences each propose a rigid fit from the
+        correspondences length-consistent with them, refined ``refine_iterations`` times on its own residual inliers;
+        the hypothesis with the most inliers (residual below ``inlier_threshold``) wins, and the returned ``T_target_source`` is the weighted Kabsch on that inlier set.
+        Selection is discrete (no gradient); the final fit is differentiable in ``weights``.
+        """
+        s, t = src_pts[corr[:, 0]], tgt_pts[corr[:, 1]]  # (K, 3)
+        K, thr = s.shape[0], self.config.inlier_threshold
+        with torch.no_grad():
+            gap = pairwise_distances(s, s) - pairwise_distances(t, t)  # (K, K)
+            consistent = gap.abs() < thr
+            seeds = weights.detach().topk(min(self.num_seeds, K)).indices  # (S,)
+            member = consistent[seeds] & (weights.detach() > 0).unsqueeze(0)  # (S, K)
+            member = member[member.sum(dim=1) >= 3]
+            if member.shape[0] > 0:
+                S = member.shape[0]
+                src_b, tgt_b = s.expand(S, K, 3), t.expand(S, K, 3)
+                inliers = member
+                for _ in range(self.refine_iterations + 1):
+                    # A length-consistent set still holds a few outliers; refitting on the residual inliers of
+                    # the previous fit removes them (the first fit uses the consistent set itself).
+                    usable = inliers.sum(dim=1, keepdim=True) >= 3
+                    w_b = torch.where(usable, inliers, member).to(s.dtype)
+                    hyp = weighted_procrustes(src_b, tgt_b, w_b, min_effective_points=3).transform  # (S, 4, 4)
+                    inliers = (apply_transform(hyp, src_b) - tgt_b).norm(dim=-1) < thr  # (S, K)
+                best = inliers.sum(dim=1).argmax()
+                mask = inliers[best]
+            else:
+                mask = torch.ones(K, dtype=torch.bool, device=s.device)
+        if int(mask.sum()) < 3:
+            return super().procrustes(src_pts, tgt_pts, corr, weights)
+        # Small floor: a confident geometric inlier the rejector scored near zero still counts a little.
+        w = torch.where(mask, weights + 1e-3, torch.zeros_like(weights))
+        return weighted_procrustes(s, t, w).transform
+
+    num_seeds = 32
+    refine_iterations = 2
 
     def primary_loss(
         self, source: Tensor, target: Tensor, result: RegistrationResult, T_target_source: Tensor
