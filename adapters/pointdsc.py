@@ -142,12 +142,12 @@ class PointDSCAdapter(PointDSCModel):
             extras=extras,
         )
 
-    def primary_loss(
+    def head_loss(
         self, source: Tensor, target: Tensor, result: RegistrationResult, T_target_source: Tensor
     ) -> Tensor:
         """PointDSC's loss (confidence BCE + SpectralMatchingLoss), from ``extras['corr_features']`` or ``['M']``."""
         if "M" not in result.extras:
-            return super().primary_loss(source, target, result, T_target_source)
+            return super().head_loss(source, target, result, T_target_source)
         src = result.source_points if result.source_points is not None else source
         tgt = result.target_points if result.target_points is not None else target
         labels = inlier_labels(src, tgt, result.correspondences, T_target_source, self.inlier_threshold)

@@ -130,6 +130,34 @@ class _BackboneChecks:
         # The outer (primary) gradient reaches the rejector; the encoder gets none through index-valued matching.
         assert any(k.startswith(self.head_prefix) for k in moved), f"the meta step did not update {self.head_prefix}"
         assert any(k.startswith("aux_tasks.") for k in moved), "the auxiliary branch was not updated"
+        encoder_moved = any(k.startswith("model.encoder.") for k in moved)
+        assert not encoder_moved, "with descriptor_weight 0 the encoder has no primary gradient"
+
+    def test_descriptor_weight_lets_meta_training_update_the_encoder(self, pair):
+        model = self.build()
+        model.descriptor_weight = 1.0
+        wrapper = TTAWrapper(model, aux_tasks=self.tta_tasks, steps=1, lr=LR)
+        before = _state_copy(wrapper)
+        MetaAuxTrainer(wrapper, inner_steps=1, inner_lr=LR, outer_lr=1e-3).meta_step([pair])
+        moved = [k for k, v in wrapper.state_dict().items() if v.is_floating_point() and not torch.equal(v, before[k])]
+        assert any(k.startswith("model.encoder.") for k in moved)
+
+    def test_descriptor_loss_prefers_aligned_features(self, pair):
+        model = self.build().eval()
+        result = model(pair.source, pair.target)
+        from pcr_tta.backbones.losses import positive_pairs
+
+        g = torch.Generator().manual_seed(0)
+        f_src = torch.nn.functional.normalize(torch.randn(result.source_points.shape[0], 8, generator=g), dim=1)
+        f_tgt = torch.nn.functional.normalize(torch.randn(result.target_points.shape[0], 8, generator=g), dim=1)
+        result.extras.update(source_features=f_src, target_features=f_tgt)
+        random_loss = float(model.descriptor_loss(result, pair.T_target_source))
+        # Give each target point the feature of its ground-truth source neighbour: positives now agree exactly.
+        pos = positive_pairs(result.source_points, result.target_points, pair.T_target_source, 1.5 * model.voxel_size)
+        aligned = f_tgt.clone()
+        aligned[pos[:, 1]] = f_src[pos[:, 0]]
+        result.extras["target_features"] = aligned
+        assert float(model.descriptor_loss(result, pair.T_target_source)) < random_loss
 
     tta_tasks = ALL_TASKS
 

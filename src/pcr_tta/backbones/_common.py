@@ -8,11 +8,14 @@ feature dimension and the checked ``preprocess`` / ``encode`` stages. Transforms
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
 from ..data.preprocessing import voxel_downsample
 from ..geometry import InsufficientPointsError
 from ..protocol import RegistrationModel
+from ..types import RegistrationResult
+from .losses import hardest_contrastive_loss, positive_pairs
 
 __all__ = ["VoxelEncoderModel", "infer_feature_dim"]
 
@@ -46,6 +49,13 @@ class VoxelEncoderModel(RegistrationModel):
     """
 
     shared_modules = ("encoder",)
+    #: Weight of FCGF's hardest-contrastive loss on the encoder features inside :meth:`primary_loss`. ``0`` (the
+    #: default) is the upstream recipe, where FCGF is trained separately and frozen while the head trains. Matching
+    #: indices carry no gradient, so with ``0`` joint and meta-auxiliary training never update the encoder; set it
+    #: ``> 0`` to train the encoder through the primary loss as Point-TTA's meta-training does.
+    descriptor_weight: float = 0.0
+    #: Positive radius of the descriptor loss in voxels (FCGF: 1.5).
+    descriptor_radius_voxels: float = 1.5
 
     def __init__(self, encoder: nn.Module, voxel_size: float, *, feature_dim: int | None = None) -> None:
         super().__init__()
@@ -89,3 +99,29 @@ class VoxelEncoderModel(RegistrationModel):
                 "points; need >= 3 each (use a smaller voxel_size for small objects)"
             )
         return src, tgt
+
+    def head_loss(
+        self, source: Tensor, target: Tensor, result: RegistrationResult, T_target_source: Tensor
+    ) -> Tensor:
+        """The backbone's own supervised loss (subclasses: DGR's, DHVR's, PointDSC's)."""
+        raise NotImplementedError(f"{type(self).__name__} must implement head_loss")
+
+    def descriptor_loss(self, result: RegistrationResult, T_target_source: Tensor) -> Tensor:
+        """FCGF's hardest-contrastive loss on ``extras['source_features']`` / ``['target_features']`` with
+        positives within ``descriptor_radius_voxels * voxel_size`` under ``T_target_source`` (zero if none)."""
+        src, tgt = result.source_points, result.target_points
+        f_src, f_tgt = result.extras["source_features"], result.extras["target_features"]
+        pairs = positive_pairs(src, tgt, T_target_source, self.descriptor_radius_voxels * self.voxel_size)
+        if pairs.shape[0] == 0:
+            return f_src.sum() * 0.0
+        # Fixed seed: the sampled positives/negatives are part of the loss definition, not hidden global state.
+        return hardest_contrastive_loss(f_src, f_tgt, pairs, generator=torch.Generator().manual_seed(0))
+
+    def primary_loss(
+        self, source: Tensor, target: Tensor, result: RegistrationResult, T_target_source: Tensor
+    ) -> Tensor:
+        """:meth:`head_loss` + ``descriptor_weight`` x :meth:`descriptor_loss` (the latter skipped at weight 0)."""
+        loss = self.head_loss(source, target, result, T_target_source)
+        if self.descriptor_weight > 0:
+            loss = loss + self.descriptor_weight * self.descriptor_loss(result, T_target_source)
+        return loss

@@ -483,7 +483,7 @@ class DGRModel(VoxelEncoderModel):
         return result
 
     # ------------------------------------------------------------------------------------------- losses
-    def primary_loss(
+    def head_loss(
         self, source: Tensor, target: Tensor, result: RegistrationResult, T_target_source: Tensor
     ) -> Tensor:
         """DGR's loss: BCE on the inlier logits + rotation error (radians) + ``trans_weight`` x translation error (m).

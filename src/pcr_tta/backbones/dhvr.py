@@ -479,7 +479,7 @@ class DHVRModel(VoxelEncoderModel):
         dist = float(d[j])
         return (j if dist <= self.config.max_target_bin_distance else None), dist
 
-    def primary_loss(
+    def head_loss(
         self, source: Tensor, target: Tensor, result: RegistrationResult, T_target_source: Tensor
     ) -> Tensor:
         """DHVR's loss: BCE with logits over the occupied Hough bins, one-hot target at the occupied bin nearest the

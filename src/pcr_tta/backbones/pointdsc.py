@@ -605,7 +605,7 @@ class PointDSCModel(VoxelEncoderModel):
         )
 
     # ------------------------------------------------------------------------------------------- losses
-    def primary_loss(
+    def head_loss(
         self, source: Tensor, target: Tensor, result: RegistrationResult, T_target_source: Tensor
     ) -> Tensor:
         """PointDSC's loss: BCE on the confidence logits + SpectralMatchingLoss on ``M``.
