@@ -218,3 +218,19 @@ class TestBadInput:
             TTAWrapper(model)(pair.source)
         with pytest.raises(ValueError, match="not both"):
             TTAWrapper(model)(pair, pair.target)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+class TestCUDA:
+    def test_adapts_on_gpu_without_mutation(self, model, pair):
+        model = model.cuda()
+        w = TTAWrapper(model, steps=2, lr=1e-2).cuda()
+        before = snapshot(model)
+        out = w(pair.to("cuda"))
+        assert out.transform.device.type == "cuda"
+        assert_bit_identical(model, before)
+
+    def test_cpu_inputs_for_gpu_model_are_rejected(self, model, pair):
+        w = TTAWrapper(model.cuda(), steps=1)
+        with pytest.raises(ValueError, match="cuda"):
+            w(pair)
