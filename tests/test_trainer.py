@@ -1,6 +1,5 @@
 """Specification of MetaAuxTrainer: joint and meta-auxiliary steps, checkpoints, distributed equivalence."""
 
-import json
 import os
 import subprocess
 import sys

@@ -9,9 +9,9 @@ import torch
 
 from pcr_tta import TTAWrapper
 from pcr_tta.auxiliary import AuxiliaryTask
-from pcr_tta.types import GroundTruthAccessError, RegistrationPair
+from pcr_tta.types import GroundTruthAccessError
 
-from helpers import surface_pair, tiny_model
+from helpers import surface_pair
 
 
 def snapshot(module: torch.nn.Module) -> dict[str, torch.Tensor]:

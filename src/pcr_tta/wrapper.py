@@ -15,8 +15,8 @@ from torch.nn.modules.batchnorm import _NormBase
 
 from ._checks import as_points_tensor, check_same_device_dtype
 from .auxiliary import AuxContext, AuxiliaryTask, LossBalancer, build_task
-from .geometry import InsufficientPointsError
 from .functional import InnerLoopConfig, InnerLoopResult, call_method, inner_loop
+from .geometry import InsufficientPointsError
 from .protocol import RegistrationModel
 from .types import RegistrationPair, RegistrationResult
 

@@ -8,7 +8,6 @@ from torch import nn
 
 from pcr_tta.backbones.pointdsc import (
     NonLocalBlock,
-    NonLocalNet,
     PointDSC,
     PointDSCModel,
     make_corr_pos,
