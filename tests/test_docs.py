@@ -20,3 +20,25 @@ def test_readme_commands_exist_in_makefile():
         assert f"make {target}" in readme and f"\n{target}:" in makefile
     assert "torch==2.13.0" in makefile
     assert "make test" in (REPO / ".ci" / "run").read_text()
+
+
+def test_readme_three_line_usage_runs(tmp_path):
+    # The README's promise, with a small official-layout PointDSC state dict and a tiny FCGF encoder.
+    import torch
+
+    from helpers import surface_pair
+    from pcr_tta.backbones.fcgf import FCGFConfig, FCGFEncoder
+    from pcr_tta.backbones.pointdsc import PointDSC
+
+    torch.manual_seed(0)
+    torch.save(PointDSC(num_layers=2, num_channels=16).state_dict(), tmp_path / "model_best.pkl")
+    fcgf = FCGFEncoder(FCGFConfig.tiny(voxel_size=0.02))
+    pair = surface_pair(0)
+    src, tgt = pair.source, pair.target
+    readme = (REPO / "README.md").read_text()
+    code = readme.split("```python\n", 1)[1].split("```", 1)[0].replace("model_best.pkl", str(tmp_path / "model_best.pkl"))
+    assert len(code.strip().splitlines()) == 3
+    scope = {"src": src, "tgt": tgt, "fcgf": fcgf}
+    exec(code, scope)
+    T = scope["T"]
+    assert T.shape == (4, 4) and bool(torch.isfinite(T).all())

@@ -1,7 +1,10 @@
 """The wheel's package list covers every package in the tree (a forgotten sub-package would ship broken)."""
 
-import tomllib
 from pathlib import Path
+
+import pytest
+
+tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
 
 REPO = Path(__file__).resolve().parents[1]
 
