@@ -205,3 +205,17 @@ class TestWeightedProcrustes:
         tgt = (apply_transform(T, src) + 0.1 * torch.randn(8, 3, generator=g, dtype=torch.float64)).requires_grad_()
         w = (torch.rand(8, generator=g, dtype=torch.float64) + 0.1).requires_grad_()
         assert torch.autograd.gradcheck(lambda t, w: weighted_procrustes(src, t, w).transform, (tgt, w))
+
+
+class TestRotationErrorRad:
+    def test_matches_metric_and_has_finite_gradient_at_zero(self):
+        from pcr_tta.geometry import rotation_error_rad
+
+        T = random_transform(_gen(7), dtype=torch.float64)
+        assert math.isclose(float(rotation_error_rad(T, torch.eye(4, dtype=torch.float64))),
+                            math.radians(float(rotation_error(T, torch.eye(4, dtype=torch.float64)))), abs_tol=1e-6)
+        aa = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+        err = rotation_error_rad(make_transform(axis_angle_to_matrix(aa), torch.zeros(3, dtype=torch.float64)),
+                                 torch.eye(4, dtype=torch.float64))
+        (g,) = torch.autograd.grad(err, aa)
+        assert torch.isfinite(g).all()

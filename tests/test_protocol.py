@@ -27,6 +27,12 @@ class Identity(RegistrationModel):
         return torch.zeros(corr.shape[0]) + self.bias
 
 
+def random_transform_like(max_angle_deg: float) -> torch.Tensor:
+    from pcr_tta.geometry import random_transform
+
+    return random_transform(torch.Generator().manual_seed(0), max_angle_deg=max_angle_deg, max_translation=0.2)
+
+
 class TestDefaults:
     def test_abstract_stages_name_the_class(self):
         m = RegistrationModel()
@@ -66,12 +72,12 @@ class TestPrimaryLoss:
         m = tiny_model()
         pair = surface_pair(2)
         res = m(pair.source, pair.target)
-        good = res.transform.detach().clone()
-        loss_est = m.primary_loss(pair.source, pair.target, res, pair.T_target_source)
         res.transform = pair.T_target_source.float()
-        loss_gt = m.primary_loss(pair.source, pair.target, res, pair.T_target_source)
-        assert torch.isfinite(loss_est) and float(loss_gt) <= float(loss_est) + 1e-6
-        assert good.shape == (4, 4)
+        with torch.no_grad():
+            at_gt = float(m.primary_loss(pair.source, pair.target, res, pair.T_target_source))
+            res.transform = pair.T_target_source.float() @ random_transform_like(30.0)
+            wrong = float(m.primary_loss(pair.source, pair.target, res, pair.T_target_source))
+        assert at_gt < wrong
 
     def test_gradients_reach_encoder_and_rejector(self):
         m = tiny_model()

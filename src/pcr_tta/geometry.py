@@ -30,6 +30,7 @@ __all__ = [
     "axis_angle_to_matrix",
     "weighted_procrustes",
     "pairwise_distances",
+    "rotation_error_rad",
     "ProcrustesResult",
     "InsufficientPointsError",
 ]
@@ -43,6 +44,17 @@ def pairwise_distances(a: Tensor, b: Tensor) -> Tensor:
     out, get wrong neighbours in float32). Coordinates always go through this exact form.
     """
     return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist")
+
+
+def rotation_error_rad(T_est: Tensor, T_gt: Tensor, eps: float = 1e-6) -> Tensor:
+    """Differentiable geodesic rotation error in radians between ``(4, 4)`` (or ``(3, 3)``) transforms.
+
+    For losses; the metric (:func:`pcr_tta.metrics.rotation_error`, degrees, float64) clamps exactly at ``±1``,
+    where ``arccos`` has an infinite gradient, so this one clamps ``eps`` inside.
+    """
+    R_est, R_gt = T_est[:3, :3], T_gt[:3, :3]
+    cos = ((R_est.transpose(0, 1) @ R_gt).trace() - 1.0) / 2.0
+    return torch.arccos(cos.clamp(-1.0 + eps, 1.0 - eps))
 
 
 class InsufficientPointsError(ValueError):

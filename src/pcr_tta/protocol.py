@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ._checks import check_points, check_same_device_dtype, check_transform
-from .geometry import InsufficientPointsError, apply_transform, weighted_procrustes
+from .geometry import InsufficientPointsError, apply_transform, rotation_error_rad, weighted_procrustes
 from .matching import MatchMode, match_features
 from .types import RegistrationResult
 
@@ -150,7 +150,7 @@ class RegistrationModel(nn.Module):
         pos_weight = (neg / pos.clamp_min(1.0)).clamp(max=100.0).detach()
         bce = F.binary_cross_entropy_with_logits(logits, labels, pos_weight=pos_weight)
         T_gt = T_target_source.to(result.transform.dtype)
-        rot = torch.deg2rad(_differentiable_rotation_error(result.transform, T_gt))
+        rot = rotation_error_rad(result.transform, T_gt)
         trans = (result.transform[:3, 3] - T_gt[:3, 3]).norm()
         return bce + rot + self.translation_loss_weight * trans
 
@@ -162,12 +162,3 @@ class RegistrationModel(nn.Module):
         for name, _ in self.named_parameters():
             (shared if name.startswith(prefixes) else primary).append(name)
         return {"shared": shared, "primary": primary}
-
-
-def _differentiable_rotation_error(T_est: Tensor, T_gt: Tensor) -> Tensor:
-    # metrics.rotation_error casts to float64 and clamps exactly at ±1, where arccos has an infinite gradient;
-    # training needs a margin. Degrees, like the metric.
-    R_est, R_gt = T_est[:3, :3], T_gt[:3, :3]
-    cos = ((R_est.transpose(0, 1) @ R_gt).trace() - 1.0) / 2.0
-    return torch.rad2deg(torch.arccos(cos.clamp(-1.0 + 1e-6, 1.0 - 1e-6)))
-

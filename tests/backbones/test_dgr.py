@@ -310,7 +310,7 @@ class TestRotationErrorRad:
         aa = torch.tensor([0.0, 0.0, 0.3], dtype=torch.float64, requires_grad=True)
         T = make_transform(axis_angle_to_matrix(aa), torch.zeros(3, dtype=torch.float64))
         err = rotation_error_rad(T, torch.eye(4, dtype=torch.float64))
-        assert float(err) == pytest.approx(0.3, abs=1e-6)
+        assert float(err.detach()) == pytest.approx(0.3, abs=1e-6)
         err.backward()
         assert torch.isfinite(aa.grad).all()
 

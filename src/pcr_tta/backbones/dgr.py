@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .._checks import check_points, check_shape, check_transform
-from ..geometry import InsufficientPointsError, pairwise_distances, weighted_procrustes
+from ..geometry import InsufficientPointsError, pairwise_distances, rotation_error_rad, weighted_procrustes
 from ..protocol import inlier_labels
 from ..types import RegistrationResult
 from ._common import VoxelEncoderModel, infer_feature_dim
@@ -511,13 +511,4 @@ class DGRModel(VoxelEncoderModel):
             loss = loss + self.config.trans_weight * (result.transform[:3, 3] - T_gt[:3, 3]).norm()
         return loss
 
-
-def rotation_error_rad(T_est: Tensor, T_gt: Tensor) -> Tensor:
-    """Differentiable geodesic rotation error in radians between two 4x4 (or 3x3) transforms.
-
-    The cosine is clamped a little inside ``[-1, 1]`` because ``arccos`` has an infinite gradient at the ends.
-    """
-    R_est, R_gt = T_est[:3, :3], T_gt[:3, :3]
-    cos = ((R_est.transpose(0, 1) @ R_gt).trace() - 1.0) / 2.0
-    return torch.arccos(cos.clamp(-1.0 + 1e-6, 1.0 - 1e-6))
 
