@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from ._checks import check_points
+from ._open3d import fpfh, open3d, point_cloud
 from .types import RegistrationResult
 
 __all__ = ["BaselineConfig", "BASELINE_PRESETS", "fpfh_ransac", "fgr", "icp_refine", "compute_fpfh"]
@@ -54,12 +55,6 @@ BASELINE_PRESETS: dict[str, BaselineConfig] = {
 }
 
 
-def _o3d() -> Any:
-    import open3d as o3d  # imported lazily: Open3D is slow to import and not needed by the learned models
-
-    return o3d
-
-
 def _as_numpy(points: Tensor | np.ndarray, name: str) -> np.ndarray:
     if isinstance(points, np.ndarray):
         points = torch.from_numpy(np.ascontiguousarray(points))
@@ -77,9 +72,8 @@ def _check_voxel(voxel_size: float) -> float:
 
 
 def _cloud(points: np.ndarray, voxel_size: float, config: BaselineConfig) -> Any:
-    o3d = _o3d()
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    pcd = pcd.voxel_down_sample(voxel_size)
+    o3d = open3d()
+    pcd = point_cloud(points).voxel_down_sample(voxel_size)
     pcd.estimate_normals(
         o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius_mult * voxel_size, max_nn=30)
     )
@@ -106,10 +100,8 @@ def compute_fpfh(points: Tensor | np.ndarray, *, voxel_size: float,
 
 
 def _fpfh(pcd: Any, voxel_size: float, config: BaselineConfig) -> Any:
-    o3d = _o3d()
-    return o3d.pipelines.registration.compute_fpfh_feature(
-        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=config.feature_radius_mult * voxel_size, max_nn=100)
-    )
+    return fpfh(pcd, normal_radius=config.normal_radius_mult * voxel_size,
+                feature_radius=config.feature_radius_mult * voxel_size)
 
 
 def _prepare(source: Any, target: Any, voxel_size: float, config: BaselineConfig | None) -> tuple[Any, ...]:
@@ -177,7 +169,7 @@ def fpfh_ransac(
         raise ValueError(f"max_iterations must be a positive integer, got {max_iterations!r}")
     if not 0.0 < confidence <= 1.0:
         raise ValueError(f"confidence must be in (0, 1], got {confidence!r}")
-    o3d = _o3d()
+    o3d = open3d()
     reg = o3d.pipelines.registration
     voxel_size, config, src, tgt, fs, ft = _prepare(source, target, voxel_size, config)
     distance = config.ransac_distance_mult * voxel_size
@@ -213,7 +205,7 @@ def fgr(
         :class:`RegistrationResult` with float64 ``T_target_source`` and FGR's final correspondence set (logits 0:
         FGR does not label inliers).
     """
-    o3d = _o3d()
+    o3d = open3d()
     reg = o3d.pipelines.registration
     voxel_size, config, src, tgt, fs, ft = _prepare(source, target, voxel_size, config)
     option = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=config.ransac_distance_mult * voxel_size)
@@ -251,7 +243,7 @@ def icp_refine(
         raise ValueError(f"init must be a finite (4, 4) transform, got shape {init_np.shape}")
     voxel_size = _check_voxel(voxel_size)
     config = config or BaselineConfig(voxel_size=voxel_size)
-    o3d = _o3d()
+    o3d = open3d()
     reg = o3d.pipelines.registration
     src = _cloud(_as_numpy(source, "source"), voxel_size, config)
     tgt = _cloud(_as_numpy(target, "target"), voxel_size, config)

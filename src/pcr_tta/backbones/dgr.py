@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .._checks import check_points, check_shape, check_transform
+from .._open3d import fpfh, open3d, point_cloud
 from ..geometry import InsufficientPointsError, pairwise_distances, rotation_error_rad, weighted_procrustes
 from ..protocol import inlier_labels
 from ..types import RegistrationResult
@@ -92,23 +93,8 @@ def correspondence_coordinates(src_pts: Tensor, tgt_pts: Tensor, corr: Tensor, v
     return torch.cat([s, t], dim=1) / voxel_size
 
 
-def _o3d():
-    try:
-        import open3d as o3d
-    except ImportError as exc:  # pragma: no cover - open3d is a core dependency
-        raise ImportError("the DGR safeguard/ICP and FPFHEncoder need Open3D: pip install open3d") from exc
-    return o3d
-
-
 def _as_numpy64(x: Tensor) -> np.ndarray:
     return np.ascontiguousarray(x.detach().to(torch.float64).cpu().numpy())
-
-
-def _pcd(points: np.ndarray):
-    o3d = _o3d()
-    pcd = o3d.geometry.PointCloud()
-    pcd.points = o3d.utility.Vector3dVector(points)
-    return pcd
 
 
 def ransac_on_correspondences(
@@ -142,13 +128,13 @@ def ransac_on_correspondences(
     check_shape(corr, ["K", 2], "corr")
     if corr.shape[0] < ransac_n:
         raise InsufficientPointsError(f"RANSAC needs at least ransac_n={ransac_n} correspondences, got {corr.shape[0]}")
-    o3d = _o3d()
+    o3d = open3d()
     reg = o3d.pipelines.registration
     if seed is not None:
         o3d.utility.random.seed(int(seed))
     result = reg.registration_ransac_based_on_correspondence(
-        _pcd(_as_numpy64(src_pts)),
-        _pcd(_as_numpy64(tgt_pts)),
+        point_cloud(_as_numpy64(src_pts)),
+        point_cloud(_as_numpy64(tgt_pts)),
         o3d.utility.Vector2iVector(np.ascontiguousarray(corr.detach().cpu().numpy().astype(np.int32))),
         float(distance),
         reg.TransformationEstimationPointToPoint(False),
@@ -173,11 +159,11 @@ def icp_point_to_point(
         max_iteration: ICP iterations.
     """
     check_transform(T_init, "T_init")
-    o3d = _o3d()
+    o3d = open3d()
     reg = o3d.pipelines.registration
     result = reg.registration_icp(
-        _pcd(_as_numpy64(src_pts)),
-        _pcd(_as_numpy64(tgt_pts)),
+        point_cloud(_as_numpy64(src_pts)),
+        point_cloud(_as_numpy64(tgt_pts)),
         float(distance),
         _as_numpy64(T_init),
         reg.TransformationEstimationPointToPoint(False),
@@ -284,13 +270,8 @@ class FPFHEncoder(nn.Module):
     def forward(self, points: Tensor) -> Tensor:
         """Features ``(N, out_dim)`` for ``(N, 3)`` points (metres), in the points' dtype and device."""
         check_points(points, "points")
-        o3d = _o3d()
-        pcd = _pcd(_as_numpy64(points))
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * self.voxel_size, max_nn=30))
-        fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-            pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * self.voxel_size, max_nn=100)
-        )
-        f = torch.as_tensor(np.asarray(fpfh.data).T.copy(), dtype=points.dtype, device=points.device)  # (N, 33)
+        feature = fpfh(point_cloud(_as_numpy64(points)), normal_radius=2 * self.voxel_size, feature_radius=5 * self.voxel_size)
+        f = torch.as_tensor(np.asarray(feature.data).T.copy(), dtype=points.dtype, device=points.device)  # (N, 33)
         f = f / f.norm(dim=1, keepdim=True).clamp_min(1e-12)
         return self.projection(f.to(self.projection.weight.dtype)).to(points.dtype)
 
