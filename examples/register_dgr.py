@@ -78,9 +78,9 @@ def save_png(path: Path, src: torch.Tensor, tgt: torch.Tensor, transforms: dict[
     print(f"wrote {path}")
 
 
-def train_inlier_net(model: DGRModel, cloud: torch.Tensor, generator: torch.Generator, budget_s: float = 20.0) -> None:
+def train_inlier_net(model: DGRModel, cloud: torch.Tensor, generator: torch.Generator, steps: int = 60) -> None:
     """Brief supervised training of the inlier net on pairs generated from ``cloud`` (features cached)."""
-    print(f"training the inlier network on generated pairs (no pretrained weights; budget {budget_s:.0f} s) ...")
+    print(f"training the inlier network on generated pairs (no pretrained weights; {steps} steps) ...")
     start = time.perf_counter()
     base = model.preprocess(cloud)
     cache = []
@@ -96,7 +96,7 @@ def train_inlier_net(model: DGRModel, cloud: torch.Tensor, generator: torch.Gene
     opt = torch.optim.Adam(model.inlier_net.parameters(), lr=3e-3)
     model.train()
     step = 0
-    while time.perf_counter() - start < budget_s and step < 60:
+    while step < steps:  # a step budget, not a time budget, so the result is the same on every machine
         src, tgt, corr, labels = cache[step % len(cache)]
         logits = model.reject(src, tgt, corr)
         pos_weight = ((labels.numel() - labels.sum()) / labels.sum().clamp_min(1)).clamp(max=20)

@@ -2,7 +2,7 @@
 
 Usage::
 
-    python examples/register_pointdsc.py [--pair DIR] [--generated] [--train-seconds 20] [--out pointdsc_pair.png]
+    python examples/register_pointdsc.py [--pair DIR] [--generated] [--train-steps 250] [--out pointdsc_pair.png]
 
 The pair comes from ``../shared/data/pairs/pcl_bunny_bun4_bun0`` when that folder exists (``--pair`` picks another
 ``pairs/<source>/<pair>`` folder with source.npy / target.npy / T_gt.npy), otherwise a generated one: a random
@@ -92,18 +92,17 @@ def build_model(scale: float, g: torch.Generator) -> PointDSCModel:
                          max_correspondences=2000)
 
 
-def train(model: PointDSCModel, seconds: float, size: float, scale: float, g: torch.Generator) -> int:
+def train(model: PointDSCModel, steps: int, size: float, scale: float, g: torch.Generator) -> int:
     opt = torch.optim.Adam(model.pointdsc.parameters(), lr=1e-3, weight_decay=1e-6)
     model.train()
-    steps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
+    # A step budget (not a time budget) keeps the result the same on every machine.
+    for _ in range(steps):
         src, tgt, T = generated_pair(g, size=size, spacing=scale)
         result = model(src, tgt)
         loss = model.primary_loss(src, tgt, result, T)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        steps += 1
     model.eval()
     return steps
 
@@ -141,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--pair", type=Path, default=None, help="pairs/<source>/<pair> folder")
     parser.add_argument("--generated", action="store_true", help="use a generated pair even if shared data exists")
-    parser.add_argument("--train-seconds", type=float, default=20.0)
+    parser.add_argument("--train-steps", type=int, default=250, help="training steps on generated pairs")
     parser.add_argument("--steps", type=int, default=5, help="TTA steps")
     parser.add_argument("--lr", type=float, default=1e-4, help="TTA step size")
     parser.add_argument("--seed", type=int, default=0)
@@ -164,9 +163,10 @@ def main(argv: list[str] | None = None) -> int:
           f"spacing {1000 * scale:.1f} mm)")
 
     model = build_model(scale, g)
-    print(f"no pretrained weights: training PointDSC on generated pairs for {args.train_seconds:.0f} s ...")
-    steps = train(model, args.train_seconds, size, scale, g)
-    print(f"  {steps} training steps")
+    print(f"no pretrained weights: training PointDSC on generated pairs for {args.train_steps} steps ...")
+    t_train = time.perf_counter()
+    steps = train(model, args.train_steps, size, scale, g)
+    print(f"  {steps} training steps in {time.perf_counter() - t_train:.1f} s")
 
     try:
         from pcr_tta import TTAWrapper
