@@ -10,8 +10,9 @@ that about ``--points`` source points survive the model's 5 cm voxelisation, and
 to at most ``--points``; the table reports the counts that actually reach the encoder.
 
 Each measurement (backbone x size x mode) runs in a fresh subprocess with 1 thread, so peak resident memory
-(``ru_maxrss``) is attributable: the reported figure is the peak growth over the resident size right before the
-measured calls. ``plain`` is :meth:`TTAWrapper.register` (no adaptation); ``tta`` is ``wrapper(pair)`` with
+is attributable: a background thread samples the resident size every millisecond during each measured call
+(benchmarks/_memory.py; ``ru_maxrss`` would include imports and input generation), and the reported figure is the
+largest growth over the resident size right before a call. ``plain`` is :meth:`TTAWrapper.register` (no adaptation); ``tta`` is ``wrapper(pair)`` with
 ``--steps`` SGD steps on ``--tasks``. Times are the median of ``--repeats`` calls after ``--warmup`` calls.
 """
 
@@ -19,25 +20,19 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _memory import PeakSampler, rss_mib  # noqa: E402
+
 BACKBONES = ("pointdsc", "dgr", "dhvr")
 VOXEL = 0.05
-
-
-def _rss_mib() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
-
-
-def _peak_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
 
 
 def _count_after_voxel(points: torch.Tensor, voxel: float) -> int:
@@ -108,16 +103,18 @@ def measure(backbone: str, mode: str, points: int, steps: int, tasks: list[str],
     call = wrapper.register if mode == "plain" else wrapper
     for _ in range(warmup):
         call(pair)
-    base_rss, base_peak = _rss_mib(), _peak_mib()
-    times = []
+    times, growth = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        call(pair)
-        times.append(time.perf_counter() - t0)
+        before = rss_mib()
+        with PeakSampler() as sampler:
+            t0 = time.perf_counter()
+            call(pair)
+            times.append(time.perf_counter() - t0)
+        growth.append(sampler.peak - before)
     with torch.no_grad():
         n_src = int(model.preprocess(pair.source).shape[0])
         n_tgt = int(model.preprocess(pair.target).shape[0])
-    return {"seconds": statistics.median(times), "peak_growth_mib": max(0.0, _peak_mib() - max(base_peak, base_rss)),
+    return {"seconds": statistics.median(times), "peak_growth_mib": max(0.0, max(growth)),
             "n_src": n_src, "n_tgt": n_tgt}
 
 

@@ -3,31 +3,27 @@
     python benchmarks/bench_tta_cost.py                 # reference model, 512 and 2048 points, 5 TTA steps
     python benchmarks/bench_tta_cost.py --calls 1000    # also: resident memory over 1,000 consecutive TTA calls
 
-For each size, every measurement runs in a fresh subprocess so peak resident memory (ru_maxrss) is attributable:
-the reported peak is the growth over the process's resident size just before the measured calls. Times are the
-median over ``--repeats`` calls after one warm-up call. Prints a table of seconds, ratios and MiB.
+For each size, every measurement runs in a fresh subprocess. Peak memory is sampled during each measured call by
+a background thread reading the resident size every millisecond (``ru_maxrss`` cannot be used: it is the peak of
+the whole process lifetime, set by imports, data generation and the warm-up call); the reported figure is the
+largest growth over the resident size just before a call. Times are the median over ``--repeats`` calls after one
+warm-up call. Prints a table of seconds, ratios and MiB.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import resource
 import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import torch
 
-
-def _rss_mib() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
-
-
-def _peak_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _memory import PeakSampler, rss_mib  # noqa: E402
 
 
 def _setup(points: int, steps: int):
@@ -47,13 +43,15 @@ def measure(mode: str, points: int, steps: int, repeats: int) -> dict:
     wrapper, pair = _setup(points, steps)
     call = wrapper.register if mode == "plain" else wrapper
     call(pair)  # warm-up
-    base_rss, base_peak = _rss_mib(), _peak_mib()
-    times = []
+    times, growth = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        call(pair)
-        times.append(time.perf_counter() - t0)
-    return {"seconds": statistics.median(times), "peak_growth_mib": max(0.0, _peak_mib() - max(base_peak, base_rss)),
+        before = rss_mib()
+        with PeakSampler() as sampler:
+            t0 = time.perf_counter()
+            call(pair)
+            times.append(time.perf_counter() - t0)
+        growth.append(sampler.peak - before)
+    return {"seconds": statistics.median(times), "peak_growth_mib": max(0.0, max(growth)),
             "n_src": int(pair.source.shape[0])}
 
 
@@ -64,7 +62,7 @@ def memory_over_calls(calls: int) -> list[tuple[int, float]]:
     for i in range(1, calls + 1):
         wrapper(pair)
         if i in (1, 10, 100) or i % max(1, calls // 5) == 0:
-            marks.append((i, _rss_mib()))
+            marks.append((i, rss_mib()))
     return marks
 
 
