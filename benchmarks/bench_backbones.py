@@ -12,7 +12,8 @@ to at most ``--points``; the table reports the counts that actually reach the en
 Each measurement (backbone x size x mode) runs in a fresh subprocess with 1 thread, so peak resident memory
 is attributable: a background thread samples the resident size every millisecond during each measured call
 (benchmarks/_memory.py; ``ru_maxrss`` would include imports and input generation), and the reported figure is the
-largest growth over the resident size right before a call. ``plain`` is :meth:`TTAWrapper.register` (no adaptation); ``tta`` is ``wrapper(pair)`` with
+growth during the *first* call over the resident size right before it (later calls reuse memory the allocator kept
+resident, which would hide their peak). With ``--warmup 0`` the first call is also the first timed one. ``plain`` is :meth:`TTAWrapper.register` (no adaptation); ``tta`` is ``wrapper(pair)`` with
 ``--steps`` SGD steps on ``--tasks``. Times are the median of ``--repeats`` calls after ``--warmup`` calls.
 """
 
@@ -101,20 +102,23 @@ def measure(backbone: str, mode: str, points: int, steps: int, tasks: list[str],
     model = build(backbone)
     wrapper = TTAWrapper(model, aux_tasks=tasks, steps=steps, lr=2.5e-5)
     call = wrapper.register if mode == "plain" else wrapper
-    for _ in range(warmup):
+    # Memory from the first call: later calls reuse memory the allocator kept resident, which hides their peak.
+    before = rss_mib()
+    with PeakSampler() as sampler:
+        first = time.perf_counter()
         call(pair)
-    times, growth = [], []
-    for _ in range(repeats):
-        before = rss_mib()
-        with PeakSampler() as sampler:
-            t0 = time.perf_counter()
-            call(pair)
-            times.append(time.perf_counter() - t0)
-        growth.append(sampler.peak - before)
+        first = time.perf_counter() - first
+    for _ in range(max(0, warmup - 1)):
+        call(pair)
+    times = [first] if warmup == 0 else []
+    for _ in range(repeats if warmup > 0 else repeats - 1):
+        t0 = time.perf_counter()
+        call(pair)
+        times.append(time.perf_counter() - t0)
     with torch.no_grad():
         n_src = int(model.preprocess(pair.source).shape[0])
         n_tgt = int(model.preprocess(pair.target).shape[0])
-    return {"seconds": statistics.median(times), "peak_growth_mib": max(0.0, max(growth)),
+    return {"seconds": statistics.median(times), "peak_growth_mib": max(0.0, sampler.peak - before),
             "n_src": n_src, "n_tgt": n_tgt}
 
 

@@ -6,8 +6,8 @@
 For each size, every measurement runs in a fresh subprocess. Peak memory is sampled during each measured call by
 a background thread reading the resident size every millisecond (``ru_maxrss`` cannot be used: it is the peak of
 the whole process lifetime, set by imports, data generation and the warm-up call); the reported figure is the
-largest growth over the resident size just before a call. Times are the median over ``--repeats`` calls after one
-warm-up call. Prints a table of seconds, ratios and MiB.
+growth over the resident size just before the *first* call (later calls reuse memory the allocator kept resident,
+which would hide their peak). Times are the median over ``--repeats`` further calls. Prints a table of seconds, ratios and MiB.
 """
 
 from __future__ import annotations
@@ -42,16 +42,16 @@ def measure(mode: str, points: int, steps: int, repeats: int) -> dict:
     torch.set_num_threads(1)
     wrapper, pair = _setup(points, steps)
     call = wrapper.register if mode == "plain" else wrapper
-    call(pair)  # warm-up
-    times, growth = [], []
+    # Memory from the first call: later calls reuse memory the allocator kept resident, which hides their peak.
+    before = rss_mib()
+    with PeakSampler() as sampler:
+        call(pair)
+    times = []
     for _ in range(repeats):
-        before = rss_mib()
-        with PeakSampler() as sampler:
-            t0 = time.perf_counter()
-            call(pair)
-            times.append(time.perf_counter() - t0)
-        growth.append(sampler.peak - before)
-    return {"seconds": statistics.median(times), "peak_growth_mib": max(0.0, max(growth)),
+        t0 = time.perf_counter()
+        call(pair)
+        times.append(time.perf_counter() - t0)
+    return {"seconds": statistics.median(times), "peak_growth_mib": max(0.0, sampler.peak - before),
             "n_src": int(pair.source.shape[0])}
 
 
