@@ -31,7 +31,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_tta_cost.py
 
 experiment: $(STAMP)
-	$(PY) experiments/domain_shift.py
+	$(PY) experiments/domain_shift.py --joint-epochs 6 --meta-pairs 32
 
 clean:
 	rm -rf $(VENV) build dist src/*.egg-info .pytest_cache .hypothesis
