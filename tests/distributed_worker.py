@@ -13,8 +13,8 @@ import sys
 import torch
 import torch.distributed as dist
 
-from helpers import surface_pair, tiny_model
-from pcr_tta import MetaAuxTrainer, TTAWrapper
+from helpers import surface_pair, tiny_wrapper
+from pcr_tta import MetaAuxTrainer
 
 
 def main(out: str) -> None:
@@ -24,7 +24,7 @@ def main(out: str) -> None:
     batch = [surface_pair(i, n=100) for i in range(4)]
     result = {}
     for phase, steps in (("joint", 1), ("meta", 2)):
-        w = TTAWrapper(tiny_model(max_points=100), aux_tasks=["reconstruction", "correspondence"], steps=1, lr=1e-3)
+        w = tiny_wrapper(100)
         tr = MetaAuxTrainer(w, inner_steps=1, inner_lr=1e-3, outer_lr=1e-3, joint_lr=1e-3)
         for _ in range(steps):
             getattr(tr, f"{phase}_step")(batch)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+from torch import nn
 
 from pcr_tta.geometry import apply_transform, random_transform
 from pcr_tta.models.reference import ReferenceConfig, ReferenceModel
@@ -21,8 +22,48 @@ def surface_pair(seed: int = 0, n: int = 200, max_angle_deg: float = 30.0, noise
     return RegistrationPair(pts[:n].contiguous(), target.contiguous(), T, {"name": f"surface-{seed}"})
 
 
+def seeded(build, seed: int = 0):
+    """``build()`` with deterministic parameter initialisation, without touching the caller's global RNG state."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        return build()
+
+
 def tiny_model(**overrides) -> ReferenceModel:
-    torch.manual_seed(0)  # parameter initialisation only; library code never seeds globally
     cfg = dict(feature_dim=8, hidden=16, k=8, max_points=200, max_correspondences=128, consistency_k=8)
     cfg.update(overrides)
-    return ReferenceModel(ReferenceConfig(**cfg))
+    return seeded(lambda: ReferenceModel(ReferenceConfig(**cfg)))
+
+
+def tiny_wrapper(max_points: int = 120):
+    """A seeded TTAWrapper around :func:`tiny_model` with two cheap tasks: equal across builds (heads included)."""
+    from pcr_tta import TTAWrapper
+
+    return seeded(
+        lambda: TTAWrapper(tiny_model(max_points=max_points), aux_tasks=["reconstruction", "correspondence"],
+                           steps=1, lr=1e-3)
+    )
+
+
+class CoordEncoder(nn.Module):
+    """Encoder whose features are the (scaled) coordinates, so NN matching is perfect on an identity pair."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.scale = nn.Parameter(torch.ones(()))
+
+    def forward(self, x):
+        return x * self.scale
+
+
+def snapshot(module: nn.Module) -> dict[str, torch.Tensor]:
+    """Cloned copy of ``module.state_dict()``."""
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def assert_bit_identical(module: nn.Module, snap: dict[str, torch.Tensor]) -> None:
+    """Every parameter and buffer of ``module`` equals the snapshot exactly."""
+    state = module.state_dict()
+    assert state.keys() == snap.keys()
+    for k, v in state.items():
+        assert torch.equal(v, snap[k]), f"{k} changed"

@@ -8,15 +8,15 @@ from pathlib import Path
 import pytest
 import torch
 
-from helpers import surface_pair, tiny_model
-from pcr_tta import MetaAuxTrainer, TTAWrapper
+from helpers import surface_pair, tiny_wrapper
+from pcr_tta import MetaAuxTrainer
 from pcr_tta.functional import InnerLoopConfig, call_method, inner_loop
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def make_trainer(**kw) -> MetaAuxTrainer:
-    w = TTAWrapper(tiny_model(max_points=120), aux_tasks=["reconstruction", "correspondence"], steps=1, lr=1e-3)
+    w = tiny_wrapper(120)
     return MetaAuxTrainer(w, **{"inner_steps": 1, "inner_lr": 1e-3, "outer_lr": 1e-3, **kw})
 
 
@@ -68,7 +68,7 @@ class TestMeta:
         gen_seed_state = tr._generator(0).initial_seed()
         tr.meta_step([pair])
 
-        w2 = TTAWrapper(tiny_model(max_points=120), aux_tasks=["reconstruction", "correspondence"], steps=1, lr=1e-3)
+        w2 = tiny_wrapper(120)
         live, bufs = dict(w2.named_parameters()), dict(w2.named_buffers())
         from pcr_tta.auxiliary import AuxContext
 

@@ -6,23 +6,11 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from helpers import assert_bit_identical, snapshot, surface_pair
 
 from pcr_tta import TTAWrapper
 from pcr_tta.auxiliary import AuxiliaryTask
 from pcr_tta.types import GroundTruthAccessError
-
-from helpers import surface_pair
-
-
-def snapshot(module: torch.nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().clone() for k, v in module.state_dict().items()}
-
-
-def assert_bit_identical(module: torch.nn.Module, snap: dict[str, torch.Tensor]) -> None:
-    state = module.state_dict()
-    assert state.keys() == snap.keys()
-    for k, v in state.items():
-        assert torch.equal(v, snap[k]), f"{k} changed"
 
 
 class NaNTask(AuxiliaryTask):

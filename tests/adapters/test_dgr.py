@@ -9,20 +9,17 @@ import sys
 import numpy as np
 import pytest
 import torch
-from torch import nn
-
+from helpers import seeded
 from pcr_tta.adapters._checkpoint import CheckpointError
 from pcr_tta.adapters.dgr import DGRAdapter, is_minkowski_module
+from torch import nn
+
 from pcr_tta.backbones.dgr import DGRConfig, DGRInlierNet, DGRModel
 from pcr_tta.geometry import apply_transform, random_transform
 
 HAS_ME = importlib.util.find_spec("MinkowskiEngine") is not None
 
 
-def seeded(build, seed=0):
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        return build()
 
 
 class PointMLP(nn.Module):

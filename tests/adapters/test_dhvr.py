@@ -7,28 +7,18 @@ import importlib.util
 import numpy as np
 import pytest
 import torch
-from torch import nn
-
+from helpers import CoordEncoder, seeded
 from pcr_tta.adapters._checkpoint import CheckpointError
 from pcr_tta.adapters.dhvr import DHVRAdapter
+from torch import nn
+
 from pcr_tta.backbones.dhvr import DHVRConfig, DHVRModel, HoughRefiner
 
 HAS_ME = importlib.util.find_spec("MinkowskiEngine") is not None
 
 
-def seeded(build, seed=0):
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        return build()
 
 
-class CoordEncoder(nn.Module):
-    def __init__(self) -> None:
-        super().__init__()
-        self.scale = nn.Parameter(torch.ones(()))
-
-    def forward(self, x):
-        return x * self.scale
 
 
 class FakeFCGFExtractor:

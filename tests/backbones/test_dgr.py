@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import CoordEncoder, seeded
 from torch import nn
 
 from pcr_tta.backbones.dgr import (
@@ -32,15 +33,6 @@ class PointMLP(nn.Module):
         return self.net(x)
 
 
-class CoordEncoder(nn.Module):
-    """Encoder whose features are the *source-frame* coordinates, so NN matching is perfect on an identity pair."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.scale = nn.Parameter(torch.ones(()))
-
-    def forward(self, x):
-        return x * self.scale
 
 
 class ConstantLogits(nn.Module):
@@ -52,11 +44,6 @@ class ConstantLogits(nn.Module):
         return self.value.expand(coords.shape[0]).to(coords.dtype)
 
 
-def seeded(build, seed=0):
-    """Build a module with deterministic parameter init without touching the caller's global RNG state."""
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        return build()
 
 
 def make_pair(n=300, seed=0, dtype=torch.float32, max_angle=30.0):

@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from helpers import CoordEncoder, seeded
 from torch import nn
 
 from pcr_tta.backbones.dhvr import (
@@ -20,24 +21,13 @@ from pcr_tta.backbones.dhvr import (
     triplet_edge_mask,
     triplet_transforms,
 )
-from pcr_tta.geometry import InsufficientPointsError, apply_transform, axis_angle_to_matrix, random_transform
+from pcr_tta.geometry import (
+    InsufficientPointsError,
+    apply_transform,
+    axis_angle_to_matrix,
+    random_transform,
+)
 from pcr_tta.metrics import rotation_error, translation_error
-
-
-def seeded(build, seed=0):
-    """Deterministic parameter init without touching the caller's global RNG state."""
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        return build()
-
-
-class CoordEncoder(nn.Module):
-    def __init__(self) -> None:
-        super().__init__()
-        self.scale = nn.Parameter(torch.ones(()))
-
-    def forward(self, x):
-        return x * self.scale
 
 
 def outlier_correspondences(k=400, outlier_ratio=0.6, seed=0, dtype=torch.float32):

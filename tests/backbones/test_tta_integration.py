@@ -16,7 +16,7 @@ import math
 
 import pytest
 import torch
-from helpers import surface_pair
+from helpers import assert_bit_identical, snapshot, surface_pair
 
 from pcr_tta import TTAWrapper
 from pcr_tta.backbones import (
@@ -66,15 +66,8 @@ def dhvr_model() -> DHVRModel:
     return DHVRModel(enc, HoughRefiner(channels=8, num_layers=1, k=6, max_bins=256), voxel_size=VOXEL, config=cfg)
 
 
-def _state_copy(module: torch.nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().clone() for k, v in module.state_dict().items()}
 
 
-def _assert_state_identical(module: torch.nn.Module, before: dict[str, torch.Tensor]) -> None:
-    after = module.state_dict()
-    assert after.keys() == before.keys()
-    for k, v in before.items():
-        assert torch.equal(after[k], v), f"{k} was modified"
 
 
 def _changed(wrapper: TTAWrapper, params: dict[str, torch.Tensor], prefix: str) -> list[str]:
@@ -101,15 +94,15 @@ class _BackboneChecks:
 
     def test_tta_adapts_a_copy_and_leaves_the_module_untouched(self, pair):
         wrapper = TTAWrapper(self.build(), aux_tasks=self.tta_tasks, steps=2, lr=LR)
-        before = _state_copy(wrapper)
+        before = snapshot(wrapper)
         for _ in range(2):
             out = wrapper(pair)
             assert out.extras["tta"].finite and out.extras["tta"].accepted
             assert out.transform.shape == (4, 4) and bool(torch.isfinite(out.transform).all())
-        _assert_state_identical(wrapper, before)
+        assert_bit_identical(wrapper, before)
         adapted = wrapper.adapt(pair).params
         assert _changed(wrapper, adapted, "model.encoder."), "the encoder did not adapt"
-        _assert_state_identical(wrapper, before)
+        assert_bit_identical(wrapper, before)
 
     def test_steps_zero_equals_plain_register(self, pair):
         wrapper = TTAWrapper(self.build(), aux_tasks=self.tta_tasks, steps=0, lr=LR)
@@ -121,7 +114,7 @@ class _BackboneChecks:
     @pytest.mark.parametrize("first_order", [False, True], ids=["second-order", "first-order"])
     def test_meta_step_updates_the_model(self, pair, first_order):
         wrapper = TTAWrapper(self.build(), aux_tasks=self.tta_tasks, steps=1, lr=LR)
-        before = _state_copy(wrapper)
+        before = snapshot(wrapper)
         trainer = MetaAuxTrainer(wrapper, inner_steps=1, inner_lr=LR, outer_lr=1e-3, first_order=first_order)
         log = trainer.meta_step([pair])
         assert math.isfinite(log["primary_loss"]) and math.isfinite(log["aux_loss"])
@@ -137,7 +130,7 @@ class _BackboneChecks:
         model = self.build()
         model.descriptor_weight = 1.0
         wrapper = TTAWrapper(model, aux_tasks=self.tta_tasks, steps=1, lr=LR)
-        before = _state_copy(wrapper)
+        before = snapshot(wrapper)
         MetaAuxTrainer(wrapper, inner_steps=1, inner_lr=LR, outer_lr=1e-3).meta_step([pair])
         moved = [k for k, v in wrapper.state_dict().items() if v.is_floating_point() and not torch.equal(v, before[k])]
         assert any(k.startswith("model.encoder.") for k in moved)
@@ -181,18 +174,18 @@ class TestDHVRModelTTA(_BackboneChecks):
 
     def test_correspondence_task_is_a_zero_gradient_not_a_crash(self, pair):
         wrapper = TTAWrapper(self.build(), aux_tasks=["correspondence"], steps=2, lr=LR, adapt="shared")
-        before = _state_copy(wrapper)
+        before = snapshot(wrapper)
         out = wrapper(pair)
         diag = out.extras["tta"]
         assert diag.finite and len(diag.losses) == 2
         # No parameter receives a gradient, so SGD leaves every adapted parameter where it was.
         assert not _changed(wrapper, wrapper.adapt(pair).params, "model.")
-        _assert_state_identical(wrapper, before)
+        assert_bit_identical(wrapper, before)
 
     def test_all_tasks_including_correspondence_still_adapt_the_encoder(self, pair):
         wrapper = TTAWrapper(self.build(), aux_tasks=ALL_TASKS, steps=2, lr=LR)
-        before = _state_copy(wrapper)
+        before = snapshot(wrapper)
         out = wrapper(pair)
         assert out.extras["tta"].finite
         assert _changed(wrapper, wrapper.adapt(pair).params, "model.encoder.")
-        _assert_state_identical(wrapper, before)
+        assert_bit_identical(wrapper, before)
