@@ -388,3 +388,24 @@ class TestCachedVoxelize:
         for c in clouds:
             cached_voxelize(c, 0.1)
         assert len(sparse._LRU.entries) == sparse.VOXELIZATION_CACHE_SIZE
+
+
+@pytest.mark.parametrize("kernel_size", [1, 3, 7])
+def test_dense_table_and_sorted_lookup_build_identical_maps(monkeypatch, kernel_size):
+    """The dense-table fast path of kernel-map construction gives exactly the pairs of the sorted-key lookup."""
+    import pcr_tta.backbones.sparse as sparse
+
+    g = torch.Generator().manual_seed(3)
+    coords = torch.unique(torch.randint(-20, 20, (600, 3), generator=g), dim=0)
+
+    def maps():
+        cache = sparse.CoordinateCache(coords)
+        return [cache.kernel_map(1, kernel_size), cache.down_map(1, 3), cache.kernel_map(2, kernel_size)]
+
+    fast = maps()
+    monkeypatch.setattr(sparse, "_DENSE_LOOKUP_CELLS", 0)
+    slow = maps()
+    for a, b in zip(fast, slow):
+        assert a.num_pairs == b.num_pairs > 0
+        for ia, ib, oa, ob in zip(a.in_index, b.in_index, a.out_index, b.out_index):
+            assert torch.equal(ia, ib) and torch.equal(oa, ob)

@@ -66,6 +66,8 @@ __all__ = [
 
 # Linear keys must fit in int64; 2**62 leaves headroom for the arithmetic on them.
 _MAX_KEY_SPACE = 2**62
+# Kernel maps over a bounding box of at most this many cells use a dense int64 row table (<= 128 MiB).
+_DENSE_LOOKUP_CELLS = 2**24
 
 #: Number of point tensors whose voxelisation (and kernel maps) :func:`cached_voxelize` keeps.
 VOXELIZATION_CACHE_SIZE = 8
@@ -84,6 +86,7 @@ class _CoordinateIndex:
             raise ValueError(
                 f"coordinate extent {self.dims} voxels is too large to hash in int64; use a larger voxel size"
             )
+        self.coords = coords
         keys = self.keys(coords)
         self.sorted_keys, self.order = torch.sort(keys)
         self.n = coords.shape[0]
@@ -209,16 +212,35 @@ class KernelMap:
 
 
 def _build_map(in_index: _CoordinateIndex, queries_base: Tensor, offsets: Tensor) -> tuple[tuple, tuple]:
-    """Pairs ``(in, out)`` where input site ``queries_base[out] + offset`` exists, for each offset."""
-    n_out = queries_base.shape[0]
-    out_rows = torch.arange(n_out, device=queries_base.device)
-    ins, outs = [], []
-    for d in offsets:
-        found = in_index.lookup(queries_base + d)
-        ok = found >= 0
-        ins.append(found[ok])
-        outs.append(out_rows[ok])
-    return tuple(ins), tuple(outs)
+    """Pairs ``(in, out)`` where input site ``queries_base[out] + offset`` exists, for each offset.
+
+    No Python loop over the ``k^3`` offsets: while the box spanned by inputs and queries is small (a 3DMatch
+    fragment at 5 cm spans ~10^5 cells) a dense row table over it makes every query one integer add and one
+    gather, ``key(c + d) = key(c) + key(d)``; otherwise all ``K * n_out`` queries go through one sorted lookup.
+    """
+    n_out, kv = queries_base.shape[0], offsets.shape[0]
+    device = queries_base.device
+    coords = in_index.coords
+    lo = torch.minimum(coords.min(0).values, queries_base.min(0).values + offsets.min(0).values)
+    hi = torch.maximum(coords.max(0).values, queries_base.max(0).values + offsets.max(0).values)
+    dims = (hi - lo + 1).tolist()
+    if math.prod(dims) <= _DENSE_LOOKUP_CELLS:
+
+        def key(c: Tensor) -> Tensor:
+            return c[:, 0] + dims[0] * (c[:, 1] + dims[1] * c[:, 2])
+
+        table = torch.full((math.prod(dims),), -1, dtype=torch.int64, device=device)
+        table[key(coords - lo)] = torch.arange(coords.shape[0], device=device)
+        # (K, n_out) keys; offsets are relative so lo is subtracted once, from the bases.
+        keys = key(offsets).unsqueeze(1) + key(queries_base - lo).unsqueeze(0)
+        found = table[keys]
+    else:
+        queries = (offsets.unsqueeze(1) + queries_base.unsqueeze(0)).reshape(-1, queries_base.shape[1])
+        found = in_index.lookup(queries).reshape(kv, n_out)  # -1 where absent
+    ok = found >= 0
+    counts = ok.sum(dim=1).tolist()
+    out_rows = torch.arange(n_out, device=device).expand(kv, n_out)
+    return tuple(found[ok].split(counts)), tuple(out_rows[ok].split(counts))
 
 
 class CoordinateCache:
