@@ -79,6 +79,11 @@ class DelegatingAdapter(RegistrationModel):
     model: RegistrationModel
 
     @property
+    def encoder_split_module(self) -> str | None:  # type: ignore[override]
+        inner = self.model.encoder_split_module
+        return None if inner is None else "model." + inner
+
+    @property
     def voxel_size(self) -> float:
         """Voxel size of the pipeline, metres."""
         return self.model.voxel_size

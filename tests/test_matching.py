@@ -51,3 +51,37 @@ class TestMatchFeatures:
             match_features(torch.zeros(3, 4), torch.zeros(3, 4), mode="best")
         with pytest.raises(ValueError, match="ratio"):
             match_features(torch.zeros(3, 4), torch.zeros(3, 4), ratio=2.0)
+
+
+def _mutual_reference(a, b):
+    """Brute force: full distance matrix, argmin both ways (first index on ties)."""
+    d = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
+    s2t = d.argmin(dim=1)
+    t2s = d.argmin(dim=0)
+    i = torch.arange(a.shape[0])
+    keep = t2s[s2t] == i
+    return i[keep], s2t[keep]
+
+
+@pytest.mark.parametrize("chunk", [7, 64, 4096])
+def test_mutual_nearest_neighbors_equals_brute_force(chunk):
+    from pcr_tta.matching import mutual_nearest_neighbors
+
+    g = torch.Generator().manual_seed(5)
+    a = torch.nn.functional.normalize(torch.randn(300, 16, generator=g, dtype=torch.float64), dim=1)
+    b = torch.nn.functional.normalize(torch.randn(250, 16, generator=g, dtype=torch.float64), dim=1)
+    i, j, dist = mutual_nearest_neighbors(a, b, chunk=chunk)
+    ri, rj = _mutual_reference(a, b)
+    assert torch.equal(i, ri) and torch.equal(j, rj) and i.numel() > 20
+    assert torch.allclose(dist, (a[i] - b[j]).norm(dim=1), atol=1e-6)
+
+
+def test_mutual_nearest_neighbors_is_one_to_one_under_ties():
+    """Identical descriptors (flat regions give them) must not give several sources the same target."""
+    from pcr_tta.matching import mutual_nearest_neighbors
+
+    a = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    b = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    i, j, _ = mutual_nearest_neighbors(a, b)
+    assert i.tolist() == [0, 2] and j.tolist() == [0, 1]
+    assert j.unique().numel() == j.numel()

@@ -222,3 +222,116 @@ class TestCUDA:
         w = TTAWrapper(model.cuda(), steps=1)
         with pytest.raises(ValueError, match="cuda"):
             w(pair)
+
+
+class QuadraticTask(AuxiliaryTask):
+    """A task with its own parameter and loss ``(w - 1)²``: SGD with ``lr > 1`` diverges geometrically."""
+
+    name = "quadratic"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(()))
+
+    def loss(self, model, source, target, ctx=None):
+        return (self.w - 1.0) ** 2 + 0.0 * model.encode(source).sum()
+
+
+class TestFallbacksAndGuards:
+    def test_adapted_solver_error_falls_back_to_the_base_prediction(self, model, pair, monkeypatch):
+        """Any failure of the adapted registration (here the solver) answers with the unadapted model."""
+        w = TTAWrapper(model, aux_tasks=["reconstruction"], steps=1, lr=1e-2)
+        base = w.register(pair)
+        original = type(model).procrustes
+        reference = {n: p.detach().clone() for n, p in model.encoder.named_parameters()}
+
+        def failing(self, *args, **kwargs):
+            adapted = any(not torch.equal(p, reference[n]) for n, p in self.encoder.named_parameters())
+            if adapted:
+                raise torch.linalg.LinAlgError("linalg.svd: the algorithm failed to converge")
+            return original(self, *args, **kwargs)
+
+        monkeypatch.setattr(type(model), "procrustes", failing)
+        out = w(pair)
+        diag = out.extras["tta"]
+        assert not diag.accepted and "LinAlgError" in diag.fallback_reason
+        assert torch.equal(out.transform, base.transform)
+
+    def test_divergence_guard(self, model, pair):
+        w = TTAWrapper(model, aux_tasks=[QuadraticTask()], steps=5, lr=10.0, adapt="auxiliary")
+        diag = w(pair).extras["tta"]
+        assert diag.finite and not diag.accepted and "diverged" in diag.fallback_reason
+        off = TTAWrapper(model, aux_tasks=[QuadraticTask()], steps=5, lr=10.0, adapt="auxiliary",
+                         divergence_ratio=None)
+        assert off(pair).extras["tta"].accepted
+
+    def test_overflowing_parameters_are_non_finite(self, model, pair):
+        w = TTAWrapper(model, aux_tasks=[QuadraticTask()], steps=40, lr=1e4, adapt="auxiliary", divergence_ratio=None)
+        diag = w(pair).extras["tta"]
+        assert not diag.finite and not diag.accepted
+
+    def test_loss_decreased_compares_the_same_draws(self, model, pair):
+        """With lr = 0 nothing changes, so the rule must reject every pair (it used to accept some by chance)."""
+        for seed in range(6):
+            w = TTAWrapper(model, steps=2, lr=0.0, accept="loss_decreased", seed=seed, resample="step")
+            diag = w(pair).extras["tta"]
+            assert diag.losses[-1] == diag.losses[0]
+            assert not diag.accepted and diag.fallback_reason == "auxiliary loss did not decrease"
+
+
+class TestDtypeDeviceAndModes:
+    def test_float64_model_adapts_with_tasks_built_by_name(self, model, pair):
+        w = TTAWrapper(model.double(), steps=2, lr=1e-3)
+        out = w(pair.source.double(), pair.target.double())
+        diag = out.extras["tta"]
+        assert diag.accepted and len(diag.losses) == 2 and out.transform.dtype == torch.float64
+        assert all(p.dtype == torch.float64 for p in w.parameters())
+
+    def test_adapts_under_inference_mode(self, model, pair):
+        """``torch.inference_mode()`` must not silently turn TTA into a no-op."""
+        w = TTAWrapper(model, aux_tasks=["reconstruction"], steps=2, lr=1e-2)
+        outside = w(pair)
+        with torch.inference_mode():
+            inside = w(pair.source, pair.target)
+        assert inside.extras["tta"].losses == outside.extras["tta"].losses
+        assert torch.equal(inside.transform, outside.transform)
+        adapted = w.adapt(pair).params
+        assert any(not torch.equal(adapted[n], p) for n, p in w.named_parameters() if n in adapted)
+
+
+class TestNamesAreChecked:
+    def test_misspelt_param_name_in_register(self, model, pair):
+        w = TTAWrapper(model, steps=0)
+        name = next(n for n, _ in w.named_parameters())
+        with pytest.raises(KeyError, match="did you mean"):
+            w.register(pair, params={name[:-1] + "x": torch.zeros(1)})
+        with pytest.raises(ValueError, match="is \\(1,\\)"):
+            w.register(pair, params={name: torch.zeros(1)})
+
+    def test_misspelt_task_option(self, model):
+        with pytest.raises(TypeError, match="max_translaton"):
+            TTAWrapper(model, aux_tasks=["correspondence"], task_options={"correspondence": {"max_translaton": 0.3}})
+
+    @pytest.mark.parametrize("weights, message", [({"reconstruction": 1.0, "rotation": 1.0}, "unknown"),
+                                                  ({"reconstruction": float("nan")}, "finite"),
+                                                  ({"reconstruction": -1.0}, ">= 0")])
+    def test_bad_task_weights(self, model, weights, message):
+        with pytest.raises(ValueError, match=message):
+            TTAWrapper(model, aux_tasks=["reconstruction"], task_weights=weights)
+
+    @pytest.mark.parametrize("kwargs, error, message", [
+        ({"aux_tasks": "byol"}, TypeError, "aux_tasks=\\['byol'\\]"),
+        ({"adapt": 123}, TypeError, "adapt"),
+        ({"resample": "never"}, ValueError, "resample"),
+        ({"divergence_ratio": 0.5}, ValueError, "divergence_ratio"),
+        ({"seed": 1.5}, TypeError, "seed"),
+        ({"reuse_encodings": "yes"}, TypeError, "reuse_encodings"),
+    ])
+    def test_bad_arguments_name_the_argument(self, model, kwargs, error, message):
+        with pytest.raises(error, match=message):
+            TTAWrapper(model, **kwargs)
+
+    def test_non_generator(self, model, pair):
+        w = TTAWrapper(model, steps=1)
+        with pytest.raises(TypeError, match="torch.Generator"):
+            w(pair, generator=42)

@@ -107,8 +107,11 @@ class InnerLoopResult:
         losses: total auxiliary loss before each step, plus the loss of the final parameters when
             ``evaluate_final`` was requested (length ``steps`` or ``steps + 1``).
         task_losses: per-task losses before each step (same length as ``losses`` minus the final entry).
-        finite: ``False`` when a non-finite loss stopped the loop early (``params`` are then the last finite ones).
+        finite: ``False`` when a non-finite loss, gradient or updated parameter stopped the loop early
+            (``params`` are then the last finite ones).
         seconds: wall time of the loop.
+        phases: seconds spent in ``"loss"`` (evaluating ``loss_fn``), ``"grad"`` (``autograd.grad``) and
+            ``"update"`` (the optimizer arithmetic).
     """
 
     params: dict[str, Tensor]
@@ -116,6 +119,7 @@ class InnerLoopResult:
     task_losses: list[dict[str, float]] = field(default_factory=list)
     finite: bool = True
     seconds: float = 0.0
+    phases: dict[str, float] = field(default_factory=lambda: {"loss": 0.0, "grad": 0.0, "update": 0.0})
 
 
 LossFn = Callable[[Mapping[str, Tensor]], "tuple[Tensor, dict[str, Tensor]]"]
@@ -148,9 +152,13 @@ def inner_loop(
     result = InnerLoopResult(params=current)
     m = {n: torch.zeros_like(p) for n, p in current.items()} if config.optimizer == "adam" else {}
     v = {n: torch.zeros_like(p) for n, p in current.items()} if config.optimizer == "adam" else {}
+    phases = result.phases
     for step in range(config.steps):
+        tick = time.perf_counter()
         loss, per_task = loss_fn(current)
         value = float(loss.detach())
+        phases["loss"] += time.perf_counter() - tick
+        tick = time.perf_counter()
         result.losses.append(value)
         result.task_losses.append({k: float(t.detach()) for k, t in per_task.items()})
         if not math.isfinite(value):
@@ -166,6 +174,8 @@ def inner_loop(
         else:  # no task loss depends on the adapted parameters (e.g. a non-differentiable rejector)
             grads = [None] * len(names)
         grads = [torch.zeros_like(current[n]) if g is None else g for n, g in zip(names, grads)]
+        phases["grad"] += time.perf_counter() - tick
+        tick = time.perf_counter()
         if not all(bool(torch.isfinite(g).all()) for g in grads):
             result.finite = False
             break
@@ -188,8 +198,14 @@ def inner_loop(
                 # derivative, which turns second-order meta-gradients into NaN. The forward value is unchanged
                 # to ~1e-14.
                 updated[n] = p - config.lr * m_hat / (torch.sqrt(v_hat + 1e-30) + config.adam_eps)
+        # A huge step can overflow parameters even when the gradient was finite.
+        if not all(bool(torch.isfinite(p.detach()).all()) for p in updated.values()):
+            result.finite = False
+            phases["update"] += time.perf_counter() - tick
+            break
         current = updated
         result.params = current
+        phases["update"] += time.perf_counter() - tick
     if evaluate_final and result.finite:
         with torch.no_grad() if not config.create_graph else contextlib.nullcontext():
             loss, _ = loss_fn(current)

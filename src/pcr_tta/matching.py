@@ -10,7 +10,7 @@ from torch import Tensor
 from ._checks import check_shape
 from .geometry import pairwise_distances
 
-__all__ = ["nearest_neighbors", "match_features", "MatchMode"]
+__all__ = ["nearest_neighbors", "mutual_nearest_neighbors", "match_features", "MatchMode"]
 
 MatchMode = Literal["mutual", "nn", "bidirectional"]
 
@@ -41,6 +41,46 @@ def nearest_neighbors(
 
 
 @torch.no_grad()
+def mutual_nearest_neighbors(a: Tensor, b: Tensor, *, chunk: int = 2048) -> tuple[Tensor, Tensor, Tensor]:
+    """Pairs ``(i, j)`` of rows of ``a`` ``(N, C)`` and ``b`` ``(M, C)`` that are each other's nearest neighbour.
+
+    One pass over the ``(N, M)`` scores instead of two nearest-neighbour searches: with
+    ``d²(i, j) = |a_i|² + |b_j|² − 2 a_i·b_j``, per chunk of ``a`` rows one matrix product gives ``a_i·b_j``; the row
+    maxima (with indices) of ``a_i·b_j − |b_j|²/2`` are the ``a → b`` neighbours, and only the column maxima *values*
+    of ``a_i·b_j − |a_i|²/2`` are needed to tell whether ``i`` is also ``j``'s nearest (a value reduction is several
+    times cheaper than an index reduction across rows). Ties keep the smallest ``i`` for each ``j``, as an
+    index-based search would. Precision is that of the matrix-product form: right for descriptors (unit norm, near
+    the origin), not for coordinates far from the origin (use :func:`nearest_neighbors` there).
+
+    Returns:
+        ``(src_index (K,), tgt_index (K,), distance (K,))``, sorted by ``src_index``.
+    """
+    m = b.shape[0]
+    a2, b2 = (a * a).sum(1), (b * b).sum(1)
+    neg_half_b2 = (-0.5 * b2).unsqueeze(0)  # (1, M)
+    rows, cols, own, vals = [], [], [], []
+    col_best = a.new_full((m,), float("-inf"))
+    for start in range(0, a.shape[0], chunk):
+        score = torch.addmm(neg_half_b2, a[start : start + chunk], b.T)  # (c, M): a·b − |b|²/2
+        v, j = score.max(dim=1)
+        score.sub_(neg_half_b2).sub_(0.5 * a2[start : start + chunk].unsqueeze(1))  # a·b − |a|²/2
+        col_best = torch.maximum(col_best, score.amax(dim=0))
+        rows.append(torch.arange(start, start + score.shape[0], device=a.device))
+        cols.append(j)
+        own.append(score.gather(1, j.unsqueeze(1)).squeeze(1))  # the column score of each row's own match
+        vals.append(v)
+    i, j, own_score, v = torch.cat(rows), torch.cat(cols), torch.cat(own), torch.cat(vals)
+    keep = own_score >= col_best[j]  # the very same float, so equality is exact for the column's best row
+    i, j, v = i[keep], j[keep], v[keep]
+    if i.numel():
+        first = torch.full((m,), a.shape[0], dtype=torch.long, device=a.device).scatter_reduce(0, j, i, reduce="amin")
+        unique = first[j] == i
+        i, j, v = i[unique], j[unique], v[unique]
+    dist = (a2[i] - 2.0 * v).clamp_min(0.0).sqrt()
+    return i, j, dist
+
+
+@torch.no_grad()
 def match_features(
     src_feats: Tensor,
     tgt_feats: Tensor,
@@ -68,25 +108,25 @@ def match_features(
     device = src_feats.device
     if src_feats.shape[0] == 0 or tgt_feats.shape[0] == 0:
         return torch.zeros(0, 2, dtype=torch.long, device=device)
-    s2t, d_s2t = nearest_neighbors(src_feats, tgt_feats, chunk=chunk, exact=False)
+    if mode not in ("mutual", "nn", "bidirectional"):
+        raise ValueError(f"mode must be 'mutual', 'nn' or 'bidirectional', got {mode!r}")
     src_idx = torch.arange(src_feats.shape[0], device=device)
     if mode == "nn":
+        s2t, d_s2t = nearest_neighbors(src_feats, tgt_feats, chunk=chunk, exact=False)
         corr, dist = torch.stack([src_idx, s2t], dim=1), d_s2t
-    elif mode in ("mutual", "bidirectional"):
-        t2s, d_t2s = nearest_neighbors(tgt_feats, src_feats, chunk=chunk, exact=False)
-        if mode == "mutual":
-            keep = t2s[s2t] == src_idx
-            corr, dist = torch.stack([src_idx[keep], s2t[keep]], dim=1), d_s2t[keep]
-        else:
-            tgt_idx = torch.arange(tgt_feats.shape[0], device=device)
-            corr = torch.cat([torch.stack([src_idx, s2t], 1), torch.stack([t2s, tgt_idx], 1)])
-            dist = torch.cat([d_s2t, d_t2s])
-            corr, inverse = torch.unique(corr, dim=0, return_inverse=True)
-            dist = torch.full((corr.shape[0],), float("inf"), device=device, dtype=dist.dtype).scatter_reduce(
-                0, inverse, dist, reduce="amin"
-            )
+    elif mode == "mutual":
+        i, j, dist = mutual_nearest_neighbors(src_feats, tgt_feats, chunk=min(chunk, 2048))
+        corr = torch.stack([i, j], dim=1)
     else:
-        raise ValueError(f"mode must be 'mutual', 'nn' or 'bidirectional', got {mode!r}")
+        s2t, d_s2t = nearest_neighbors(src_feats, tgt_feats, chunk=chunk, exact=False)
+        t2s, d_t2s = nearest_neighbors(tgt_feats, src_feats, chunk=chunk, exact=False)
+        tgt_idx = torch.arange(tgt_feats.shape[0], device=device)
+        corr = torch.cat([torch.stack([src_idx, s2t], 1), torch.stack([t2s, tgt_idx], 1)])
+        dist = torch.cat([d_s2t, d_t2s])
+        corr, inverse = torch.unique(corr, dim=0, return_inverse=True)
+        dist = torch.full((corr.shape[0],), float("inf"), device=device, dtype=dist.dtype).scatter_reduce(
+            0, inverse, dist, reduce="amin"
+        )
     if ratio is not None:
         if not 0 < ratio <= 1:
             raise ValueError(f"ratio must be in (0, 1], got {ratio}")

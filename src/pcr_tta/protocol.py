@@ -20,7 +20,7 @@ Auxiliary heads live in the auxiliary tasks, not in the model (group ``"auxiliar
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import Any, ClassVar, Literal
 
 import torch
 import torch.nn.functional as F
@@ -31,7 +31,10 @@ from .geometry import InsufficientPointsError, apply_transform, rotation_error_r
 from .matching import MatchMode, match_features
 from .types import RegistrationResult
 
-__all__ = ["RegistrationModel", "inlier_labels"]
+__all__ = ["RegistrationModel", "inlier_labels", "EncodeLevel"]
+
+#: Where an encoder pass can be split (see :meth:`RegistrationModel.encode_prefix`).
+EncodeLevel = Literal["geometry", "tail"]
 
 
 def inlier_labels(src_pts: Tensor, tgt_pts: Tensor, corr: Tensor, T_target_source: Tensor, threshold: float) -> Tensor:
@@ -74,6 +77,61 @@ class RegistrationModel(nn.Module):
     def encode(self, points: Tensor) -> Tensor:
         """Per-point features: ``(N, 3)`` float, metres -> ``(N, C)``; row ``i`` describes ``points[i]``."""
         raise NotImplementedError(f"{type(self).__name__} must implement encode(points) -> (N, C) features")
+
+    # ------------------------------------------------------------------------------- encoder split (optional)
+    # Test-time adaptation runs the encoder on the same clouds at every step. These hooks let it compute the part
+    # of a pass that cannot change across steps once per call. The contract is exact:
+    # ``encode_suffix(encode_prefix(p, level), level)`` equals ``encode(p)`` bit for bit.
+
+    #: Name of the child module (dotted) whose ``encode_prefix`` / ``encode_suffix`` / ``tail_parameters``
+    #: implement :meth:`encode` split in two, or ``None``. Set it only where ``encode(p)`` is exactly
+    #: ``<module>(p)`` (e.g. :class:`~pcr_tta.backbones.FCGFEncoder`); the split is used when the module has them.
+    encoder_split_module: ClassVar[str | None] = None
+
+    def _split_encoder(self) -> tuple[str, nn.Module] | None:
+        name = self.encoder_split_module
+        if name is None:
+            return None
+        module = self.get_submodule(name)
+        if all(callable(getattr(module, a, None)) for a in ("encode_prefix", "encode_suffix", "tail_parameters")):
+            return name, module
+        return None
+
+    def encoder_tail(self) -> list[str]:
+        """Names (as in :meth:`named_parameters`) of the parameters used after the ``"tail"`` split point.
+
+        The prefix before it depends only on the other parameters, so when only these (and non-encoder
+        parameters) adapt, the prefix is computed once per cloud. ``[]``: the encoder has no tail split.
+        """
+        split = self._split_encoder()
+        if split is None:
+            return []
+        name, module = split
+        return [f"{name}.{n}" for n in module.tail_parameters()]
+
+    def encode_prefix(self, points: Tensor, level: EncodeLevel) -> Any:
+        """The part of :meth:`encode` before the split point ``level``:
+
+        * ``"geometry"``: parameter-free work on the coordinates (voxelisation and kernel maps, k-NN graphs).
+          Without a split encoder: the points themselves.
+        * ``"tail"``: everything before the :meth:`encoder_tail` parameters (``NotImplementedError`` when
+          :meth:`encoder_tail` is empty).
+        """
+        split = self._split_encoder()
+        if split is not None:
+            return split[1].encode_prefix(points, level)
+        if level == "geometry":
+            return points
+        raise NotImplementedError(f"{type(self).__name__} has no encoder tail split")
+
+    def encode_suffix(self, state: Any, level: EncodeLevel) -> Tensor:
+        """Finish an encoder pass from :meth:`encode_prefix`'s ``state``: ``(N, C)`` features of its points."""
+        split = self._split_encoder()
+        if split is not None:
+            return split[1].encode_suffix(state, level)
+        if level == "geometry":
+            return self.encode(state)
+        raise NotImplementedError(f"{type(self).__name__} has no encoder tail split")
 
     def match(self, src_feats: Tensor, tgt_feats: Tensor) -> Tensor:
         """Correspondences ``(K, 2)`` int64 ``(source_index, target_index)`` from ``(N, C)`` / ``(M, C)`` features."""

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import contextlib
+import difflib
 import fnmatch
+import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator, Literal, Mapping, Sequence, Union
+from typing import Any, Callable, Iterable, Iterator, Literal, Mapping, Sequence, Union
 
 import numpy as np
 import torch
@@ -15,15 +17,23 @@ from torch.nn.modules.batchnorm import _NormBase
 
 from ._checks import as_points_tensor, check_same_device_dtype
 from .auxiliary import AuxContext, AuxiliaryTask, LossBalancer, build_task
-from .functional import InnerLoopConfig, InnerLoopResult, call_method, inner_loop
-from .geometry import InsufficientPointsError
+from .auxiliary.base import subsample_indices
+from .auxiliary.encodings import EncodingCache, cache_level
+from .functional import InnerLoopConfig, call_method, inner_loop
 from .protocol import RegistrationModel
 from .types import RegistrationPair, RegistrationResult
 
-__all__ = ["TTAWrapper", "TTADiagnostics", "Adaptation", "DEFAULT_AUX_TASKS", "NormPolicy", "AcceptRule"]
+__all__ = [
+    "TTAWrapper", "TTADiagnostics", "Adaptation", "DEFAULT_AUX_TASKS", "DEFAULT_ADAPT", "NormPolicy", "AcceptRule",
+    "Resample",
+]
 
 DEFAULT_AUX_TASKS = ("reconstruction", "byol", "correspondence")
+#: Parameters adapted by default.
+DEFAULT_ADAPT = ("shared", "primary", "auxiliary")
 NormPolicy = Literal["frozen", "batch"]
+Resample = Literal["call", "step"]
+_NORM_LAYERS = (_NormBase, nn.LayerNorm, nn.GroupNorm)
 AcceptFn = Callable[[RegistrationResult, RegistrationResult, "TTADiagnostics"], bool]
 AcceptRule = Union[None, Literal["loss_decreased", "inlier_ratio"], AcceptFn]
 PointsLike = Union[Tensor, np.ndarray]
@@ -35,13 +45,18 @@ class TTADiagnostics:
 
     Attributes:
         steps: gradient steps requested.
-        losses: total auxiliary loss before each step; with an acceptance rule also the loss after the last step.
+        losses: total auxiliary loss before each step; with ``accept="loss_decreased"`` also the loss after the
+            last step, evaluated on the same random draws as the first entry.
         task_losses: per-task losses before each step.
-        finite: ``False`` if a loss or gradient became NaN/inf (the unadapted prediction is then returned).
+        finite: ``False`` if a loss, gradient or parameter became NaN/inf (the unadapted prediction is then used).
         accepted: whether the adapted prediction was used (``False``: fell back to the unadapted one).
         fallback_reason: why it fell back, or ``None``.
-        adapt_seconds: time spent in the inner loop.
+        adapt_seconds: time spent adapting (preprocessing, plans and the inner loop).
         total_seconds: time of the whole call (adaptation + registration).
+        cache_level: how much encoder work was reused across steps (see :mod:`pcr_tta.auxiliary.encodings`).
+        phases: seconds per phase of the call: ``preprocess``, ``plans`` (random draws and everything that does
+            not depend on the adapted parameters), ``loss`` / ``grad`` / ``update`` (summed over the steps),
+            ``final_loss``, ``register`` (with the adapted parameters), ``register_base`` (without).
     """
 
     steps: int
@@ -52,6 +67,8 @@ class TTADiagnostics:
     fallback_reason: str | None = None
     adapt_seconds: float = 0.0
     total_seconds: float = 0.0
+    cache_level: str = "none"
+    phases: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -73,30 +90,49 @@ class TTAWrapper(nn.Module):
     model's parameters and buffers are never modified (bit-identical after any number of calls); nothing is
     deep-copied per call.
 
+    Cost (see ``docs/tta-cost.md``): the random draws of the tasks are made once per call (``resample="call"``)
+    and whatever the adapted parameters cannot change is computed once per cloud and reused by every step
+    (voxelisation and kernel maps; with the encoder frozen its whole output; with only the encoder's tail
+    adapting, the trunk before it). ``diagnostics.phases`` says where the time went.
+
     Args:
         model: any :class:`~pcr_tta.RegistrationModel` (must expose ``feature_dim`` for tasks built by name).
-        aux_tasks: task names (``"reconstruction"``, ``"byol"``, ``"correspondence"``) and/or
-            :class:`~pcr_tta.auxiliary.AuxiliaryTask` instances.
+        aux_tasks: a sequence of task names (``"reconstruction"``, ``"byol"``, ``"correspondence"``) and/or
+            :class:`~pcr_tta.auxiliary.AuxiliaryTask` instances. Tasks built by name follow the model's dtype and
+            device.
         steps: adaptation steps per pair (paper: 5). ``0`` reproduces the base model exactly.
         lr: step size α (paper: 2.5e-5).
         optimizer: ``"sgd"`` or ``"adam"`` (functional; state is fresh for every pair).
-        adapt: which parameters adapt — group names (``"shared"`` = encoder, ``"primary"`` = rejection/solver,
-            ``"auxiliary"`` = task heads, ``"all"``), glob patterns over parameter names (``"model.encoder.*"``),
-            or a predicate ``name -> bool``. The balancer's ``c`` are always frozen at test time.
+        adapt: which parameters adapt — group names, glob patterns over parameter names (``"model.encoder.*"``),
+            or a predicate ``name -> bool``. Groups: ``"shared"`` (the encoder), ``"encoder_tail"`` (the encoder's
+            last layers after its split point, e.g. FCGF's 1x1 output convolutions), ``"norm"`` (affine
+            parameters of the model's normalisation layers, TENT-style), ``"primary"`` (rejection/solver),
+            ``"auxiliary"`` (task heads), ``"all"``. The balancer's ``c`` are always frozen at test time.
         norm: normalisation-layer policy during adaptation and registration. ``"frozen"`` (default): the whole
             model runs in eval mode, BatchNorm uses its running statistics (one pair is the batch, so batch
             statistics would be those of a single cloud). ``"batch"``: BatchNorm/InstanceNorm layers normalise with
             the current cloud's statistics; running statistics are written only into per-call buffer copies.
             GroupNorm/LayerNorm behave the same under both.
         accept: optional acceptance rule deciding whether the adapted prediction replaces the unadapted one:
-            ``"loss_decreased"`` (auxiliary loss after adaptation below the initial one), ``"inlier_ratio"`` (the
-            adapted rejector does not call fewer correspondences inliers), or a callable
-            ``(base_result, adapted_result, diagnostics) -> bool``. Non-finite losses always fall back.
+            ``"loss_decreased"`` (auxiliary loss after adaptation below the initial one, both on the same random
+            draws), ``"inlier_ratio"`` (the adapted rejector does not call fewer correspondences inliers), or a
+            callable ``(base_result, adapted_result, diagnostics) -> bool``. Non-finite losses, a diverging loss
+            and a failing adapted registration always fall back.
         task_weights: fixed weights per task name instead of the learnable ``softmax(1/(2c²))`` balancing.
         task_options: keyword arguments per task name for tasks built by name,
-            e.g. ``{"correspondence": {"max_translation": 0.3}}``.
+            e.g. ``{"correspondence": {"max_translation": 0.3}}`` (unknown names are errors).
         seed: seed of the per-call ``torch.Generator`` used when no generator is passed (calls are repeatable).
         grad_clip: optional max gradient norm per adaptation step.
+        resample: when the tasks make their random draws (views, subsets, motions): ``"call"`` (default) once per
+            call, so every step descends the same objective and its view-dependent work is reused; ``"step"``
+            anew before every step (stochastic steps, the behaviour before 0.2).
+        aux_points: if set, the auxiliary tasks see a seeded random subset of at most this many points of each
+            preprocessed cloud (registration still uses all of them). Cheaper, but it changes the maths: the
+            tasks' losses are those of sparser clouds (for voxel encoders, a sparser occupancy).
+        reuse_encodings: reuse parameter-independent encoder work across steps (exact; ``False`` recomputes
+            everything, for debugging and for the benchmarks' equivalence checks).
+        divergence_ratio: fall back to the unadapted prediction when a step's auxiliary loss exceeds this multiple
+            of the initial one (``None``: no guard).
 
     Note:
         A call temporarily switches module train/eval flags and restores them afterwards, so one wrapper must not
@@ -111,13 +147,17 @@ class TTAWrapper(nn.Module):
         steps: int = 5,
         lr: float = 2.5e-5,
         optimizer: Literal["sgd", "adam"] = "sgd",
-        adapt: str | Sequence[str] | Callable[[str], bool] = ("shared", "primary", "auxiliary"),
+        adapt: str | Sequence[str] | Callable[[str], bool] = DEFAULT_ADAPT,
         norm: NormPolicy = "frozen",
         accept: AcceptRule = None,
         task_weights: Mapping[str, float] | None = None,
         task_options: Mapping[str, Mapping[str, Any]] | None = None,
         seed: int = 0,
         grad_clip: float | None = None,
+        resample: Resample = "call",
+        aux_points: int | None = None,
+        reuse_encodings: bool = True,
+        divergence_ratio: float | None = 1e3,
     ) -> None:
         super().__init__()
         if not isinstance(model, RegistrationModel):
@@ -128,35 +168,73 @@ class TTAWrapper(nn.Module):
             raise ValueError(f"norm must be 'frozen' or 'batch', got {norm!r}")
         if not (accept is None or callable(accept) or accept in ("loss_decreased", "inlier_ratio")):
             raise ValueError(f"accept must be None, 'loss_decreased', 'inlier_ratio' or a callable, got {accept!r}")
+        if resample not in ("call", "step"):
+            raise ValueError(f"resample must be 'call' or 'step', got {resample!r}")
+        if aux_points is not None and (isinstance(aux_points, bool) or not isinstance(aux_points, int) or aux_points < 3):
+            raise ValueError(f"aux_points must be None or an integer >= 3, got {aux_points!r}")
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise TypeError(f"seed must be an int, got {type(seed).__name__}")
+        if divergence_ratio is not None and not (
+            isinstance(divergence_ratio, (int, float)) and math.isfinite(divergence_ratio) and divergence_ratio > 1
+        ):
+            raise ValueError(f"divergence_ratio must be None or a finite number > 1, got {divergence_ratio!r}")
+        if not isinstance(reuse_encodings, bool):
+            raise TypeError(f"reuse_encodings must be a bool, got {type(reuse_encodings).__name__}")
+        if isinstance(aux_tasks, (str, AuxiliaryTask)) or not isinstance(aux_tasks, Iterable):
+            raise TypeError(
+                f"aux_tasks must be a sequence of task names or AuxiliaryTask instances, got {aux_tasks!r} "
+                f"(for one task write aux_tasks=[{aux_tasks!r}])"
+            )
         self.model = model
         self.aux_tasks = nn.ModuleDict()
         options = dict(task_options or {})
+        ref = next(model.parameters(), None)
         for task in aux_tasks:
             if isinstance(task, str):
-                if not hasattr(model, "feature_dim"):
-                    raise ValueError(f"building task {task!r} by name needs model.feature_dim (encoder channels)")
-                task = build_task(task, feature_dim=int(model.feature_dim), **options.pop(task, {}))
+                if task in self.aux_tasks:
+                    raise ValueError(f"auxiliary task {task!r} given twice")
+                feature_dim = getattr(model, "feature_dim", None)
+                task = build_task(task, feature_dim=None if feature_dim is None else int(feature_dim),
+                                  **dict(options.pop(task, {})))
+                if ref is not None and ref.is_floating_point():  # built here, so it follows the model
+                    task.to(device=ref.device, dtype=ref.dtype)
             elif not isinstance(task, AuxiliaryTask):
                 raise TypeError(f"aux_tasks entries must be names or AuxiliaryTask instances, got {type(task).__name__}")
             if task.name in self.aux_tasks:
                 raise ValueError(f"auxiliary task {task.name!r} given twice")
             self.aux_tasks[task.name] = task
         if options:
-            raise ValueError(f"task_options given for tasks not built by name: {sorted(options)}")
+            raise ValueError(
+                f"task_options given for tasks not built by name: {sorted(options)}; tasks are {list(self.aux_tasks)}"
+            )
         self.balancer = LossBalancer(list(self.aux_tasks), task_weights)
+        if ref is not None and ref.is_floating_point():
+            self.balancer.to(device=ref.device, dtype=ref.dtype)
         self.config = InnerLoopConfig(steps=steps, lr=lr, optimizer=optimizer, grad_clip=grad_clip)
         self.norm = norm
         self.accept = accept
         self.seed = seed
+        self.resample = resample
+        self.aux_points = aux_points
+        self.reuse_encodings = reuse_encodings
+        self.divergence_ratio = divergence_ratio
         self.adapt_names = self._resolve(adapt)
 
     # ------------------------------------------------------------------------------------ parameter groups
     def parameter_groups(self) -> dict[str, list[str]]:
-        """Parameter names (as in :meth:`named_parameters`) of the groups ``shared``, ``primary``, ``auxiliary``,
-        ``balancer``."""
+        """Parameter names (as in :meth:`named_parameters`) of the groups ``shared``, ``encoder_tail``, ``norm``,
+        ``primary``, ``auxiliary``, ``balancer``."""
         model_groups = self.model.parameter_groups()
+        norm_params = [
+            f"model.{mod_name}.{p_name}" if mod_name else f"model.{p_name}"
+            for mod_name, mod in self.model.named_modules()
+            if isinstance(mod, _NORM_LAYERS)
+            for p_name, _ in mod.named_parameters(recurse=False)
+        ]
         return {
             "shared": ["model." + n for n in model_groups["shared"]],
+            "encoder_tail": ["model." + n for n in self.model.encoder_tail()],
+            "norm": norm_params,
             "primary": ["model." + n for n in model_groups["primary"]],
             "auxiliary": ["aux_tasks." + n for n, _ in self.aux_tasks.named_parameters()],
             "balancer": ["balancer." + n for n, _ in self.balancer.named_parameters()],
@@ -166,10 +244,10 @@ class TTAWrapper(nn.Module):
         groups = self.parameter_groups()
         groups["all"] = groups["shared"] + groups["primary"] + groups["auxiliary"]
         names = [n for n, p in self.named_parameters() if p.requires_grad and not n.startswith("balancer.")]
+        selectors = [adapt] if isinstance(adapt, str) else list(adapt) if isinstance(adapt, Iterable) else None
         if callable(adapt):
             chosen = {n for n in names if adapt(n)}
-        else:
-            selectors = [adapt] if isinstance(adapt, str) else list(adapt)
+        elif selectors is not None and all(isinstance(a, str) for a in selectors):
             chosen = set()
             for sel in selectors:
                 if sel in groups:
@@ -182,16 +260,57 @@ class TTAWrapper(nn.Module):
                             f"names look like {names[:3]}"
                         )
                     chosen.update(hits)
+        else:
+            raise TypeError(
+                f"adapt must be a group name, a glob pattern, a sequence of them or a predicate, got {adapt!r}"
+            )
         chosen &= set(names)
         if not chosen and self.config.steps > 0:
-            raise ValueError("no trainable parameter selected for adaptation")
+            raise ValueError(f"no trainable parameter selected for adaptation by adapt={adapt!r}")
         return [n for n in names if n in chosen]
 
     # ------------------------------------------------------------------------------------------ internals
     def aux_objective(self, source: Tensor, target: Tensor, ctx: AuxContext) -> tuple[Tensor, dict[str, Tensor]]:
         """Balanced auxiliary loss on preprocessed clouds: ``(L_aux, {task: ℓ_task})``. Never sees ground truth."""
-        per_task = {name: task.loss(self.model, source, target, ctx) for name, task in self.aux_tasks.items()}
+        return self.aux_objective_from_plans(self.aux_plans(source, target, ctx), ctx)
+
+    def aux_plans(self, source: Tensor, target: Tensor, ctx: AuxContext) -> dict[str, Any]:
+        """Every task's :meth:`~pcr_tta.auxiliary.AuxiliaryTask.prepare` (its random draws), in task order."""
+        with torch.no_grad():
+            return {name: task.prepare(self.model, source, target, ctx) for name, task in self.aux_tasks.items()}
+
+    def aux_objective_from_plans(
+        self, plans: Mapping[str, Any], ctx: AuxContext
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """``(L_aux, {task: ℓ_task})`` for the plans of :meth:`aux_plans`, with the current parameters."""
+        per_task = {name: task.loss_from_plan(self.model, plans[name], ctx) for name, task in self.aux_tasks.items()}
         return self.balancer(per_task), per_task
+
+    def aux_loss_fn(
+        self,
+        source: Tensor,
+        target: Tensor,
+        ctx: AuxContext,
+        state: Mapping[str, Tensor],
+        *,
+        resample: Resample | None = None,
+    ) -> Callable[[Mapping[str, Tensor]], tuple[Tensor, dict[str, Tensor]]]:
+        """The inner-loop objective ``params -> (L_aux, per_task)`` on preprocessed clouds, used by test-time
+        adaptation and by :class:`~pcr_tta.MetaAuxTrainer`'s inner loop alike.
+
+        With ``resample="call"`` the plans are drawn here, once; with ``"step"`` at every evaluation. ``state`` is
+        the functional state the adapted ``params`` override (``functional_state()`` at test time, the live
+        parameters during meta-training).
+        """
+        resample = resample or self.resample
+        plans = call_method(self, state, "aux_plans", source, target, ctx) if resample == "call" else None
+
+        def loss_fn(params: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+            full = {**state, **params}
+            current = plans if plans is not None else call_method(self, full, "aux_plans", source, target, ctx)
+            return call_method(self, full, "aux_objective_from_plans", current, ctx)
+
+        return loss_fn
 
     def primary_objective(
         self, source: Tensor, target: Tensor, T_target_source: Tensor
@@ -218,6 +337,13 @@ class TTAWrapper(nn.Module):
     def module_prefixes(self) -> dict[int, str]:
         """``id(module) -> "prefix."`` for every submodule (lets tasks find reference tensors of their modules)."""
         return {id(m): (n + "." if n else "") for n, m in self.named_modules()}
+
+    def encoding_cache(self, adapted: Sequence[str] | None = None, *, keep_graph: bool = False) -> EncodingCache:
+        """A fresh per-call :class:`~pcr_tta.auxiliary.encodings.EncodingCache` whose reuse is exact when the
+        parameters ``adapted`` (default: :attr:`adapt_names`) change between steps."""
+        names = set(self.adapt_names if adapted is None else adapted)
+        level = cache_level(self.model, names, "model.") if self.reuse_encodings else "none"
+        return EncodingCache(level, keep_graph=keep_graph)
 
     @contextlib.contextmanager
     def norm_mode(self) -> Iterator[None]:
@@ -251,7 +377,32 @@ class TTAWrapper(nn.Module):
                 raise ValueError(f"source/target are on {src.device} but the model is on {ref.device}")
             if src.dtype != ref.dtype:
                 raise ValueError(f"source/target are {src.dtype} but the model's parameters are {ref.dtype}")
+        if src.is_inference() or tgt.is_inference():
+            # Tensors made under inference_mode cannot be saved for backward; adapting on normal copies makes TTA
+            # work there too instead of silently skipping it (callers run inside torch.inference_mode(False)).
+            src, tgt = src.clone(), tgt.clone()
         return src, tgt
+
+    @staticmethod
+    def _check_generator(generator: torch.Generator | None) -> None:
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+
+    def _check_params(self, params: Mapping[str, Tensor]) -> None:
+        own = dict(self.named_parameters())
+        unknown = [n for n in params if n not in own]
+        if unknown:
+            hints = {n: difflib.get_close_matches(n, own, n=1) for n in unknown}
+            said = ", ".join(f"{n!r}" + (f" (did you mean {h[0]!r}?)" if h else "") for n, h in hints.items())
+            raise KeyError(f"params has names that are not parameters of this wrapper: {said}")
+        for n, t in params.items():
+            if not isinstance(t, Tensor):
+                raise TypeError(f"params[{n!r}] must be a tensor, got {type(t).__name__}")
+            if t.shape != own[n].shape or t.dtype != own[n].dtype or t.device != own[n].device:
+                raise ValueError(
+                    f"params[{n!r}] is {tuple(t.shape)} {t.dtype} on {t.device}, the parameter is "
+                    f"{tuple(own[n].shape)} {own[n].dtype} on {own[n].device}"
+                )
 
     # ---------------------------------------------------------------------------------------------- public
     def adapt(
@@ -268,34 +419,53 @@ class TTAWrapper(nn.Module):
             target: ``(M, 3)`` target cloud (omit when passing a pair).
             generator: randomness of the auxiliary tasks (default: a fresh generator seeded with ``seed``).
         """
-        src, tgt = self._inputs(source, target)
-        diagnostics = TTADiagnostics(steps=self.config.steps)
-        result = self._adapt(src, tgt, generator, evaluate_final=self.accept == "loss_decreased")
-        params = {n: t.detach() for n, t in result.params.items()}
-        diagnostics.losses, diagnostics.task_losses = result.losses, result.task_losses
-        diagnostics.finite, diagnostics.adapt_seconds = result.finite, result.seconds
-        return Adaptation(params=params, diagnostics=diagnostics)
+        self._check_generator(generator)
+        with torch.inference_mode(False):  # adaptation needs autograd even when the caller is in inference mode
+            src, tgt = self._inputs(source, target)
+            return self._adapt(src, tgt, generator)
 
-    def _adapt(
-        self, src: Tensor, tgt: Tensor, generator: torch.Generator | None, *, evaluate_final: bool
-    ) -> InnerLoopResult:
+    def _adapt(self, src: Tensor, tgt: Tensor, generator: torch.Generator | None) -> Adaptation:
+        t0 = time.perf_counter()
+        diag = TTADiagnostics(steps=self.config.steps)
+        phases = diag.phases
         generator = generator if generator is not None else torch.Generator().manual_seed(self.seed)
         live = dict(self.named_parameters())
         start = {n: live[n].detach().clone().requires_grad_(True) for n in self.adapt_names}
+        if self.config.steps == 0:
+            diag.adapt_seconds = time.perf_counter() - t0
+            return Adaptation(params={n: t.detach() for n, t in start.items()}, diagnostics=diag)
         state = self.functional_state()
+        cache = self.encoding_cache()
+        diag.cache_level = cache.level
         ctx = AuxContext(
             generator=generator,
             reference={n: p.detach() for n, p in live.items()},  # the pre-adaptation copy is BYOL's target
             prefixes=self.module_prefixes(),
+            encodings=cache,
         )
-        with torch.no_grad():
+        with torch.no_grad(), _timed(phases, "preprocess"):
             src_p, tgt_p = self.model.preprocess(src), self.model.preprocess(tgt)
-
-        def loss_fn(params: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-            return call_method(self, {**state, **params}, "aux_objective", src_p, tgt_p, ctx)
-
+            if self.aux_points is not None:
+                src_p = src_p[subsample_indices(src_p.shape[0], self.aux_points, generator, src_p.device)]
+                tgt_p = tgt_p[subsample_indices(tgt_p.shape[0], self.aux_points, generator, tgt_p.device)]
+        evaluate_final = self.accept == "loss_decreased"
         with torch.enable_grad(), self.norm_mode():
-            return inner_loop(loss_fn, start, self.config, evaluate_final=evaluate_final)
+            with _timed(phases, "plans"):
+                loss_fn = self.aux_loss_fn(src_p, tgt_p, ctx, state)
+            draws = generator.get_state()
+            result = inner_loop(loss_fn, start, self.config)
+            phases.update(result.phases)
+            if evaluate_final and result.finite:
+                # The same draws as the first loss (plans and any draw a task makes inside its loss), so the
+                # comparison measures the adaptation, not the luck of a new draw.
+                generator.set_state(draws)
+                with torch.no_grad(), _timed(phases, "final_loss"):
+                    final, _ = loss_fn(result.params)
+                result.losses.append(float(final))
+                result.finite = math.isfinite(result.losses[-1])
+        diag.losses, diag.task_losses, diag.finite = result.losses, result.task_losses, result.finite
+        diag.adapt_seconds = time.perf_counter() - t0
+        return Adaptation(params={n: t.detach() for n, t in result.params.items()}, diagnostics=diag)
 
     def register(
         self,
@@ -307,7 +477,13 @@ class TTAWrapper(nn.Module):
 
         Returns ``T_target_source`` (4x4, ``y = R x + t``, source → target) in a
         :class:`~pcr_tta.RegistrationResult`. Runs under the wrapper's norm policy and without gradients.
+
+        Raises:
+            KeyError: ``params`` names something that is not a parameter of this wrapper (a misspelt name would
+                otherwise silently register with the model's own tensor).
         """
+        if params:
+            self._check_params(params)
         src, tgt = self._inputs(source, target)
         return self._register(src, tgt, params)
 
@@ -325,32 +501,66 @@ class TTAWrapper(nn.Module):
         """Adapt to the pair, then register it with the adapted parameters.
 
         Returns a :class:`~pcr_tta.RegistrationResult` whose ``transform`` is ``T_target_source`` and whose
-        ``extras["tta"]`` holds the :class:`TTADiagnostics`. If the loss became non-finite, or the acceptance rule
-        rejects the adapted prediction, the unadapted prediction is returned and the diagnostics say why.
+        ``extras["tta"]`` holds the :class:`TTADiagnostics`. The unadapted prediction is returned instead, and the
+        diagnostics say why, when: the loss, a gradient or a parameter became non-finite; the loss diverged
+        (``divergence_ratio``); the adapted model failed to register the pair (any error) or gave a non-finite
+        transform; or the acceptance rule rejects the adapted prediction.
         """
+        with torch.inference_mode(False):  # adaptation needs autograd even when the caller is in inference mode
+            return self._forward(source, target, generator)
+
+    def _forward(
+        self, source: PointsLike | RegistrationPair, target: PointsLike | None, generator: torch.Generator | None
+    ) -> RegistrationResult:
         t0 = time.perf_counter()
+        self._check_generator(generator)
         src, tgt = self._inputs(source, target)
-        adaptation = self.adapt(src, tgt, generator=generator)
+        adaptation = self._adapt(src, tgt, generator)
         diag = adaptation.diagnostics
+        phases = diag.phases
         base: RegistrationResult | None = None
-        if not diag.finite:
-            diag.accepted, diag.fallback_reason = False, "non-finite auxiliary loss or gradient"
-            out = self._register(src, tgt, None)
-        else:
+
+        def base_result() -> RegistrationResult:
+            nonlocal base
+            if base is None:
+                with _timed(phases, "register_base"):
+                    base = self._register(src, tgt, None)
+            return base
+
+        out: RegistrationResult | None = None
+        reason = self._pre_registration_veto(diag)
+        if reason is None and self.config.steps > 0:
             try:
-                out = self._register(src, tgt, adaptation.params)
-            except InsufficientPointsError as exc:
-                diag.accepted, diag.fallback_reason = False, f"adapted model could not register the pair: {exc}"
-                out = self._register(src, tgt, None)
-            if diag.accepted and self.accept is not None:
-                base = self._register(src, tgt, None)
-                ok, reason = self._accepts(base, out, diag)
-                if not ok:
-                    diag.accepted, diag.fallback_reason = False, reason
-                    out = base
+                with _timed(phases, "register"):
+                    out = self._register(src, tgt, adaptation.params)
+            except Exception as exc:  # any failure of the *adapted* model: the unadapted one answers instead
+                reason = f"adapted model could not register the pair: {type(exc).__name__}: {exc}"
+            else:
+                if not bool(torch.isfinite(out.transform).all()):
+                    reason, out = "adapted registration gave a non-finite transform", None
+        elif reason is None:  # steps == 0: the base model is the answer
+            out = base_result()
+        if reason is None and self.accept is not None and self.config.steps > 0:
+            ok, why = self._accepts(base_result(), out, diag)
+            if not ok:
+                reason = why
+        if reason is not None:
+            diag.accepted, diag.fallback_reason = False, reason
+            out = base_result()
+        assert out is not None
         diag.total_seconds = time.perf_counter() - t0
         out.extras["tta"] = diag
         return out
+
+    def _pre_registration_veto(self, diag: TTADiagnostics) -> str | None:
+        if not diag.finite:
+            return "non-finite auxiliary loss, gradient or parameter"
+        if self.divergence_ratio is not None and len(diag.losses) >= 2:
+            first = abs(diag.losses[0])
+            worst = max(diag.losses[1:])
+            if worst > self.divergence_ratio * max(first, 1e-12):
+                return f"auxiliary loss diverged ({diag.losses[0]:.4g} -> {worst:.4g})"
+        return None
 
     def _accepts(self, base: RegistrationResult, adapted: RegistrationResult, diag: TTADiagnostics) -> tuple[bool, str]:
         if self.accept == "loss_decreased":
@@ -364,3 +574,12 @@ class TTAWrapper(nn.Module):
         assert callable(self.accept)
         ok = bool(self.accept(base, adapted, diag))
         return ok, "" if ok else "rejected by the acceptance rule"
+
+
+@contextlib.contextmanager
+def _timed(phases: dict[str, float], name: str) -> Iterator[None]:
+    tick = time.perf_counter()
+    try:
+        yield
+    finally:
+        phases[name] = phases.get(name, 0.0) + time.perf_counter() - tick

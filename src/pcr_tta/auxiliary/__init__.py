@@ -4,6 +4,7 @@ from .balancing import LossBalancer
 from .base import AuxContext, AuxiliaryTask, available_tasks, build_task, register_task
 from .byol import BYOL, ViewAugmentation, normalized_mse
 from .correspondence import CorrespondenceClassification
+from .encodings import EncodingCache, cache_level
 from .reconstruction import Reconstruction
 
 __all__ = [
@@ -11,11 +12,13 @@ __all__ = [
     "AuxiliaryTask",
     "BYOL",
     "CorrespondenceClassification",
+    "EncodingCache",
     "LossBalancer",
     "Reconstruction",
     "ViewAugmentation",
     "available_tasks",
     "build_task",
+    "cache_level",
     "normalized_mse",
     "register_task",
 ]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Mapping, Sequence
 
 import torch
@@ -36,6 +37,12 @@ class LossBalancer(nn.Module):
             missing = set(self.names) - set(weights)
             if missing:
                 raise ValueError(f"fixed weights missing for tasks {sorted(missing)}")
+            unknown = set(weights) - set(self.names)
+            if unknown:
+                raise ValueError(f"fixed weights given for unknown tasks {sorted(unknown)}; tasks are {self.names}")
+            for name, w in weights.items():
+                if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
+                    raise ValueError(f"fixed weight of task {name!r} must be a finite number >= 0, got {w!r}")
             self.c = None
             self.register_buffer("fixed", torch.tensor([float(weights[n]) for n in self.names]))
 

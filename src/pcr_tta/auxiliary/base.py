@@ -4,12 +4,14 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable, ClassVar, Mapping
+from typing import TYPE_CHECKING, Any, Callable, ClassVar, Mapping
 
 import torch
 from torch import Tensor, nn
 
+from ..functional import call_method
 from ..geometry import pairwise_distances
+from .encodings import EncodingCache
 
 if TYPE_CHECKING:
     from ..protocol import RegistrationModel
@@ -29,11 +31,33 @@ class AuxContext:
             detached" (stop-gradient).
         prefixes: ``id(module) -> "dotted.prefix."`` for modules inside the wrapper, so a task can look up the
             reference tensors of any module it holds.
+        encodings: per-call memo of encoder work that cannot change across adaptation steps (``None``: encode
+            from scratch every time). Tasks encode through :meth:`encode` so they benefit from it.
     """
 
     generator: torch.Generator = field(default_factory=lambda: torch.Generator().manual_seed(0))
     reference: Mapping[str, Tensor] | None = None
     prefixes: Mapping[int, str] = field(default_factory=dict)
+    encodings: EncodingCache | None = None
+
+    def encode(self, model: "RegistrationModel", points: Tensor) -> Tensor:
+        """``model.encode(points)`` with the current parameters, through the per-call memo when there is one."""
+        if self.encodings is None:
+            return model.encode(points)
+        return self.encodings.encode(model, points)
+
+    def encode_reference(self, model: "RegistrationModel", points: Tensor) -> Tensor:
+        """``model.encode(points)`` with the *reference* parameters (BYOL's target network), without gradients.
+
+        Falls back to the current parameters (detached) when there is no reference.
+        """
+        with torch.no_grad():
+            state = self.reference_state(model)
+            if not state:  # stop-gradient of the current parameters; kept out of the memo (it may hold graphs)
+                return model.encode(points)
+            if self.encodings is None:
+                return call_method(model, state, "encode", points)
+            return call_method(model, state, "encode_suffix", self.encodings.geometry(model, points), "geometry")
 
     def reference_state(self, module: nn.Module) -> dict[str, Tensor] | None:
         """The reference tensors of ``module`` (names relative to it), or ``None`` when there is no reference."""
@@ -70,6 +94,19 @@ class AuxiliaryTask(nn.Module, ABC):
             ctx: randomness and the target-network reference; ``None`` gives a fresh seeded context.
         """
 
+    # Two-phase form used by test-time adaptation: ``prepare`` makes every random draw and computes everything
+    # that does not depend on the adapted parameters; ``loss_from_plan`` the rest. ``loss`` is exactly
+    # ``loss_from_plan(prepare(...))``, so a plan may be reused across steps ("draws fixed per call") or drawn
+    # anew at each step. Tasks that only implement ``loss`` keep working: their plan is the pair itself.
+    def prepare(self, model: "RegistrationModel", source: Tensor, target: Tensor, ctx: AuxContext) -> Any:
+        """Random draws and parameter-independent tensors of one loss evaluation (default: the two clouds)."""
+        return (source, target)
+
+    def loss_from_plan(self, model: "RegistrationModel", plan: Any, ctx: AuxContext) -> Tensor:
+        """The loss for a :meth:`prepare` result, with the model's current parameters."""
+        source, target = plan
+        return self.loss(model, source, target, ctx)
+
     def forward(self, model: "RegistrationModel", source: Tensor, target: Tensor, ctx: AuxContext | None = None) -> Tensor:
         return self.loss(model, source, target, ctx)
 
@@ -94,15 +131,31 @@ def available_tasks() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def build_task(name: str, **kwargs) -> AuxiliaryTask:
-    """Instantiate a registered task by name. Tasks take the encoder's ``feature_dim`` where they need it."""
+def build_task(name: str, *, feature_dim: int | None = None, **options: Any) -> AuxiliaryTask:
+    """Instantiate a registered task by name.
+
+    Args:
+        name: a name from :func:`available_tasks`.
+        feature_dim: the encoder's output channels, passed to tasks whose constructor takes it (ignored by the
+            others, e.g. the head-less correspondence task).
+        options: the task's own keyword arguments; a name the task does not take is an error (a misspelt
+            option must not be dropped silently).
+    """
     if name not in _REGISTRY:
         raise ValueError(f"unknown auxiliary task {name!r}; available: {available_tasks()}")
     cls = _REGISTRY[name]
     import inspect
 
     accepted = inspect.signature(cls).parameters
-    return cls(**{k: v for k, v in kwargs.items() if k in accepted})
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        valid = sorted(k for k in accepted if k != "feature_dim")
+        raise TypeError(f"auxiliary task {name!r} has no option(s) {unknown}; its options are {valid}")
+    if "feature_dim" in accepted:
+        if feature_dim is None:
+            raise ValueError(f"auxiliary task {name!r} needs feature_dim (the encoder's output channels)")
+        options["feature_dim"] = feature_dim
+    return cls(**options)
 
 
 def subsample_indices(n: int, max_points: int | None, generator: torch.Generator, device: torch.device) -> Tensor:

@@ -39,6 +39,15 @@ class ViewAugmentation:
         return centre + s * out + self.jitter * point_spacing(points) * noise
 
 
+@dataclass(frozen=True)
+class _CloudPlan:
+    v1: Tensor  # (N, 3) first view
+    v2: Tensor  # (N, 3) second view
+    idx: Tensor  # (S,) sampled rows (the same points in both views)
+    z1: Tensor  # (S, D) target projection of v1
+    z2: Tensor  # (S, D) target projection of v2
+
+
 def normalized_mse(p: Tensor, z: Tensor) -> Tensor:
     """BYOL's regression loss ``||p/|p| - z/|z|||^2 = 2 - 2 cos(p, z)``, averaged over rows."""
     return (2.0 - 2.0 * F.cosine_similarity(p, z, dim=-1)).mean()
@@ -84,22 +93,31 @@ class BYOL(AuxiliaryTask):
 
     def _target(self, model, view: Tensor, idx: Tensor, ctx: AuxContext) -> Tensor:
         with torch.no_grad():
-            model_ref = ctx.reference_state(model)
+            feats = ctx.encode_reference(model, view)[idx]
             proj_ref = ctx.reference_state(self.projector)
-            feats = call_method(model, model_ref, "encode", view) if model_ref else model.encode(view)
             if proj_ref:
-                return call_method(self.projector, proj_ref, "forward", feats[idx])
-            return self.projector(feats[idx])
+                return call_method(self.projector, proj_ref, "forward", feats)
+            return self.projector(feats)
 
-    def _cloud_loss(self, model, points: Tensor, ctx: AuxContext) -> Tensor:
+    def _cloud_plan(self, model, points: Tensor, ctx: AuxContext) -> _CloudPlan:
         v1 = self.augmentation(points, ctx.generator)
         v2 = self.augmentation(points, ctx.generator)
         idx = subsample_indices(points.shape[0], self.max_points, ctx.generator, points.device)
-        p1 = self.predictor(self.projector(model.encode(v1)[idx]))
-        p2 = self.predictor(self.projector(model.encode(v2)[idx]))
-        z1, z2 = self._target(model, v1, idx, ctx), self._target(model, v2, idx, ctx)
-        return normalized_mse(p1, z2) + normalized_mse(p2, z1)
+        # The target network is the reference copy, fixed during adaptation: its projections belong to the plan.
+        return _CloudPlan(v1, v2, idx, self._target(model, v1, idx, ctx), self._target(model, v2, idx, ctx))
+
+    def _cloud_loss(self, model, plan: _CloudPlan, ctx: AuxContext) -> Tensor:
+        p1 = self.predictor(self.projector(ctx.encode(model, plan.v1)[plan.idx]))
+        p2 = self.predictor(self.projector(ctx.encode(model, plan.v2)[plan.idx]))
+        return normalized_mse(p1, plan.z2) + normalized_mse(p2, plan.z1)
+
+    def prepare(self, model, source: Tensor, target: Tensor, ctx: AuxContext) -> tuple[_CloudPlan, _CloudPlan]:
+        """Two views per cloud, the sampled points and the target network's projections of both views."""
+        return self._cloud_plan(model, source, ctx), self._cloud_plan(model, target, ctx)
+
+    def loss_from_plan(self, model, plan: tuple[_CloudPlan, _CloudPlan], ctx: AuxContext) -> Tensor:
+        return 0.5 * (self._cloud_loss(model, plan[0], ctx) + self._cloud_loss(model, plan[1], ctx))
 
     def loss(self, model, source: Tensor, target: Tensor, ctx: AuxContext | None = None) -> Tensor:
         ctx = ctx or AuxContext()
-        return 0.5 * (self._cloud_loss(model, source, ctx) + self._cloud_loss(model, target, ctx))
+        return self.loss_from_plan(model, self.prepare(model, source, target, ctx), ctx)

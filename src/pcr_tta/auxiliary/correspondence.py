@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -10,6 +12,13 @@ from ..geometry import apply_transform, random_transform
 from .base import AuxContext, AuxiliaryTask, point_spacing, register_task, subsample_indices
 
 __all__ = ["CorrespondenceClassification"]
+
+
+@dataclass(frozen=True)
+class _CloudPlan:
+    points: Tensor  # (n, 3) subsampled cloud
+    moved: Tensor  # (n', 3) its moved, jittered, partial copy
+    T: Tensor  # (4, 4) the motion, T_moved_points
 
 
 @register_task("correspondence")
@@ -53,7 +62,7 @@ class CorrespondenceClassification(AuxiliaryTask):
         self.keep_ratio = keep_ratio
         self.max_points = max_points
 
-    def _cloud_loss(self, model, points: Tensor, ctx: AuxContext) -> Tensor:
+    def _cloud_plan(self, points: Tensor, ctx: AuxContext) -> _CloudPlan:
         g = ctx.generator
         points = points[subsample_indices(points.shape[0], self.max_points, g, points.device)]
         T = random_transform(
@@ -64,7 +73,11 @@ class CorrespondenceClassification(AuxiliaryTask):
         keep = torch.randperm(points.shape[0], generator=g)[:n_keep].to(points.device)  # also shuffles the order
         noise = torch.randn((n_keep, 3), generator=g, dtype=points.dtype).to(points.device)
         moved = apply_transform(T, points[keep]) + self.jitter * point_spacing(points) * noise
-        corr = model.match(model.encode(points), model.encode(moved))
+        return _CloudPlan(points, moved, T)
+
+    def _cloud_loss(self, model, plan: _CloudPlan, ctx: AuxContext) -> Tensor:
+        points, moved, T = plan.points, plan.moved, plan.T
+        corr = model.match(ctx.encode(model, points), ctx.encode(model, moved))
         if corr.shape[0] == 0:
             return points.sum() * 0.0
         logits = model.reject(points, moved, corr)
@@ -76,6 +89,13 @@ class CorrespondenceClassification(AuxiliaryTask):
             pos_weight = ((labels.numel() - pos) / pos.clamp_min(1.0)).clamp(max=100.0)
         return F.binary_cross_entropy_with_logits(logits, labels, pos_weight=pos_weight)
 
+    def prepare(self, model, source: Tensor, target: Tensor, ctx: AuxContext) -> tuple[_CloudPlan, _CloudPlan]:
+        """The subsampled cloud, its moved copy and the motion, per cloud (matches depend on the features)."""
+        return self._cloud_plan(source, ctx), self._cloud_plan(target, ctx)
+
+    def loss_from_plan(self, model, plan: tuple[_CloudPlan, _CloudPlan], ctx: AuxContext) -> Tensor:
+        return 0.5 * (self._cloud_loss(model, plan[0], ctx) + self._cloud_loss(model, plan[1], ctx))
+
     def loss(self, model, source: Tensor, target: Tensor, ctx: AuxContext | None = None) -> Tensor:
         ctx = ctx or AuxContext()
-        return 0.5 * (self._cloud_loss(model, source, ctx) + self._cloud_loss(model, target, ctx))
+        return self.loss_from_plan(model, self.prepare(model, source, target, ctx), ctx)

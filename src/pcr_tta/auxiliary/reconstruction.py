@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor
 
@@ -9,6 +11,13 @@ from ..geometry import pairwise_distances
 from .base import AuxContext, AuxiliaryTask, mlp, point_spacing, register_task, subsample_indices
 
 __all__ = ["Reconstruction"]
+
+
+@dataclass(frozen=True)
+class _CloudPlan:
+    points: Tensor  # (N, 3) the cloud
+    idx: Tensor  # (S,) sampled rows
+    truth: Tensor  # (S, k, 3) neighbour offsets in units of the point spacing
 
 
 @register_task("reconstruction")
@@ -38,19 +47,29 @@ class Reconstruction(AuxiliaryTask):
         self.max_points = max_points
         self.decoder = mlp([feature_dim, hidden, hidden, 3 * k])
 
-    def _cloud_loss(self, model, points: Tensor, ctx: AuxContext) -> Tensor:
-        feats = model.encode(points)  # (N, C)
+    def _cloud_plan(self, points: Tensor, ctx: AuxContext) -> _CloudPlan:
         idx = subsample_indices(points.shape[0], self.max_points, ctx.generator, points.device)
         k = min(self.k, points.shape[0] - 1)
         with torch.no_grad():
             d = pairwise_distances(points[idx], points)  # (S, N)
             nbr = d.topk(k + 1, dim=1, largest=False).indices[:, 1:]  # (S, k), self excluded
-            scale = point_spacing(points)
-            truth = (points[nbr] - points[idx].unsqueeze(1)) / scale  # (S, k, 3)
-        pred = self.decoder(feats[idx]).reshape(-1, self.k, 3)[:, :k]  # (S, k, 3)
-        cost = (pred.unsqueeze(2) - truth.unsqueeze(1)).abs().sum(-1)  # (S, k, k) L1 distances
+            truth = (points[nbr] - points[idx].unsqueeze(1)) / point_spacing(points)  # (S, k, 3)
+        return _CloudPlan(points, idx, truth)
+
+    def _cloud_loss(self, model, plan: _CloudPlan, ctx: AuxContext) -> Tensor:
+        feats = ctx.encode(model, plan.points)  # (N, C)
+        k = plan.truth.shape[1]
+        pred = self.decoder(feats[plan.idx]).reshape(-1, self.k, 3)[:, :k]  # (S, k, 3)
+        cost = (pred.unsqueeze(2) - plan.truth.unsqueeze(1)).abs().sum(-1)  # (S, k, k) L1 distances
         return cost.min(dim=2).values.mean() + cost.min(dim=1).values.mean()
+
+    def prepare(self, model, source: Tensor, target: Tensor, ctx: AuxContext) -> tuple[_CloudPlan, _CloudPlan]:
+        """Sampled points and their true neighbour offsets, per cloud (no parameter involved)."""
+        return self._cloud_plan(source, ctx), self._cloud_plan(target, ctx)
+
+    def loss_from_plan(self, model, plan: tuple[_CloudPlan, _CloudPlan], ctx: AuxContext) -> Tensor:
+        return 0.5 * (self._cloud_loss(model, plan[0], ctx) + self._cloud_loss(model, plan[1], ctx))
 
     def loss(self, model, source: Tensor, target: Tensor, ctx: AuxContext | None = None) -> Tensor:
         ctx = ctx or AuxContext()
-        return 0.5 * (self._cloud_loss(model, source, ctx) + self._cloud_loss(model, target, ctx))
+        return self.loss_from_plan(model, self.prepare(model, source, target, ctx), ctx)

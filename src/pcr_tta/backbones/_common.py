@@ -49,6 +49,7 @@ class VoxelEncoderModel(RegistrationModel):
     """
 
     shared_modules = ("encoder",)
+    encoder_split_module = "encoder"
     #: Weight of FCGF's hardest-contrastive loss on the encoder features inside :meth:`primary_loss`. ``0`` (the
     #: default) is the upstream recipe, where FCGF is trained separately and frozen while the head trains. Matching
     #: indices carry no gradient, so with ``0`` joint and meta-auxiliary training never update the encoder; set it

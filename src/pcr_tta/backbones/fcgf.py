@@ -25,6 +25,7 @@ from .sparse import (
     SparseTensor,
     Voxelization,
     cached_voxelize,
+    voxelize,
     sparse_cat,
     sparse_relu,
 )
@@ -165,7 +166,14 @@ class ResUNetBN2C(nn.Module):
     def conv1_kernel_size(self) -> int:
         return self.conv1.kernel_size
 
+    #: Child modules after :meth:`forward_trunk` (the 1x1 output convolutions): the encoder's "tail".
+    tail_modules: tuple[str, ...] = ("conv1_tr", "final")
+
     def forward(self, x: SparseTensor) -> SparseTensor:
+        return self.forward_tail(self.forward_trunk(x))
+
+    def forward_trunk(self, x: SparseTensor) -> SparseTensor:
+        """Everything up to the last skip concatenation: stride-1 ``(M, c1 + t2)`` features."""
         if x.stride != 1:
             raise ValueError(f"ResUNetBN2C expects a stride-1 input, got tensor stride {x.stride}")
         # The skip tensors are taken before the trailing ReLU, as in the official code (the block already
@@ -178,7 +186,11 @@ class ResUNetBN2C(nn.Module):
         out = sparse_relu(self.block4_tr(self.norm4_tr(self.conv4_tr(sparse_relu(out_s8)))))
         out = sparse_relu(self.block3_tr(self.norm3_tr(self.conv3_tr(sparse_cat(out, out_s4)))))
         out = sparse_relu(self.block2_tr(self.norm2_tr(self.conv2_tr(sparse_cat(out, out_s2)))))
-        out = sparse_relu(self.conv1_tr(sparse_cat(out, out_s1)))
+        return sparse_cat(out, out_s1)
+
+    def forward_tail(self, trunk: SparseTensor) -> SparseTensor:
+        """The 1x1 output convolutions (and normalisation) on :meth:`forward_trunk`'s output."""
+        out = sparse_relu(self.conv1_tr(trunk))
         out = self.final(out)
         if self.normalize_feature:
             out = out.with_feats(F.normalize(out.feats, p=2, dim=1))
@@ -381,12 +393,41 @@ class FCGFEncoder(nn.Module):
             )
         if abs(vox.voxel_size - self.voxel_size) > 1e-12:
             raise ValueError(f"voxelization uses voxel_size {vox.voxel_size}, the encoder {self.voxel_size}")
+        return vox, self._run_net(vox).feats
+
+    def _run_net(self, vox: Voxelization, *, trunk_only: bool = False) -> SparseTensor:
         weight = self.net.conv1.kernel
         if vox.cache.device != weight.device:
             raise ValueError(f"points are on {vox.cache.device} but the encoder is on {weight.device}")
-        ones = weight.new_ones(vox.num_voxels, self.net.in_channels)
-        out = self.net(SparseTensor.from_cache(ones, vox.cache, 1))
-        return vox, out.feats
+        ones = SparseTensor.from_cache(weight.new_ones(vox.num_voxels, self.net.in_channels), vox.cache, 1)
+        return self.net.forward_trunk(ones) if trunk_only else self.net(ones)
+
+    # The split used by test-time adaptation (see RegistrationModel.encode_prefix): "geometry" is the voxelisation
+    # with its kernel maps, "tail" the trunk's stride-1 output; both are exact prefixes of forward().
+    def tail_parameters(self) -> list[str]:
+        """Parameter names (relative to this module) of the 1x1 output convolutions after the trunk."""
+        return [n for n, _ in self.named_parameters() if n.split(".")[1] in self.net.tail_modules]
+
+    def encode_prefix(self, points: Tensor, level: str) -> tuple[Voxelization, SparseTensor | None]:
+        """``(voxelization, None)`` at ``"geometry"``; ``(voxelization, trunk features)`` at ``"tail"``."""
+        check_points(points, "points", min_points=1)
+        vox = voxelize(points, self.voxel_size)
+        if level == "geometry":
+            return vox, None
+        if level != "tail":
+            raise ValueError(f"level must be 'geometry' or 'tail', got {level!r}")
+        return vox, self._run_net(vox, trunk_only=True)
+
+    def encode_suffix(self, state: tuple[Voxelization, SparseTensor | None], level: str) -> Tensor:
+        """Per-point ``(N, C)`` features from :meth:`encode_prefix`'s state."""
+        vox, trunk = state
+        if level == "geometry":
+            feats = self._run_net(vox).feats
+        elif level == "tail":
+            feats = self.net.forward_tail(trunk).feats
+        else:
+            raise ValueError(f"level must be 'geometry' or 'tail', got {level!r}")
+        return feats.index_select(0, vox.point_to_voxel)
 
     def forward(self, points: Tensor, voxelization: Voxelization | None = None) -> Tensor:
         """``(N, 3)`` float points (metres) → ``(N, C)`` features in the network's dtype; row ``i`` for ``points[i]``.

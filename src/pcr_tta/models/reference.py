@@ -115,6 +115,32 @@ class EdgeEncoder(nn.Module):
         self.head = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU(), nn.Linear(hidden, feature_dim))
 
     def forward(self, points: Tensor) -> Tensor:
+        return self.encode_suffix(self.encode_prefix(points, "geometry"), "geometry")
+
+    # The split used by test-time adaptation (RegistrationModel.encode_prefix): "geometry" is the parameter-free
+    # edge inputs and graph, "tail" the concatenated EdgeConv features before the output MLP ``head``.
+    def tail_parameters(self) -> list[str]:
+        """Parameter names (relative to this module) of the output MLP."""
+        return ["head." + n for n, _ in self.head.named_parameters()]
+
+    def encode_prefix(self, points: Tensor, level: str) -> tuple[Tensor, Tensor] | Tensor:
+        """``(edge_inputs (N, k, 6), dilated (N, k))`` at ``"geometry"``; ``(N, 2H)`` features at ``"tail"``."""
+        geometry = self._geometry(points)
+        if level == "geometry":
+            return geometry
+        if level != "tail":
+            raise ValueError(f"level must be 'geometry' or 'tail', got {level!r}")
+        return self._trunk(geometry)
+
+    def encode_suffix(self, state, level: str) -> Tensor:
+        """``(N, C)`` unit descriptors from :meth:`encode_prefix`'s state."""
+        if level == "geometry":
+            state = self._trunk(state)
+        elif level != "tail":
+            raise ValueError(f"level must be 'geometry' or 'tail', got {level!r}")
+        return F.normalize(self.head(state), dim=-1)  # (N, C)
+
+    def _geometry(self, points: Tensor) -> tuple[Tensor, Tensor]:
         wide = knn_indices(points, 2 * self.k)  # (N, 2k)
         idx = wide[:, : self.k]  # (N, k) nearest: local point-pair features
         dilated = wide[:, ::2]  # (N, k) every other of the 2k nearest: doubles the second layer's reach
@@ -133,11 +159,15 @@ class EdgeEncoder(nn.Module):
             ],
             dim=-1,
         )  # (N, k, 6)
+        return edge_inputs, dilated
+
+    def _trunk(self, geometry: tuple[Tensor, Tensor]) -> Tensor:
+        edge_inputs, dilated = geometry
         h1 = F.relu(self.norm1(self.edge1(edge_inputs).amax(dim=1)))  # (N, H)
         nbr = h1[dilated]  # (N, k, H)
         edge = torch.cat([nbr - h1.unsqueeze(1), h1.unsqueeze(1).expand_as(nbr)], dim=-1)  # (N, k, 2H)
         h2 = F.relu(self.norm2(self.edge2(edge).amax(dim=1)))  # (N, H)
-        return F.normalize(self.head(torch.cat([h1, h2], dim=-1)), dim=-1)  # (N, C)
+        return torch.cat([h1, h2], dim=-1)  # (N, 2H)
 
 
 def _context_norm(x: Tensor, eps: float = 1e-5) -> Tensor:
@@ -187,6 +217,7 @@ class ReferenceModel(RegistrationModel):
     """
 
     shared_modules = ("encoder",)
+    encoder_split_module = "encoder"
 
     def __init__(self, config: ReferenceConfig | None = None) -> None:
         super().__init__()
