@@ -186,3 +186,24 @@ class TestProfile:
             assert diag.phases[key] >= 0.0
         assert sum(diag.phases.values()) <= diag.total_seconds * 1.05 + 1e-3
         assert diag.cache_level == "geometry"
+
+
+class TestMetaTrainingReuse:
+    @pytest.mark.parametrize("first_order", [False, True])
+    @pytest.mark.parametrize("scope", ["all", "tail", "heads"])
+    def test_meta_gradient_is_the_same_with_and_without_reuse(self, scope, first_order, pair):
+        """The trainer's inner loop reuses encoder work like test time; the outer gradient must not change
+        (second order: the reused part keeps its graph, since the inner gradient depends on it)."""
+        from pcr_tta import MetaAuxTrainer
+
+        grads = []
+        for reuse in (True, False):
+            w = build("reference", adapt=SCOPES[scope], reuse_encodings=reuse)
+            trainer = MetaAuxTrainer(w, inner_steps=2, inner_lr=1e-2, first_order=first_order,
+                                     outer_optimizer="sgd", outer_lr=1.0, grad_clip=None)
+            before = {n: p.detach().clone() for n, p in w.named_parameters()}
+            trainer.meta_step([pair])  # plain SGD with lr 1: the update is minus the meta-gradient
+            grads.append({n: before[n] - p.detach() for n, p in w.named_parameters()})
+        assert any(g.abs().max() > 0 for g in grads[0].values())
+        for n in grads[0]:
+            torch.testing.assert_close(grads[0][n], grads[1][n], rtol=1e-4, atol=1e-6, msg=n)

@@ -219,15 +219,16 @@ class MetaAuxTrainer:
                 src, tgt, T = pair.source, pair.target, self._ground_truth(pair)
                 with torch.no_grad():
                     src_p, tgt_p = w.model.preprocess(src), w.model.preprocess(tgt)
+                # The test-time machinery: draws made per the wrapper's resample policy, encoder work that the
+                # inner steps cannot change computed once (with its graph for second order, whose inner gradient
+                # depends on the frozen part's parameters too).
                 ctx = AuxContext(
                     generator=self._generator(i),
                     reference={n: p.detach() for n, p in live.items()},
                     prefixes=prefixes,
+                    encodings=w.encoding_cache(keep_graph=self.inner_config.create_graph),
                 )
-
-                def loss_fn(params, src_p=src_p, tgt_p=tgt_p, ctx=ctx):
-                    return call_method(w, {**live, **buffers, **params}, "aux_objective", src_p, tgt_p, ctx)
-
+                loss_fn = w.aux_loss_fn(src_p, tgt_p, ctx, {**live, **buffers})
                 start = {n: live[n] for n in w.adapt_names}
                 inner = inner_loop(loss_fn, start, self.inner_config)
                 if not inner.finite:
