@@ -29,8 +29,9 @@ __all__ = [
 ]
 
 DEFAULT_AUX_TASKS = ("reconstruction", "byol", "correspondence")
-#: Parameters adapted by default.
-DEFAULT_ADAPT = ("shared", "primary", "auxiliary")
+#: Parameters adapted by default: ``"auto"`` is the encoder's tail (when the model splits its encoder, see
+#: :meth:`~pcr_tta.RegistrationModel.encoder_tail`; else the whole encoder) plus the primary and auxiliary heads.
+DEFAULT_ADAPT = "auto"
 NormPolicy = Literal["frozen", "batch"]
 Resample = Literal["call", "step"]
 _NORM_LAYERS = (_NormBase, nn.LayerNorm, nn.GroupNorm)
@@ -107,7 +108,9 @@ class TTAWrapper(nn.Module):
             or a predicate ``name -> bool``. Groups: ``"shared"`` (the encoder), ``"encoder_tail"`` (the encoder's
             last layers after its split point, e.g. FCGF's 1x1 output convolutions), ``"norm"`` (affine
             parameters of the model's normalisation layers, TENT-style), ``"primary"`` (rejection/solver),
-            ``"auxiliary"`` (task heads), ``"all"``. The balancer's ``c`` are always frozen at test time.
+            ``"auxiliary"`` (task heads), ``"all"`` (shared + primary + auxiliary, the paper's choice) and
+            ``"auto"`` (default: ``encoder_tail`` + primary + auxiliary, or ``all`` when the model does not split
+            its encoder). The balancer's ``c`` are always frozen at test time.
         norm: normalisation-layer policy during adaptation and registration. ``"frozen"`` (default): the whole
             model runs in eval mode, BatchNorm uses its running statistics (one pair is the batch, so batch
             statistics would be those of a single cloud). ``"batch"``: BatchNorm/InstanceNorm layers normalise with
@@ -243,6 +246,7 @@ class TTAWrapper(nn.Module):
     def _resolve(self, adapt: str | Sequence[str] | Callable[[str], bool]) -> list[str]:
         groups = self.parameter_groups()
         groups["all"] = groups["shared"] + groups["primary"] + groups["auxiliary"]
+        groups["auto"] = (groups["encoder_tail"] or groups["shared"]) + groups["primary"] + groups["auxiliary"]
         names = [n for n, p in self.named_parameters() if p.requires_grad and not n.startswith("balancer.")]
         selectors = [adapt] if isinstance(adapt, str) else list(adapt) if isinstance(adapt, Iterable) else None
         if callable(adapt):
