@@ -6,20 +6,60 @@ argument, the expected shape by dimension name, and what was received, instead o
 
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Sequence
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from .geometry import InsufficientPointsError
+
 __all__ = [
     "check_shape",
+    "check_dense",
     "check_points",
+    "check_preprocessed_points",
+    "check_voxel_range",
     "check_transform",
+    "check_rigid_transform",
     "check_finite",
     "check_same_device_dtype",
     "as_points_tensor",
+    "MAX_VOXEL_INDEX",
+    "max_voxel_index",
 ]
+
+#: Upper bound on ``|p / voxel_size|`` whatever the dtype: every voxel index, and the difference of two of them,
+#: then fits in int64 with room to spare (a cast beyond int64 saturates or wraps and distinct voxels merge).
+MAX_VOXEL_INDEX = 2**52
+
+
+def max_voxel_index(dtype: torch.dtype) -> int:
+    """Largest ``|p / voxel_size|`` at which a quotient computed in ``dtype`` still resolves single voxels.
+
+    ``2**24`` for float32 (838 km at 5 cm voxels), ``2**11`` for float16, :data:`MAX_VOXEL_INDEX` for float64:
+    beyond it consecutive integers are not representable and neighbouring voxels merge.
+    """
+    return min(MAX_VOXEL_INDEX, int(round(2.0 / torch.finfo(dtype).eps)))
+
+
+def check_dense(x: Tensor, name: str) -> None:
+    """Raise ``TypeError`` unless ``x`` is an ordinary dense (strided) tensor holding real data.
+
+    Sparse (COO/CSR/...), nested and quantized tensors, and tensors on the ``meta`` device (shape only, no values)
+    cannot be validated or processed by the geometry code, so they are refused here with their kind named instead
+    of failing deep inside torch.
+    """
+    if getattr(x, "is_nested", False):
+        raise TypeError(f"{name} must be a dense tensor, got a nested tensor")
+    if x.layout != torch.strided:
+        raise TypeError(f"{name} must be a dense (strided) tensor, got layout {x.layout}; call .to_dense() first")
+    if x.device.type == "meta":
+        raise TypeError(f"{name} is on the 'meta' device (a shape without values); pass a tensor with data")
+    if x.is_quantized:
+        raise TypeError(f"{name} must not be a quantized tensor, got {x.dtype}; call .dequantize() first")
 
 
 def check_shape(x: Tensor, dims: Sequence[str | int], name: str) -> None:
@@ -31,6 +71,7 @@ def check_shape(x: Tensor, dims: Sequence[str | int], name: str) -> None:
     """
     if not isinstance(x, Tensor):
         raise TypeError(f"{name} must be a torch.Tensor of shape ({', '.join(map(str, dims))}), got {type(x).__name__}")
+    check_dense(x, name)
     if x.dim() != len(dims):
         raise ValueError(
             f"{name} must have shape ({', '.join(map(str, dims))}) ({len(dims)}-D), got {tuple(x.shape)} ({x.dim()}-D)"
@@ -54,8 +95,22 @@ def check_finite(x: Tensor, name: str) -> None:
         raise ValueError(f"{name} contains NaN or infinite values ({rows} of {x.shape[0] if x.dim() else 1} rows)")
 
 
+def _max_coordinate(dtype: torch.dtype) -> float:
+    # Squared distances between two points must stay finite: (2|x|)^2 summed over 3 axes < finfo.max.
+    return math.sqrt(torch.finfo(dtype).max / 12.0)
+
+
 def check_points(points: Tensor, name: str = "points", min_points: int = 3) -> None:
-    """Validate a point cloud: ``(N, 3)`` floating tensor, finite, at least ``min_points`` rows."""
+    """Validate a point cloud: dense ``(N, 3)`` real floating tensor, finite, at least ``min_points`` rows.
+
+    Coordinates must also be small enough that squared distances between points stay finite in their dtype
+    (about ``5e18`` m in float32): beyond that every distance is infinite and every feature the same.
+
+    Raises:
+        TypeError: not a dense tensor with data (sparse, meta, nested, quantized), or not real floating point
+            (integer, bool, complex).
+        ValueError: wrong shape, empty, fewer than ``min_points`` rows, NaN/inf, or out-of-range coordinates.
+    """
     check_shape(points, ["N", 3], name)
     if not points.is_floating_point():
         raise TypeError(f"{name} must be a floating-point tensor (float32 or float64), got {points.dtype}")
@@ -64,10 +119,65 @@ def check_points(points: Tensor, name: str = "points", min_points: int = 3) -> N
     if points.shape[0] < min_points:
         raise ValueError(f"{name} has {points.shape[0]} points; at least {min_points} are needed")
     check_finite(points, name)
+    largest = float(points.detach().abs().max())
+    limit = _max_coordinate(points.dtype)
+    if largest > limit:
+        raise ValueError(
+            f"{name} has a coordinate of magnitude {largest:.3g} m, beyond the {limit:.3g} m at which distances "
+            f"overflow {points.dtype}; recentre the cloud (subtract its centroid) or check its units"
+        )
+
+
+def check_preprocessed_points(points: Tensor, name: str, min_points: int = 3) -> None:
+    """Check a cloud *after* a model's preprocessing (voxel downsampling, cropping) still has ``min_points`` rows.
+
+    Raises:
+        InsufficientPointsError: too few points are left; the message says it happened in preprocessing, so an
+            input that passed :func:`check_points` but collapsed (e.g. all points in two voxels) is reported the
+            same way from every entry point.
+    """
+    n = int(points.shape[0]) if isinstance(points, Tensor) and points.dim() >= 1 else 0
+    if n < min_points:
+        raise InsufficientPointsError(
+            f"{name} has {n} point{'s' if n != 1 else ''} left after the model's preprocessing (e.g. voxel "
+            f"downsampling); at least {min_points} are needed: use a smaller voxel size or a denser cloud"
+        )
+
+
+def check_voxel_range(points: Tensor, voxel_size: float, name: str = "points") -> None:
+    """Check that ``points / voxel_size`` can be quantised to exact int64 voxel indices.
+
+    The quotient is assumed to be computed in the points' dtype (as upstream FCGF/DGR do), so the bound is
+    :func:`max_voxel_index` of that dtype.
+
+    Raises:
+        TypeError: ``voxel_size`` is not a number.
+        ValueError: ``voxel_size`` is not a positive finite number, or a coordinate lies too many voxels from the
+            origin (voxel indices would lose precision or overflow int64, and distinct voxels would merge).
+    """
+    if isinstance(voxel_size, bool) or not isinstance(voxel_size, numbers.Real):
+        raise TypeError(f"voxel_size must be a number (metres), got {type(voxel_size).__name__}")
+    if not (math.isfinite(voxel_size) and voxel_size > 0):
+        raise ValueError(f"voxel_size must be a positive finite number (metres), got {voxel_size!r}")
+    if points.numel() == 0:
+        return
+    largest = float(points.detach().abs().max().to(torch.float64))
+    limit = max_voxel_index(points.dtype) if points.is_floating_point() else MAX_VOXEL_INDEX
+    if not largest / voxel_size < limit:
+        raise ValueError(
+            f"{name} has a coordinate of magnitude {largest:.3g} m, {largest / voxel_size:.3g} voxels of "
+            f"{voxel_size:g} m from the origin; in {points.dtype} voxel indices are exact only below {limit:.3g} "
+            f"(beyond it neighbouring voxels merge or int64 overflows): recentre the cloud (subtract its "
+            f"centroid), check its units or use a larger voxel size"
+        )
 
 
 def check_transform(T: Tensor, name: str = "transform") -> None:
-    """Validate a 4x4 homogeneous rigid transform (finite, last row ``[0, 0, 0, 1]``)."""
+    """Validate a 4x4 homogeneous transform (floating, finite, last row ``[0, 0, 0, 1]``).
+
+    This accepts any affine matrix; use :func:`check_rigid_transform` where the matrix must be a rotation plus
+    a translation (ground truth for training, pair files).
+    """
     check_shape(T, [4, 4], name)
     if not T.is_floating_point():
         raise TypeError(f"{name} must be a floating-point tensor, got {T.dtype}")
@@ -75,6 +185,33 @@ def check_transform(T: Tensor, name: str = "transform") -> None:
     last = T[3].detach().to(torch.float64).cpu()
     if not torch.allclose(last, torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64), atol=1e-6):
         raise ValueError(f"{name} is not homogeneous: its last row is {last.tolist()}, expected [0, 0, 0, 1]")
+
+
+def check_rigid_transform(T: Tensor, name: str = "transform", atol: float = 1e-3) -> None:
+    """Validate a rigid 4x4 transform: :func:`check_transform` plus ``R^T R = I`` and ``det R = +1``.
+
+    ``atol`` bounds the entries of ``R^T R - I`` and ``det R - 1``; the default ``1e-3`` accepts rotations stored
+    in float32 or printed with ~6 digits (as in 3DMatch/KITTI ground-truth files) and refuses any scale or shear
+    above 0.05 %, and every reflection.
+
+    Raises:
+        ValueError: not homogeneous, or its 3x3 block is not a rotation (the message gives the scale/determinant).
+    """
+    check_transform(T, name)
+    R = T[:3, :3].detach().to(torch.float64).cpu()
+    det = float(torch.linalg.det(R))
+    if det < 0:
+        raise ValueError(
+            f"{name} is a reflection (det R = {det:.6g}); a rigid transform T_target_source needs det R = +1"
+        )
+    gram_err = float((R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max())
+    if gram_err > atol or abs(det - 1.0) > atol:
+        scales = torch.linalg.svdvals(R).tolist()
+        raise ValueError(
+            f"{name} is not a rigid transform: its 3x3 block is not a rotation (singular values "
+            f"{[round(v, 6) for v in scales]}, det {det:.6g}; max |R^T R - I| = {gram_err:.3g} > {atol:g}); "
+            f"scale, shear or a projection cannot be ground truth for registration"
+        )
 
 
 def check_same_device_dtype(a: Tensor, b: Tensor, name_a: str, name_b: str) -> None:
@@ -86,15 +223,22 @@ def check_same_device_dtype(a: Tensor, b: Tensor, name_a: str, name_b: str) -> N
 
 
 def as_points_tensor(points: Tensor | np.ndarray, name: str = "points", dtype: torch.dtype | None = None) -> Tensor:
-    """Accept a numpy array or tensor of points at the API edge and return a validated ``(N, 3)`` tensor.
+    """Accept a numpy array or tensor of points at the API edge and return a validated, contiguous ``(N, 3)`` tensor.
 
     Numpy arrays are converted to float32 unless ``dtype`` is given; tensors keep their dtype and device.
+    Non-contiguous or expanded tensors (``points.T``, ``x.expand(...)``) are copied into contiguous storage.
     """
     if isinstance(points, np.ndarray):
         if points.dtype.kind not in "fiu":
-            raise TypeError(f"{name} must be a numeric array, got dtype {points.dtype}")
+            kind = {"b": "bool", "c": "complex", "O": "object", "U": "string", "S": "bytes"}.get(points.dtype.kind, "")
+            raise TypeError(f"{name} must be a numeric array, got dtype {points.dtype}{f' ({kind})' if kind else ''}")
         points = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32 if dtype is None else None))
-    if dtype is not None and isinstance(points, Tensor):
+    elif not isinstance(points, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor or numpy array of shape (N, 3), got {type(points).__name__}")
+    check_dense(points, name)
+    if dtype is not None:
+        if points.is_complex():
+            raise TypeError(f"{name} must be real, got {points.dtype}")
         points = points.to(dtype)
     check_points(points, name)
-    return points
+    return points.contiguous()

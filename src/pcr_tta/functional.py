@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import numbers
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Literal, Mapping
@@ -87,14 +88,42 @@ class InnerLoopConfig:
     grad_clip: float | None = None
 
     def __post_init__(self) -> None:
+        # Types first: `steps=2.5` or `steps="5"` would otherwise fail inside range() far from the call site, and
+        # `lr=None` inside the update. Numpy scalars are normalised to Python numbers.
+        def real(name: str, value: Any) -> float:
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise TypeError(f"{name} must be a number, got {value!r} ({type(value).__name__})")
+            value = float(value)
+            if not math.isfinite(value):
+                raise ValueError(f"{name} must be finite, got {value}")
+            return value
+
+        put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 - frozen dataclass
+        if isinstance(self.steps, bool) or not isinstance(self.steps, numbers.Integral):
+            raise TypeError(f"steps must be an int, got {self.steps!r} ({type(self.steps).__name__})")
         if self.steps < 0:
             raise ValueError(f"steps must be >= 0, got {self.steps}")
-        if not (self.lr >= 0 and math.isfinite(self.lr)):
+        put("steps", int(self.steps))
+        put("lr", real("lr", self.lr))
+        if self.lr < 0:
             raise ValueError(f"lr must be a finite non-negative number, got {self.lr}")
-        if self.optimizer not in ("sgd", "adam"):
+        if not isinstance(self.optimizer, str) or self.optimizer not in ("sgd", "adam"):
             raise ValueError(f"optimizer must be 'sgd' or 'adam', got {self.optimizer!r}")
-        if self.grad_clip is not None and not self.grad_clip > 0:
-            raise ValueError(f"grad_clip must be positive or None, got {self.grad_clip}")
+        if not isinstance(self.betas, (tuple, list)) or len(self.betas) != 2:
+            raise TypeError(f"betas must be a pair of numbers in [0, 1), got {self.betas!r}")
+        betas = tuple(real(f"betas[{i}]", b) for i, b in enumerate(self.betas))
+        if not all(0.0 <= b < 1.0 for b in betas):
+            raise ValueError(f"betas must lie in [0, 1), got {betas}")
+        put("betas", betas)
+        put("adam_eps", real("adam_eps", self.adam_eps))
+        if not self.adam_eps > 0:
+            raise ValueError(f"adam_eps must be positive, got {self.adam_eps}")
+        if not isinstance(self.create_graph, bool):
+            raise TypeError(f"create_graph must be True or False, got {self.create_graph!r}")
+        if self.grad_clip is not None:
+            put("grad_clip", real("grad_clip", self.grad_clip))
+            if not self.grad_clip > 0:
+                raise ValueError(f"grad_clip must be positive or None, got {self.grad_clip}")
 
 
 @dataclass

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Callable, ClassVar, Mapping
 
@@ -45,11 +44,16 @@ class AuxContext:
         return {k[len(prefix) :]: v for k, v in self.reference.items() if k.startswith(prefix)}
 
 
-class AuxiliaryTask(nn.Module, ABC):
+class AuxiliaryTask(nn.Module):
     """A self-supervised task that shares the registration model's encoder.
 
     Subclasses own their heads as child modules (so they are trained, checkpointed and adapted like any other
     parameter) and implement :meth:`loss`. A task receives the two clouds only — never the ground-truth transform.
+    Instantiating a subclass that does not implement :meth:`loss` raises ``TypeError``.
+
+    Not an ``abc.ABC``: ``ABCMeta`` cannot be combined with the classes ``higher.monkeypatch`` builds over a
+    module's type ("consistent method resolution order"), and user-written ``higher`` meta-learning loops over a
+    :class:`~pcr_tta.TTAWrapper` must work.
 
     Attributes:
         name: registry name, also the key of the task's weight in the loss balancer.
@@ -57,7 +61,14 @@ class AuxiliaryTask(nn.Module, ABC):
 
     name: ClassVar[str] = "auxiliary"
 
-    @abstractmethod
+    def __new__(cls, *args, **kwargs):
+        if getattr(cls, "loss", None) is AuxiliaryTask.loss:
+            raise TypeError(
+                f"can't instantiate auxiliary task {cls.__name__}: it must implement "
+                "loss(self, model, source, target, ctx=None) -> scalar Tensor"
+            )
+        return super().__new__(cls)
+
     def loss(
         self, model: "RegistrationModel", source: Tensor, target: Tensor, ctx: AuxContext | None = None
     ) -> Tensor:
@@ -69,6 +80,7 @@ class AuxiliaryTask(nn.Module, ABC):
             target: ``(M, 3)`` preprocessed target points, metres.
             ctx: randomness and the target-network reference; ``None`` gives a fresh seeded context.
         """
+        raise NotImplementedError(f"{type(self).__name__} must implement loss(model, source, target, ctx)")
 
     def forward(self, model: "RegistrationModel", source: Tensor, target: Tensor, ctx: AuxContext | None = None) -> Tensor:
         return self.loss(model, source, target, ctx)

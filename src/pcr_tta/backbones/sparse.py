@@ -42,7 +42,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .._checks import check_points, check_shape
+from .._checks import check_points, check_shape, check_voxel_range
 
 __all__ = [
     "SparseTensor",
@@ -119,7 +119,9 @@ def unique_coordinates(coords: Tensor) -> tuple[Tensor, Tensor]:
     if coords.shape[0] == 0:
         raise ValueError("coords is empty (0 rows)")
     lo = coords.min(dim=0).values
-    dims = (coords.max(dim=0).values - lo + 1).tolist()
+    # Extents in Python integers: an int64 subtraction would wrap for coordinates spanning more than 2**63 and
+    # let a garbage extent through the key-space check (distinct voxels would then share keys).
+    dims = [int(h) - int(l) + 1 for h, l in zip(coords.max(dim=0).values.tolist(), lo.tolist())]
     if math.prod(dims) >= _MAX_KEY_SPACE:
         raise ValueError(f"coordinate extent {dims} voxels is too large to hash in int64; use a larger voxel size")
     c = coords - lo
@@ -584,11 +586,11 @@ def voxelize(points: Tensor, voxel_size: float) -> Voxelization:
     """Quantise points ``(N, 3)`` (metres) to voxels ``floor(p / voxel_size)`` and build a fresh cache.
 
     Raises:
-        ValueError / TypeError: bad points (shape, dtype, NaN, empty) or non-positive voxel size.
+        ValueError / TypeError: bad points (shape, dtype, NaN, empty), a non-positive voxel size, or coordinates
+            more than 2**24 voxels (float32; 2**52 float64) from the origin (voxels would merge).
     """
     check_points(points, "points", min_points=1)
-    if not (isinstance(voxel_size, (int, float)) and voxel_size > 0 and math.isfinite(voxel_size)):
-        raise ValueError(f"voxel_size must be a positive finite number (metres), got {voxel_size!r}")
+    check_voxel_range(points, voxel_size, "points")
     coords = torch.floor(points.detach() / voxel_size).to(torch.int64)
     uniq, inverse = unique_coordinates(coords)
     return Voxelization(CoordinateCache(uniq), inverse, float(voxel_size))

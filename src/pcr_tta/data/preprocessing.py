@@ -2,22 +2,35 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
-from .._checks import check_points
+from .._checks import check_points, check_voxel_range
 
 __all__ = ["voxel_downsample", "voxel_coordinates", "DEFAULT_VOXEL_SIZE"]
 
 #: Voxel sizes used by DGR / FCGF / PointDSC: 5 cm for indoor RGB-D, 30 cm for outdoor LiDAR.
 DEFAULT_VOXEL_SIZE = {"indoor": 0.05, "outdoor": 0.30}
 
+# Voxel rows are linearised into one int64 key while the bounding box has fewer cells than this.
+_MAX_KEY_SPACE = 2**62
+
 
 def voxel_coordinates(points: Tensor, voxel_size: float) -> Tensor:
-    """Integer voxel coordinates ``(N, 3)`` int64 of points ``(N, 3)`` (metres): ``floor(p / voxel_size)``."""
-    if not voxel_size > 0:
-        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
-    return torch.floor(points / voxel_size).to(torch.int64)
+    """Integer voxel coordinates ``(N, 3)`` int64 of points ``(N, 3)`` (metres): ``floor(p / voxel_size)``.
+
+    The quotient is computed in the points' dtype (as upstream FCGF/DGR do).
+
+    Raises:
+        ValueError: bad points, non-positive ``voxel_size``, or coordinates more than
+            ``2**24`` voxels from the origin in float32 (``2**52`` in float64): neighbouring voxels would merge
+            or the int64 indices overflow.
+    """
+    check_points(points, "points", min_points=1)
+    check_voxel_range(points, voxel_size, "points")
+    return torch.floor(points.detach() / voxel_size).to(torch.int64)
 
 
 def voxel_downsample(points: Tensor, voxel_size: float, *, return_index: bool = False) -> Tensor | tuple[Tensor, Tensor]:
@@ -33,14 +46,21 @@ def voxel_downsample(points: Tensor, voxel_size: float, *, return_index: bool = 
 
     Returns:
         ``(N', 3)`` points (input dtype/device), ordered by first occurrence; optionally their indices.
+
+    Raises:
+        ValueError: as :func:`voxel_coordinates`.
     """
-    check_points(points, "points", min_points=1)
     coords = voxel_coordinates(points, voxel_size)
-    # One int64 key per voxel: a 1-D unique is several times faster than torch.unique(dim=0) on rows.
-    coords = coords - coords.min(dim=0).values
-    extent = coords.max(dim=0).values + 1
-    keys = (coords[:, 0] * extent[1] + coords[:, 1]) * extent[2] + coords[:, 2]
-    _, inverse = torch.unique(keys, return_inverse=True)
+    lo = coords.min(dim=0).values
+    # Extents in Python integers: they cannot overflow, so a bounding box too large for one int64 key is detected
+    # (and handled by a row-wise unique) instead of wrapping around and merging distinct voxels.
+    extent = [int(h) - int(l) + 1 for h, l in zip(coords.max(dim=0).values.tolist(), lo.tolist())]
+    if math.prod(extent) < _MAX_KEY_SPACE:
+        c = coords - lo
+        keys = (c[:, 0] * extent[1] + c[:, 1]) * extent[2] + c[:, 2]
+        _, inverse = torch.unique(keys, return_inverse=True)
+    else:
+        _, inverse = torch.unique(coords, dim=0, return_inverse=True)
     n = points.shape[0]
     order = torch.arange(n, device=points.device)
     first = torch.full((int(inverse.max()) + 1,), n, dtype=torch.long, device=points.device)
