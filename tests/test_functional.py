@@ -53,6 +53,34 @@ class TestInnerLoopConfig:
         with pytest.raises(ValueError):
             InnerLoopConfig(**kwargs)
 
+    @pytest.mark.parametrize(
+        "kwargs, exc, name",
+        [
+            (dict(steps=2.5), TypeError, "steps"),
+            (dict(steps="5"), TypeError, "steps"),
+            (dict(steps=True), TypeError, "steps"),
+            (dict(lr=None), TypeError, "lr"),
+            (dict(lr="1e-3"), TypeError, "lr"),
+            (dict(lr=float("inf")), ValueError, "lr"),
+            (dict(lr=-1.0), ValueError, "lr"),
+            (dict(grad_clip=float("nan")), ValueError, "grad_clip"),
+            (dict(grad_clip=float("inf")), ValueError, "grad_clip"),
+            (dict(betas=(0.9, 1.0)), ValueError, "betas"),
+            (dict(betas=0.9), TypeError, "betas"),
+            (dict(adam_eps=0.0), ValueError, "adam_eps"),
+            (dict(create_graph="no"), TypeError, "create_graph"),
+        ],
+    )
+    def test_types_and_finiteness_name_the_argument(self, kwargs, exc, name):
+        with pytest.raises(exc, match=name):
+            InnerLoopConfig(**kwargs)
+
+    def test_numpy_scalars_normalised(self):
+        import numpy as np
+
+        cfg = InnerLoopConfig(steps=np.int64(3), lr=np.float32(0.5))
+        assert type(cfg.steps) is int and type(cfg.lr) is float and cfg.steps == 3
+
 
 class TestInnerLoop:
     def _loss_fn(self, net):

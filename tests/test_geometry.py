@@ -219,3 +219,39 @@ class TestRotationErrorRad:
                                  torch.eye(4, dtype=torch.float64))
         (g,) = torch.autograd.grad(err, aa)
         assert torch.isfinite(g).all()
+
+
+class TestBadArguments:
+    def test_generator_must_be_a_generator(self):
+        from pcr_tta.geometry import random_rotation, random_transform, random_translation
+
+        for fn in (random_rotation, random_translation, random_transform):
+            with pytest.raises(TypeError, match="torch.Generator"):
+                fn(123)
+
+    @pytest.mark.parametrize("kwargs", [dict(max_norm=float("inf")), dict(max_norm=float("nan")), dict(min_norm=None)])
+    def test_translation_bounds_must_be_finite(self, kwargs):
+        from pcr_tta.geometry import random_translation
+
+        with pytest.raises(ValueError, match="norm"):
+            random_translation(torch.Generator().manual_seed(0), **kwargs)
+
+    def test_rotation_bound_nan(self):
+        from pcr_tta.geometry import random_rotation
+
+        with pytest.raises(ValueError, match="max_angle_deg"):
+            random_rotation(torch.Generator().manual_seed(0), max_angle_deg=float("nan"))
+
+    def test_procrustes_refuses_non_finite_and_integer_inputs(self):
+        g = torch.Generator().manual_seed(0)
+        s, t = torch.rand(10, 3, generator=g), torch.rand(10, 3, generator=g)
+        w = torch.ones(10)
+        w[3] = float("nan")  # NaN used to count as a zero weight and then poison the fit
+        with pytest.raises(ValueError, match="NaN"):
+            weighted_procrustes(s, t, w)
+        s2 = s.clone()
+        s2[0, 0] = float("inf")
+        with pytest.raises(ValueError, match="NaN or infinite"):
+            weighted_procrustes(s2, t)
+        with pytest.raises(TypeError, match="floating-point"):
+            weighted_procrustes(s.long(), t.long())

@@ -13,6 +13,7 @@ All functions are differentiable, keep the input dtype and device, and accept fl
 from __future__ import annotations
 
 import math
+import numbers
 from typing import NamedTuple
 
 import torch
@@ -58,7 +59,19 @@ def rotation_error_rad(T_est: Tensor, T_gt: Tensor, eps: float = 1e-6) -> Tensor
 
 
 class InsufficientPointsError(ValueError):
-    """Raised when a rigid fit has fewer than three effective (non-zero-weight) correspondences."""
+    """Raised when a rigid fit has fewer than three effective (non-zero-weight) correspondences, or a cloud has
+    fewer than three points left after a model's preprocessing."""
+
+
+def _check_generator(generator: object) -> None:
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+
+
+def _check_number(value: object, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return float(value)
 
 
 def apply_transform(T: Tensor, points: Tensor) -> Tensor:
@@ -136,6 +149,9 @@ def random_rotation(
     Otherwise the axis is uniform on the sphere and the angle uniform in ``[min_angle_deg, max_angle_deg]``.
     Randomness comes only from ``generator`` (a CPU ``torch.Generator``); no global seed is touched.
     """
+    _check_generator(generator)
+    min_angle_deg = _check_number(min_angle_deg, "min_angle_deg")
+    max_angle_deg = _check_number(max_angle_deg, "max_angle_deg")
     if not 0.0 <= min_angle_deg <= max_angle_deg <= 180.0:
         raise ValueError(f"need 0 <= min_angle_deg <= max_angle_deg <= 180, got {min_angle_deg}, {max_angle_deg}")
     if max_angle_deg >= 180.0 and min_angle_deg == 0.0:
@@ -168,6 +184,9 @@ def random_translation(
     device: torch.device | str | None = None,
 ) -> Tensor:
     """Sample a translation ``(3,)`` in metres: uniform direction, norm uniform in ``[min_norm, max_norm]``."""
+    _check_generator(generator)
+    min_norm = _check_number(min_norm, "min_norm")
+    max_norm = _check_number(max_norm, "max_norm")
     if not 0.0 <= min_norm <= max_norm:
         raise ValueError(f"need 0 <= min_norm <= max_norm, got {min_norm}, {max_norm}")
     d = torch.randn(3, generator=generator, dtype=torch.float64)
@@ -226,7 +245,14 @@ def weighted_procrustes(
 
     Raises:
         InsufficientPointsError: fewer than ``min_effective_points`` correspondences carry weight.
+        TypeError: points or weights are not floating-point tensors.
+        ValueError: mismatched shapes, negative weights, or NaN/inf in the points or weights (a diverged model;
+            the fit would be NaN or the SVD would fail to converge).
     """
+    for arg, name in ((source, "source"), (target, "target"), (weights, "weights")):
+        if arg is not None and (not isinstance(arg, Tensor) or not arg.is_floating_point()):
+            what = type(arg).__name__ if not isinstance(arg, Tensor) else str(arg.dtype)
+            raise TypeError(f"weighted_procrustes: {name} must be a floating-point tensor, got {what}")
     if source.shape != target.shape or source.shape[-1] != 3 or source.dim() not in (2, 3):
         raise ValueError(
             f"source and target must have the same shape, (K, 3) or (B, K, 3); got {tuple(source.shape)} and {tuple(target.shape)}"
@@ -242,6 +268,11 @@ def weighted_procrustes(
             raise ValueError(f"weights must have shape {tuple(source.shape[:-1])}, got {tuple(weights.shape)}")
         if bool((w.detach() < 0).any()):
             raise ValueError("weights must be non-negative")
+    # One check (one device sync) for all three: NaN weights would otherwise count as zero-weight and NaN points
+    # give a NaN fit or an SVD that does not converge.
+    finite = torch.isfinite(src.detach()).all() & torch.isfinite(tgt.detach()).all() & torch.isfinite(w.detach()).all()
+    if not bool(finite):
+        raise ValueError("weighted_procrustes: source, target or weights contain NaN or infinite values")
     if weight_threshold > 0:
         w = torch.where(w > weight_threshold, w, torch.zeros_like(w))
     effective = (w.detach() > 0).sum(dim=1)  # (B,)

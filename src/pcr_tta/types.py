@@ -27,14 +27,31 @@ class RegistrationPair:
         source: ``(N, 3)`` float32 source cloud, metres.
         target: ``(M, 3)`` float32 target cloud, metres.
         T_target_source: ``(4, 4)`` float64 ground truth mapping source into target (``target ≈ R source + t``),
-            or ``None`` when unknown.
+            or ``None`` when unknown. It must be rigid: ``R^T R = I``, ``det R = +1``, last row ``[0, 0, 0, 1]``.
         meta: free-form description (``name``, ``scene``, ``domain``, ``overlap``, origin files, …).
+
+    Raises:
+        TypeError / ValueError: at construction, for clouds that are not finite dense ``(N, 3)`` floating tensors,
+            or a ground truth that is not a rigid transform (scaled, sheared, reflected, NaN, bad last row).
     """
 
     source: Tensor
     target: Tensor
     T_target_source: Tensor | None = None
     meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        # Imported here: _checks imports geometry, which must stay importable without this module.
+        from ._checks import check_points, check_rigid_transform
+
+        check_points(self.source, "RegistrationPair.source", min_points=1)
+        check_points(self.target, "RegistrationPair.target", min_points=1)
+        # object.__getattribute__: the guarded subclass refuses reads of the ground truth by design.
+        T = object.__getattribute__(self, "T_target_source")
+        if T is not None:
+            check_rigid_transform(T, "RegistrationPair.T_target_source")
+        if not isinstance(self.meta, dict):
+            raise TypeError(f"RegistrationPair.meta must be a dict, got {type(self.meta).__name__}")
 
     @property
     def name(self) -> str:
