@@ -133,3 +133,8 @@ class TestPreprocessedPoints:
         with pytest.raises(InsufficientPointsError, match="after the model's preprocessing"):
             check_preprocessed_points(torch.zeros(2, 3), "source")
         check_preprocessed_points(torch.zeros(3, 3), "source")
+
+
+def test_numpy_beyond_float32_range_is_named():
+    with pytest.raises(ValueError, match="float32 range"):
+        as_points_tensor(np.full((4, 3), 1e39))

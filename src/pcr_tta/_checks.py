@@ -232,6 +232,13 @@ def as_points_tensor(points: Tensor | np.ndarray, name: str = "points", dtype: t
         if points.dtype.kind not in "fiu":
             kind = {"b": "bool", "c": "complex", "O": "object", "U": "string", "S": "bytes"}.get(points.dtype.kind, "")
             raise TypeError(f"{name} must be a numeric array, got dtype {points.dtype}{f' ({kind})' if kind else ''}")
+        if dtype is None and points.dtype.kind == "f" and points.dtype.itemsize > 4:
+            finite = np.isfinite(points)
+            if finite.any() and float(np.abs(points[finite]).max()) > float(np.finfo(np.float32).max):
+                raise ValueError(
+                    f"{name} has values beyond the float32 range ({float(np.abs(points[finite]).max()):.3g}); "
+                    "numpy points are converted to float32: pass a float64 tensor or rescale the cloud"
+                )
         points = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32 if dtype is None else None))
     elif not isinstance(points, Tensor):
         raise TypeError(f"{name} must be a torch.Tensor or numpy array of shape (N, 3), got {type(points).__name__}")
