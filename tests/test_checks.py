@@ -138,3 +138,20 @@ class TestPreprocessedPoints:
 def test_numpy_beyond_float32_range_is_named():
     with pytest.raises(ValueError, match="float32 range"):
         as_points_tensor(np.full((4, 3), 1e39))
+
+
+def test_model_primary_loss_refuses_scaled_ground_truth(pair, model):
+    result = model(pair.source, pair.target)
+    scaled = pair.T_target_source.clone()
+    scaled[:3, :3] *= 0.5
+    with pytest.raises(ValueError, match="T_target_source is not a rigid transform"):
+        model.primary_loss(pair.source, pair.target, result, scaled)
+    model.primary_loss(pair.source, pair.target, result, pair.T_target_source)
+
+
+def test_affine_allowed_on_request():
+    A = torch.eye(4, dtype=torch.float64) * 2
+    A[3, 3] = 1
+    check_transform(A, "A", rigid=False)
+    with pytest.raises(ValueError, match="not a rigid"):
+        check_transform(A, "A")

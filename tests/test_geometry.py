@@ -255,3 +255,14 @@ class TestBadArguments:
             weighted_procrustes(s2, t)
         with pytest.raises(TypeError, match="floating-point"):
             weighted_procrustes(s.long(), t.long())
+
+
+def test_apply_transform_shape_and_dtype_errors():
+    from pcr_tta.geometry import apply_transform
+
+    with pytest.raises(ValueError, match="T must have shape"):
+        apply_transform(torch.eye(3), torch.zeros(5, 3))
+    with pytest.raises(ValueError, match="points must have shape"):
+        apply_transform(torch.eye(4), torch.zeros(5, 4))
+    with pytest.raises(ValueError, match="float64 but points are torch.float32"):
+        apply_transform(torch.eye(4, dtype=torch.float64), torch.zeros(5, 3))

@@ -172,33 +172,31 @@ def check_voxel_range(points: Tensor, voxel_size: float, name: str = "points") -
         )
 
 
-def check_transform(T: Tensor, name: str = "transform") -> None:
-    """Validate a 4x4 homogeneous transform (floating, finite, last row ``[0, 0, 0, 1]``).
+def check_transform(T: Tensor, name: str = "transform", *, rigid: bool = True, atol: float = 1e-3) -> None:
+    """Validate a 4x4 homogeneous transform: floating, finite, last row ``[0, 0, 0, 1]`` and, unless
+    ``rigid=False``, a rotation block (``R^T R = I``, ``det R = +1``).
 
-    This accepts any affine matrix; use :func:`check_rigid_transform` where the matrix must be a rotation plus
-    a translation (ground truth for training, pair files).
+    Every use in pcr-tta is a ground truth or an initial pose of a *rigid* registration, so rigidity is checked by
+    default. ``atol`` bounds the entries of ``R^T R - I`` and ``det R - 1``; the default ``1e-3`` accepts
+    rotations stored in float32 or printed with ~6 digits (as in 3DMatch/KITTI ground-truth files) and refuses any
+    scale or shear above 0.05 %, and every reflection.
+
+    Raises:
+        TypeError: not a dense floating-point tensor.
+        ValueError: wrong shape, NaN/inf, last row not ``[0, 0, 0, 1]``, or (rigid) not a rotation + translation
+            (the message gives the singular values / determinant).
     """
     check_shape(T, [4, 4], name)
     if not T.is_floating_point():
         raise TypeError(f"{name} must be a floating-point tensor, got {T.dtype}")
     check_finite(T, name)
-    last = T[3].detach().to(torch.float64).cpu()
+    T64 = T.detach().to(device="cpu", dtype=torch.float64)
+    last = T64[3]
     if not torch.allclose(last, torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64), atol=1e-6):
         raise ValueError(f"{name} is not homogeneous: its last row is {last.tolist()}, expected [0, 0, 0, 1]")
-
-
-def check_rigid_transform(T: Tensor, name: str = "transform", atol: float = 1e-3) -> None:
-    """Validate a rigid 4x4 transform: :func:`check_transform` plus ``R^T R = I`` and ``det R = +1``.
-
-    ``atol`` bounds the entries of ``R^T R - I`` and ``det R - 1``; the default ``1e-3`` accepts rotations stored
-    in float32 or printed with ~6 digits (as in 3DMatch/KITTI ground-truth files) and refuses any scale or shear
-    above 0.05 %, and every reflection.
-
-    Raises:
-        ValueError: not homogeneous, or its 3x3 block is not a rotation (the message gives the scale/determinant).
-    """
-    check_transform(T, name)
-    R = T[:3, :3].detach().to(torch.float64).cpu()
+    if not rigid:
+        return
+    R = T64[:3, :3]
     det = float(torch.linalg.det(R))
     if det < 0:
         raise ValueError(
@@ -212,6 +210,11 @@ def check_rigid_transform(T: Tensor, name: str = "transform", atol: float = 1e-3
             f"{[round(v, 6) for v in scales]}, det {det:.6g}; max |R^T R - I| = {gram_err:.3g} > {atol:g}); "
             f"scale, shear or a projection cannot be ground truth for registration"
         )
+
+
+def check_rigid_transform(T: Tensor, name: str = "transform", atol: float = 1e-3) -> None:
+    """:func:`check_transform` with ``rigid=True`` (kept as an explicit name for call sites that document it)."""
+    check_transform(T, name, rigid=True, atol=atol)
 
 
 def check_same_device_dtype(a: Tensor, b: Tensor, name_a: str, name_b: str) -> None:

@@ -83,7 +83,16 @@ def apply_transform(T: Tensor, points: Tensor) -> Tensor:
 
     Returns:
         Transformed points with the shape of ``points``.
+
+    Raises:
+        ValueError: ``T`` is not ``(..., 4, 4)``, ``points`` not ``(..., 3)``, or their dtypes differ.
     """
+    if T.dim() < 2 or tuple(T.shape[-2:]) != (4, 4):
+        raise ValueError(f"apply_transform: T must have shape (4, 4) or (B, 4, 4), got {tuple(T.shape)}")
+    if points.dim() < 1 or points.shape[-1] != 3:
+        raise ValueError(f"apply_transform: points must have shape (N, 3) or (B, N, 3), got {tuple(points.shape)}")
+    if T.dtype != points.dtype:
+        raise ValueError(f"apply_transform: T is {T.dtype} but points are {points.dtype}; cast one of them")
     R = T[..., :3, :3]  # (B, 3, 3)
     t = T[..., :3, 3]  # (B, 3)
     return points @ R.transpose(-1, -2) + t.unsqueeze(-2)  # (B, N, 3)
