@@ -191,6 +191,12 @@ class TestConfigValidation:
         with pytest.raises(exc, match=name):
             make_trainer(**kwargs)
 
+    def test_wrapper_without_trainable_parameters(self):
+        w = tiny_wrapper(120)
+        w.requires_grad_(False)
+        with pytest.raises(ValueError, match="no trainable parameter"):
+            MetaAuxTrainer(w)
+
     def test_unknown_keyword_and_bad_config(self):
         with pytest.raises(TypeError, match="inner_step"):
             make_trainer(inner_step=3)

@@ -165,6 +165,8 @@ class MetaAuxTrainer:
         unknown = sorted(set(overrides) - known)
         if unknown:
             raise TypeError(f"unknown trainer setting(s) {unknown}; valid settings are {sorted(known)}")
+        if not any(p.requires_grad for p in wrapper.parameters()):
+            raise ValueError("wrapper has no trainable parameter (all have requires_grad=False): nothing to train")
         base = config or TrainerConfig()
         self.wrapper = wrapper
         self.history: list[dict[str, Any]] = []
