@@ -118,8 +118,10 @@ def check_points(points: Tensor, name: str = "points", min_points: int = 3) -> N
         raise ValueError(f"{name} is empty (0 points)")
     if points.shape[0] < min_points:
         raise ValueError(f"{name} has {points.shape[0]} points; at least {min_points} are needed")
-    check_finite(points, name)
+    # One reduction (one device sync) serves both checks: max propagates NaN and inf.
     largest = float(points.detach().abs().max())
+    if not math.isfinite(largest):
+        check_finite(points, name)  # raises, counting the affected rows
     limit = _max_coordinate(points.dtype)
     if largest > limit:
         raise ValueError(
