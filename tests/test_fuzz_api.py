@@ -9,7 +9,6 @@ Run with ``-s`` to see the counts (inputs tried, accepted, clear errors, anythin
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 
 import numpy as np

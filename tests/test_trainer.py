@@ -1,5 +1,6 @@
 """Specification of MetaAuxTrainer: joint and meta-auxiliary steps, checkpoints, distributed equivalence."""
 
+import math
 import os
 import subprocess
 import sys
@@ -8,9 +9,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from helpers import surface_pair, tiny_wrapper
-from pcr_tta import MetaAuxTrainer
-from pcr_tta.functional import InnerLoopConfig, call_method, inner_loop
+from helpers import seeded, surface_pair, tiny_model, tiny_wrapper
+from pcr_tta import MetaAuxTrainer, TrainerConfig, TTAWrapper
+from pcr_tta.functional import InnerLoopConfig, NonFiniteLossError, call_method, inner_loop
+from pcr_tta.trainer import CheckpointConfigMismatch
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -141,12 +143,6 @@ class TestDistributed:
 
 
 # ------------------------------------------------------------------------------------------ hardening (issue 10)
-import math
-
-from helpers import seeded, tiny_model
-from pcr_tta import TTAWrapper, TrainerConfig
-from pcr_tta.functional import NonFiniteLossError
-from pcr_tta.trainer import CheckpointConfigMismatch
 
 
 def _params(tr):
