@@ -185,7 +185,7 @@ class TestProfile:
         for key in ("preprocess", "plans", "loss", "grad", "update", "final_loss", "register", "register_base"):
             assert diag.phases[key] >= 0.0
         assert sum(diag.phases.values()) <= diag.total_seconds * 1.05 + 1e-3
-        assert diag.cache_level == "geometry"
+        assert diag.cache_level == "tail"  # the default adapts the encoder tail
 
 
 class TestMetaTrainingReuse:

@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ._checks import check_points, check_same_device_dtype, check_transform
+from ._checks import check_points, check_preprocessed_points, check_same_device_dtype, check_transform
 from .geometry import InsufficientPointsError, apply_transform, rotation_error_rad, weighted_procrustes
 from .matching import MatchMode, match_features
 from .types import RegistrationResult
@@ -179,7 +179,10 @@ class RegistrationModel(nn.Module):
         check_same_device_dtype(source, target, "source", "target")
         # Preprocessing selects points; no parameter should receive gradient through it.
         with torch.no_grad():
-            return self.preprocess(source), self.preprocess(target)
+            src, tgt = self.preprocess(source), self.preprocess(target)
+        check_preprocessed_points(src, "source")
+        check_preprocessed_points(tgt, "target")
+        return src, tgt
 
     def _encode_and_match(self, src: Tensor, tgt: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Features of both clouds and their correspondences ``(K, 2)``, requiring ``K >= 3`` (enough to fit)."""

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn.modules.batchnorm import _NormBase
 
-from ._checks import as_points_tensor, check_same_device_dtype
+from ._checks import as_points_tensor, check_preprocessed_points, check_same_device_dtype
 from .auxiliary import AuxContext, AuxiliaryTask, LossBalancer, build_task
 from .auxiliary.base import subsample_indices
 from .auxiliary.encodings import EncodingCache, cache_level
@@ -449,6 +449,8 @@ class TTAWrapper(nn.Module):
         )
         with torch.no_grad(), _timed(phases, "preprocess"):
             src_p, tgt_p = self.model.preprocess(src), self.model.preprocess(tgt)
+            check_preprocessed_points(src_p, "source")
+            check_preprocessed_points(tgt_p, "target")
             if self.aux_points is not None:
                 src_p = src_p[subsample_indices(src_p.shape[0], self.aux_points, generator, src_p.device)]
                 tgt_p = tgt_p[subsample_indices(tgt_p.shape[0], self.aux_points, generator, tgt_p.device)]
