@@ -283,13 +283,24 @@ class TestPointDSC:
 
 
 class TestPickSeeds:
-    def test_nms_keeps_local_maxima_first(self):
-        # Two clusters 1 m apart; within each, the best score must be the seed and its neighbours suppressed.
+    def test_nms_ranks_by_score_times_local_max_as_officially(self):
+        # Two clusters 1 m apart; in each, the best score is the local maximum and its neighbours are suppressed.
         pts = torch.tensor([[0.0, 0, 0], [0.02, 0, 0], [0.04, 0, 0], [1.0, 0, 0], [1.02, 0, 0]])
         scores = torch.tensor([[0.2, 0.9, 0.5, -0.5, -0.1]])
         seeds = small_pointdsc().pick_seeds(torch.cdist(pts, pts)[None], scores, radius=0.1, max_num=5)
-        assert seeds[0, :2].tolist() == [1, 4]  # the two local maxima, best first (even a negative one)
-        assert sorted(seeds[0, 2:].tolist()) == [0, 2, 3]
+        # Official ranking score * is_local_max = [0, 0.9, 0, 0, -0.1]: the positive maximum, then the suppressed
+        # entries (rank 0, by index), then the negative maximum last.
+        assert seeds[0].tolist() == [1, 0, 2, 3, 4]
+        assert small_pointdsc().pick_seeds(torch.cdist(pts, pts)[None], scores, 0.1, max_num=2)[0].tolist() == [1, 0]
+
+    def test_nms_batched_items_independent(self):
+        pts = torch.rand(2, 30, 3, generator=gen(4))
+        scores = torch.randn(2, 30, generator=gen(5))
+        model = small_pointdsc()
+        both = model.pick_seeds(torch.cdist(pts, pts), scores, 0.3, 6)
+        for i in range(2):
+            one = model.pick_seeds(torch.cdist(pts[i : i + 1], pts[i : i + 1]), scores[i : i + 1], 0.3, 6)
+            assert torch.equal(both[i], one[0])
 
 
 class TestPostRefinement:
@@ -419,3 +430,224 @@ class TestPointDSCModel:
 
         with pytest.raises(ValueError, match="encoder must return"):
             PointDSCModel(Bad(), voxel_size=0.005)(src, tgt)
+
+
+# --------------------------------------------------------------------------- parity with the official forward
+# An independent re-implementation of the official XuyangBai/PointDSC (b009d53) forward, written from its facts
+# (models/PointDSC.py, models/common.py), not from the native module: it reads the weights out of the state_dict
+# and applies them with plain tensor ops, one seed at a time. The facts it encodes:
+#   * β_ij = clamp(1 - (|s_i - s_j| - |t_i - t_j|)² / σ_d², 0) is the attention mask of every NonLocal block;
+#   * encoder: layer0 conv; per layer conv -> BN -> ReLU, then attention softmax(β ⊙ QᵀK / sqrt(C)) over V,
+#     fc_message (conv BN ReLU conv BN ReLU conv) and a residual add;
+#   * the classification MLP takes the RAW encoder output; only M and the k-NN use the L2-normalised features;
+#   * testing seeds: NMS within nms_radius ranked by logit · is_local_max; training seeds: top int(N · ratio);
+#   * per seed: k nearest in normalised-feature space (2 - 2 uᵢ·uⱼ, the seed itself skipped), feature
+#     compatibility clamp(1 - (1 - uuᵀ)/σ², 0) ⊙ spatial compatibility, zero diagonal, power iteration from ones
+#     (unit-normalised with +1e-6, stop when allclose), weights / (sum + 1e-6), weighted Kabsch;
+#   * the hypothesis with the most residuals < inlier_threshold wins (first on ties);
+#   * testing final_labels: that hypothesis's inliers BEFORE refinement; refinement: up to 20 refits on the inliers
+#     (< τ) with weights 1/(1 + (d/τ)²), stopping when the inlier count repeats; τ = 0.10 if inlier_threshold is
+#     0.10, else 1.2.
+def _ref_conv(sd, name, x):
+    w, b = sd[f"{name}.weight"][:, :, 0], sd[f"{name}.bias"]
+    return torch.einsum("oc,bcn->bon", w, x) + b[None, :, None]
+
+
+def _ref_bn(sd, name, x, training):
+    mean, var = sd[f"{name}.running_mean"].clone(), sd[f"{name}.running_var"].clone()
+    return nn.functional.batch_norm(x, mean, var, sd[f"{name}.weight"], sd[f"{name}.bias"], training=training)
+
+
+def _ref_pairwise_lengths(p):
+    return ((p[:, None, :] - p[None, :, :]) ** 2).sum(-1).sqrt()
+
+
+def _ref_compat(s, t, sigma_d):
+    return torch.clamp(1 - (_ref_pairwise_lengths(s) - _ref_pairwise_lengths(t)) ** 2 / sigma_d**2, min=0)
+
+
+def _ref_kabsch(a, b, w):
+    ca = (a * w[:, None]).sum(0) / (w.sum() + 1e-6)
+    cb = (b * w[:, None]).sum(0) / (w.sum() + 1e-6)
+    H = ((a - ca) * w[:, None]).T @ (b - cb)
+    U, _, Vh = torch.linalg.svd(H)
+    V = Vh.T
+    D = torch.diag(torch.stack([torch.ones((), dtype=a.dtype), torch.ones((), dtype=a.dtype), torch.det(V @ U.T)]))
+    R = V @ D @ U.T
+    T = torch.eye(4, dtype=a.dtype)
+    T[:3, :3], T[:3, 3] = R, cb - R @ ca
+    return T
+
+
+def _ref_residuals(T, s, t):
+    return (s @ T[:3, :3].T + T[:3, 3] - t).norm(dim=-1)
+
+
+def reference_pointdsc(sd, cfg, corr_pos, s, t, testing):
+    """Official forward for one pair: corr_pos (N, 6), s/t (N, 3) -> dict of logits, M, seeds, labels, transforms."""
+    layers, training = cfg["num_layers"], not testing
+    sigma, sigma_d = sd["sigma"][0], sd["sigma_spat"][0]
+    beta = _ref_compat(s, t, sigma_d)
+    x = _ref_conv(sd, "encoder.layer0", corr_pos.T[None])
+    for i in range(layers):
+        blk = f"encoder.blocks.PointCN_layer_{i}"
+        x = torch.relu(_ref_bn(sd, f"{blk}.1", _ref_conv(sd, f"{blk}.0", x), training))
+        nl = f"encoder.blocks.NonLocal_layer_{i}"
+        q, k, v = (_ref_conv(sd, f"{nl}.projection_{n}", x)[0] for n in "qkv")  # (C, N)
+        attn = torch.softmax(beta * (q.T @ k) / q.shape[0] ** 0.5, dim=-1)  # row o attends over i
+        msg = (v @ attn.T)[None]
+        msg = torch.relu(_ref_bn(sd, f"{nl}.fc_message.1", _ref_conv(sd, f"{nl}.fc_message.0", msg), training))
+        msg = torch.relu(_ref_bn(sd, f"{nl}.fc_message.4", _ref_conv(sd, f"{nl}.fc_message.3", msg), training))
+        x = x + _ref_conv(sd, f"{nl}.fc_message.6", msg)
+    raw = x[0].T  # (N, C)
+    unit = raw / raw.norm(dim=-1, keepdim=True)
+    h = torch.relu(_ref_conv(sd, "classification.0", raw.T[None]))
+    h = torch.relu(_ref_conv(sd, "classification.2", h))
+    logits = _ref_conv(sd, "classification.4", h)[0, 0]
+    n = s.shape[0]
+    M = torch.clamp(1 - (1 - unit @ unit.T) / sigma**2, min=0, max=1) * (1 - torch.eye(n))
+    num_seeds = int(n * cfg["ratio"])
+    if testing:
+        near = _ref_pairwise_lengths(s) < cfg["nms_radius"]
+        is_max = torch.tensor([bool((logits[i] >= logits[near[i]]).all()) for i in range(n)])
+        seeds = torch.argsort(logits * is_max, descending=True, stable=True)[:num_seeds]
+    else:
+        seeds = torch.argsort(logits, descending=True)[:num_seeds]
+    k = min(cfg["k"], n - 1)
+    hypotheses = []
+    for seed in seeds.tolist():
+        nbrs = torch.topk(2 - 2 * unit[seed] @ unit.T, k + 1, largest=False).indices[1:]
+        fu, a, b = unit[nbrs], s[nbrs], t[nbrs]
+        A = torch.clamp(1 - (1 - fu @ fu.T) / sigma**2, min=0) * _ref_compat(a, b, sigma_d) * (1 - torch.eye(k))
+        e = last = torch.ones(k, 1, dtype=s.dtype)
+        for _ in range(cfg["num_iterations"]):
+            e = A @ e
+            e = e / (e.norm() + 1e-6)
+            if torch.allclose(e, last):
+                break
+            last = e
+        w = e[:, 0] / (e[:, 0].sum() + 1e-6)
+        hypotheses.append(_ref_kabsch(a, b, w))
+    fitness = torch.stack([(_ref_residuals(T, s, t) < cfg["inlier_threshold"]).double().mean() for T in hypotheses])
+    best = hypotheses[int(fitness.argmax())]
+    out = {"logits": logits, "M": M, "seeds": seeds, "initial": best, "unit": unit, "raw": raw}
+    out["labels"] = (_ref_residuals(best, s, t) < cfg["inlier_threshold"]).to(s.dtype)
+    tau = 0.10 if cfg["inlier_threshold"] == 0.10 else 1.2
+    T, previous = best, 0
+    for _ in range(20):
+        d = _ref_residuals(T, s, t)
+        inl = d < tau
+        if int(inl.sum()) == previous:
+            break
+        previous = int(inl.sum())
+        T = _ref_kabsch(s[inl], t[inl], 1 / (1 + (d[inl] / tau) ** 2))
+    out["refined"] = T
+    return out
+
+
+#: The two official settings: 3DMatch (test_3DMatch.py) and KITTI (test_KITTI.py: nms_radius = inlier_threshold).
+UPSTREAM_SETTINGS = {
+    "3dmatch": dict(inlier_threshold=0.10, sigma_d=0.10, nms_radius=0.10, scale=1.0),
+    "kitti": dict(inlier_threshold=0.6, sigma_d=1.2, nms_radius=0.6, scale=8.0),
+}
+
+
+def randomised_pointdsc(setting: str, seed: int = 0) -> tuple[PointDSC, dict]:
+    """A native float64 PointDSC with random weights *and* BatchNorm statistics/affines, plus its settings.
+
+    float64 makes the comparison sharp (1e-8): the official code runs float32, but the arithmetic is the same.
+    """
+    cfg = dict(num_layers=2, num_channels=16, num_iterations=10, ratio=0.1, k=12)
+    s = UPSTREAM_SETTINGS[setting]
+    cfg.update(inlier_threshold=s["inlier_threshold"], sigma_d=s["sigma_d"], nms_radius=s["nms_radius"])
+    # The official τ rule, spelled out for the native constructor (whose default τ is inlier_threshold).
+    tau = 0.10 if s["inlier_threshold"] == 0.10 else 1.2
+    model = PointDSC(**cfg, refine_threshold=tau, generator=gen(seed))
+    g = gen(seed + 100)
+    with torch.no_grad():
+        model.sigma.fill_(0.8)
+        for m in model.modules():
+            if isinstance(m, nn.BatchNorm1d):
+                m.running_mean.copy_(0.3 * torch.randn(m.num_features, generator=g))
+                m.running_var.copy_(0.5 + torch.rand(m.num_features, generator=g))
+                m.weight.copy_(1 + 0.3 * torch.randn(m.num_features, generator=g))
+                m.bias.copy_(0.2 * torch.randn(m.num_features, generator=g))
+    return model.double(), cfg
+
+
+def upstream_pair(setting: str, seed: int = 0, n: int = 200):
+    # Noise near the inlier threshold, so that the refinement changes the inlier set (the label check needs it).
+    src, tgt, T, n_in = synthetic_correspondences(n, inlier_ratio=0.7, noise=0.04, seed=seed, dtype=torch.float64)
+    scale = UPSTREAM_SETTINGS[setting]["scale"]
+    return src * scale, tgt * scale, T, n_in
+
+
+class TestMatchesOfficialForward:
+    """Same weights, same inputs: the native module reproduces the official forward's outputs."""
+
+    @pytest.mark.parametrize("setting", ["3dmatch", "kitti"])
+    @pytest.mark.parametrize("seed", [0, 1])
+    def test_testing_mode(self, setting, seed):
+        model, cfg = randomised_pointdsc(setting, seed)
+        model.eval()
+        src, tgt, T_gt, _ = upstream_pair(setting, seed)
+        with torch.no_grad():
+            out = model({**batch(src, tgt), "testing": True})
+            ref = reference_pointdsc(model.state_dict(), cfg, make_corr_pos(src, tgt), src, tgt, testing=True)
+        # The checks below only mean something on a pair that registers, and where feeding normalised features to
+        # the head, or taking the labels after the refinement, would change the result.
+        assert rotation_error(ref["refined"], T_gt).item() < 2.0
+        wrong_logits = model.confidence(ref["unit"][None])[0]
+        assert (wrong_logits - ref["logits"]).abs().max() > 1e-2
+        assert not torch.equal((_ref_residuals(ref["refined"], src, tgt) < cfg["inlier_threshold"]).double(),
+                               ref["labels"])
+        assert torch.allclose(out["confidence"][0], ref["logits"], atol=1e-8, rtol=1e-8)
+        assert torch.allclose(out["corr_features"][0], ref["raw"], atol=1e-8, rtol=1e-8)
+        assert out["seeds"][0].tolist() == ref["seeds"].tolist()
+        assert torch.equal(out["final_labels"][0], ref["labels"])
+        assert torch.allclose(out["final_trans"][0], ref["refined"], atol=1e-8)
+        assert out["M"] is None
+
+    @pytest.mark.parametrize("setting", ["3dmatch", "kitti"])
+    def test_training_mode(self, setting):
+        model, cfg = randomised_pointdsc(setting, 3)
+        model.train()  # BatchNorm on batch statistics, as in the official training loop
+        src, tgt, *_ = upstream_pair(setting, 3)
+        sd = {k: v.detach().clone() for k, v in model.state_dict().items()}  # before BN updates its buffers
+        out = model(batch(src, tgt))
+        with torch.no_grad():
+            ref = reference_pointdsc(sd, cfg, make_corr_pos(src, tgt), src, tgt, testing=False)
+        assert torch.allclose(out["final_labels"][0], ref["logits"], atol=1e-8, rtol=1e-8)
+        assert torch.allclose(out["M"][0], ref["M"], atol=1e-8)
+        assert out["seeds"][0].tolist() == ref["seeds"].tolist()
+        assert torch.allclose(out["final_trans"][0], ref["initial"], atol=1e-8)
+
+    def test_protocol_wrapper_gives_the_same_outputs(self):
+        model, cfg = randomised_pointdsc("3dmatch", 0)
+        model.eval()
+        src, tgt, *_ = upstream_pair("3dmatch", 0)
+        corr = torch.arange(src.shape[0])[:, None].repeat(1, 2)
+        wrapper = PointDSCModel(KnnDistanceEncoder(), model, max_correspondences=None)
+        with torch.no_grad():
+            result = wrapper.register_correspondences(src, tgt, corr)
+            ref = reference_pointdsc(model.state_dict(), cfg, make_corr_pos(src, tgt), src, tgt, testing=True)
+            logits = wrapper.reject(src, tgt, corr)
+            T_stage = wrapper.procrustes(src, tgt, corr, torch.sigmoid(logits))  # the protocol passes probabilities
+        for got in (result.inlier_logits, logits):
+            assert torch.allclose(got, ref["logits"], atol=1e-8, rtol=1e-8)
+        assert result.extras["seeds"].tolist() == ref["seeds"].tolist()
+        assert torch.equal(result.extras["final_labels"], ref["labels"])
+        for T in (result.transform, T_stage):
+            assert torch.allclose(T, ref["refined"], atol=1e-8)
+
+    def test_loss_gradient_reaches_the_head_through_raw_features(self):
+        # With normalised inputs the head would be blind to the feature norm; with raw ones, scaling the encoder's
+        # last residual changes the logits but not M (which only sees directions).
+        model, _ = randomised_pointdsc("3dmatch", 0)
+        model.eval()
+        src, tgt, *_ = upstream_pair("3dmatch", 0)
+        out = model(batch(src, tgt))
+        unit = nn.functional.normalize(out["corr_features"], dim=-1)
+        assert torch.allclose(model.feature_similarity(out["corr_features"]), out["M"])
+        assert torch.allclose(model.feature_similarity(unit), out["M"], atol=1e-6)
+        assert not torch.allclose(model.confidence(2 * out["corr_features"]), out["confidence"], atol=1e-3)

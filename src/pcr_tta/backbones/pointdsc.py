@@ -5,11 +5,14 @@ PointDSC rejects outlier correspondences with *spatial consistency*: two inlier 
 
 1. builds the compatibility ``β_ij = clamp(1 - d_ij² / σ_d², 0)`` with ``d_ij = ||s_i - s_j|| - ||t_i - t_j||``;
 2. encodes each correspondence (its mean-centred 6-D coordinates) with an SCNonlocal network whose attention is
-   ``softmax(β ⊙ QKᵀ / sqrt(C))`` and predicts a confidence logit per correspondence;
+   ``softmax(β ⊙ QKᵀ / sqrt(C))``; the classification head turns the *raw* encoder output into one confidence
+   logit per correspondence, while the L2-normalised features serve only the feature similarity ``M`` and the
+   feature-space k-NN (as in the official ``forward``);
 3. picks seeds by non-maximum suppression of the confidence (radius ``nms_radius`` in the source cloud);
 4. for each seed, gathers its ``k`` nearest neighbours in feature space, scores them by local spectral matching
    (leading eigenvector, by power iteration, of feature ⊙ spatial compatibility) and fits a weighted SVD;
-5. keeps the hypothesis with the most inliers and refines it by IRLS (weights ``1 / (1 + (d/τ)²)``).
+5. keeps the hypothesis with the most inliers (its inliers are the testing-mode ``final_labels``) and refines it
+   by IRLS (weights ``1 / (1 + (d/τ)²)``).
 
 :class:`PointDSC` mirrors the official ``models/PointDSC.py`` (submodule names included, so the released
 ``model_best.pkl`` state_dicts load strictly) and its dict interface. Transforms are 4x4 homogeneous,
@@ -256,9 +259,11 @@ class PointDSC(nn.Module):
         inlier_threshold: metres; hypothesis scoring and output labels (0.10 3DMatch, 0.6 KITTI).
         sigma_d: spatial-compatibility length tolerance σ_d, metres (0.10 / 1.2); stored as ``sigma_spat``.
         k: feature-space neighbours per seed (capped at ``N - 1``).
-        nms_radius: seed NMS radius in the source cloud, metres (testing mode).
-        refine_threshold: τ of the IRLS post-refinement (default ``inlier_threshold``; the official code uses
-            0.10 when ``inlier_threshold == 0.10`` and 1.2 otherwise, pass ``1.2`` to reproduce KITTI).
+        nms_radius: seed NMS radius in the source cloud, metres (testing mode; the official test scripts pass
+            ``nms_radius = inlier_threshold``).
+        refine_threshold: τ of the IRLS post-refinement, metres (default ``inlier_threshold``). The official code
+            hard-codes τ = 0.10 when ``inlier_threshold == 0.10`` and 1.2 otherwise; pass ``1.2`` to reproduce
+            KITTI (:meth:`pcr_tta.adapters.PointDSCAdapter.from_checkpoint` applies that rule itself).
         refine_iterations: IRLS iterations (20, stopping early when the inlier count is stable).
         max_correspondences: refuse inputs with more correspondences than this (the network is O(N²) in memory:
             about ``12 · N² · 4`` bytes per layer kept for backward); ``None`` disables the check.
@@ -271,9 +276,10 @@ class PointDSC(nn.Module):
 
     Forward output (dict):
         ``final_trans`` ``(B, 4, 4)`` ``T_target_source``; ``final_labels`` ``(B, N)`` — confidence logits in
-        training mode, 0/1 inlier labels under the refined transform in testing mode; ``M`` ``(B, N, N)``
-        feature similarity (training) or ``None`` (testing). Extra keys (not official): ``confidence`` (logits,
-        both modes), ``seeds`` ``(B, S)``, ``corr_features`` ``(B, N, C)``.
+        training mode; in testing mode 0/1 labels, the inliers (``< inlier_threshold``) of the best hypothesis
+        *before* post-refinement, as officially; ``M`` ``(B, N, N)`` feature similarity (training) or ``None``
+        (testing). Extra keys (not official): ``confidence`` (logits, both modes), ``seeds`` ``(B, S)``,
+        ``corr_features`` ``(B, N, C)`` (raw SCNonlocal output, the classification head's input).
     """
 
     def __init__(
@@ -338,52 +344,64 @@ class PointDSC(nn.Module):
             return spatial_compatibility(src_keypts, tgt_keypts, self.sigma_spat.to(src_keypts.dtype))
 
     def features(self, corr_pos: Tensor, compatibility: Tensor) -> Tensor:
-        """L2-normalised correspondence features ``(B, N, C)`` from ``corr_pos`` ``(B, N, 6)``."""
-        feat = self.encoder(corr_pos.transpose(1, 2), compatibility).transpose(1, 2)
-        return F.normalize(feat, p=2, dim=-1)
+        """Raw SCNonlocal correspondence features ``(B, N, C)`` from ``corr_pos`` ``(B, N, 6)``.
+
+        Not normalised: the confidence head takes them as they are (officially), while :meth:`feature_similarity`
+        and :meth:`cal_seed_trans` L2-normalise them first.
+        """
+        return self.encoder(corr_pos.transpose(1, 2), compatibility).transpose(1, 2)
 
     def confidence(self, corr_features: Tensor) -> Tensor:
-        """Confidence logits ``(B, N)`` from features ``(B, N, C)``."""
+        """Confidence logits ``(B, N)`` from the raw features ``(B, N, C)`` of :meth:`features`."""
         return self.classification(corr_features.transpose(1, 2)).squeeze(1)
 
     def feature_similarity(self, corr_features: Tensor) -> Tensor:
-        """``M = clamp(1 - (1 - fᵢ·fⱼ) / σ², 0, 1)`` with zero diagonal, ``(B, N, N)`` (SpectralMatchingLoss input)."""
-        M = corr_features @ corr_features.transpose(1, 2)
+        """``M = clamp(1 - (1 - fᵢ·fⱼ) / σ², 0, 1)`` with zero diagonal, ``(B, N, N)`` (SpectralMatchingLoss input).
+
+        ``f`` are the L2-normalised ``corr_features`` ``(B, N, C)`` (raw or already normalised: normalising is
+        idempotent).
+        """
+        unit = F.normalize(corr_features, p=2, dim=-1)
+        M = unit @ unit.transpose(1, 2)
         M = torch.clamp(1 - (1 - M) / self.sigma**2, min=0, max=1)
         return M * (1.0 - torch.eye(M.shape[-1], dtype=M.dtype, device=M.device))
 
     # ------------------------------------------------------------------------------- hypothesis stages
     @torch.no_grad()
     def pick_seeds(self, src_dist: Tensor, scores: Tensor, radius: float, max_num: int) -> Tensor:
-        """Seeds by non-maximum suppression: local confidence maxima within ``radius`` (source space), best first.
+        """Seeds by non-maximum suppression: local confidence maxima within ``radius`` (source space), ranked.
 
         Args:
             src_dist: ``(B, N, N)`` source-point distances, metres.
             scores: ``(B, N)`` confidence.
             radius: NMS radius, metres.
-            max_num: number of seeds returned (non-maxima fill up the list after all maxima, lowest priority).
+            max_num: number of seeds returned.
 
         Returns:
-            ``(B, min(max_num, N))`` int64 correspondence indices.
+            ``(B, min(max_num, N))`` int64 correspondence indices, ranked by ``score · is_local_max`` as officially:
+            local maxima with positive logits first, then every suppressed entry (rank 0), then local maxima with
+            negative logits. Ties (rank 0) are broken by index; the official unstable sort leaves their order
+            implementation-defined.
         """
         is_local_max = ((scores[:, :, None] >= scores[:, None, :]) | (src_dist >= radius)).all(dim=-1)
-        # The official code ranks scores * is_local_max, which lets suppressed logits (0) outrank negative maxima;
-        # here every local maximum comes first (best first), then the suppressed ones by score.
-        order = torch.argsort(scores, dim=1, descending=True)
-        maxima_first = torch.argsort(is_local_max.gather(1, order).to(torch.int8), dim=1, descending=True, stable=True)
-        order = order.gather(1, maxima_first)
+        rank = scores * is_local_max.to(scores.dtype)
+        order = torch.argsort(rank, dim=1, descending=True, stable=True)
         return order[:, : min(max_num, scores.shape[1])]
 
     @torch.no_grad()
     def cal_seed_trans(self, seeds: Tensor, corr_features: Tensor, src_keypts: Tensor, tgt_keypts: Tensor) -> Tensor:
-        """One hypothesis per seed: feature k-NN, local spectral matching, weighted SVD -> ``(B, S, 4, 4)``."""
+        """One hypothesis per seed: feature k-NN, local spectral matching, weighted SVD -> ``(B, S, 4, 4)``.
+
+        ``corr_features`` ``(B, N, C)`` are L2-normalised here (raw or normalised input gives the same result).
+        """
+        corr_features = F.normalize(corr_features, p=2, dim=-1)
         bs, n, c = corr_features.shape
         num_seeds = seeds.shape[1]
         k = max(1, min(self.k, n - 1))
         seed_feat = corr_features.gather(1, seeds[:, :, None].expand(-1, -1, c))  # (B, S, C)
-        # Distances only from seeds (not all N x N); the nearest (the seed itself) is skipped, as officially.
-        dist = (seed_feat.pow(2).sum(-1, keepdim=True) - 2 * seed_feat @ corr_features.transpose(1, 2)
-                + corr_features.pow(2).sum(-1)[:, None, :])
+        # Squared distances of unit vectors, 2 - 2 fᵢ·fⱼ, only from the seeds (not all N x N); the nearest (the
+        # seed itself) is skipped, as officially.
+        dist = 2 - 2 * seed_feat @ corr_features.transpose(1, 2)
         knn_idx = dist.topk(k=min(k + 1, n), dim=-1, largest=False).indices[:, :, 1 : k + 1]  # (B, S, k)
         k = knn_idx.shape[-1]
         flat = knn_idx.reshape(bs, -1)
@@ -413,7 +431,9 @@ class PointDSC(nn.Module):
     def post_refinement(self, initial_trans: Tensor, src_keypts: Tensor, tgt_keypts: Tensor) -> Tensor:
         """IRLS: refit on the current inliers with weights ``1 / (1 + (d/τ)²)`` until the inlier count is stable.
 
-        Batched: each item stops on its own; an item with fewer than three inliers keeps its transform.
+        Up to ``refine_iterations`` refits; an item stops as soon as its inlier count (``< τ``) equals the previous
+        one, as officially. Batched: each item stops on its own. An item with fewer than three inliers keeps its
+        transform (the official code refits on one or two points, a degenerate SVD).
         """
         tau = self.refine_threshold
         trans = initial_trans.clone()
@@ -456,8 +476,10 @@ class PointDSC(nn.Module):
             self.cal_seed_trans(seeds, corr_feat.detach(), src_keypts, tgt_keypts), src_keypts, tgt_keypts
         )
         if testing:
+            # Officially the labels are the best hypothesis's inliers, taken before the refinement.
+            with torch.no_grad():
+                labels = (_residuals(final_trans, src_keypts, tgt_keypts) < self.inlier_threshold).to(corr_pos.dtype)
             final_trans = self.post_refinement(final_trans, src_keypts, tgt_keypts)
-            labels = (_residuals(final_trans, src_keypts, tgt_keypts) < self.inlier_threshold).to(corr_pos.dtype)
             M = None
         else:
             labels = confidence
@@ -514,7 +536,8 @@ class PointDSCModel(VoxelEncoderModel):
     -> (N, C) features, e.g. FCGF); ``match`` is one-way nearest neighbour in feature space, capped at
     ``max_correspondences`` by feature distance (PointDSC's attention is O(K²) in memory); ``reject`` returns
     PointDSC's confidence logits ``(K,)``; ``procrustes`` runs PointDSC's seeded hypotheses + IRLS refinement
-    (testing mode) and returns ``T_target_source``. :meth:`forward` runs the network once for both.
+    (testing mode) and returns ``T_target_source``. :meth:`forward` runs the network once for both, as the
+    official testing-mode forward does (same logits, seeds, labels and transform).
 
     PointDSC consumes only coordinates, so the confidence logits depend on the encoder only through *which*
     correspondences matching picks: gradients of the primary loss do not reach the encoder, auxiliary
@@ -560,6 +583,9 @@ class PointDSCModel(VoxelEncoderModel):
     def procrustes(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor, weights: Tensor) -> Tensor:
         """``T_target_source`` (4x4) by PointDSC's NMS-seeded hypotheses + IRLS, seeded by ``weights`` ``(K,)``.
 
+        ``weights`` are inlier probabilities (``sigmoid(logits)``, what the protocol passes). The official NMS ranks
+        seeds by ``logit · is_local_max``, which depends on the logits' sign, so they are ranked by ``weights - 0.5``
+        (same sign and order as the logits): ``procrustes(..., sigmoid(reject(...)))`` equals :meth:`forward`.
         Non-differentiable (see the module docstring). Recomputes the correspondence features; :meth:`forward`
         avoids that second pass.
         """
@@ -567,14 +593,14 @@ class PointDSCModel(VoxelEncoderModel):
         check_shape(weights, [corr.shape[0]], "weights")
         with torch.no_grad():
             feats = self.pointdsc.features(make_corr_pos(s, t), self.pointdsc.compatibility(s, t))
-            return self._solve(s, t, feats, weights.detach()[None].to(s.dtype))[0]
+            return self._solve(s, t, feats, weights.detach()[None].to(s.dtype) - 0.5)[0][0]
 
     def forward(self, source: Tensor, target: Tensor) -> RegistrationResult:
         """Register ``source`` ``(N, 3)`` onto ``target`` ``(M, 3)`` (metres); returns ``T_target_source``.
 
-        ``extras`` holds ``source_features`` / ``target_features`` (encoder), ``corr_features`` ``(K, C)``
-        (PointDSC features, differentiable, for :meth:`primary_loss`), ``seeds`` and ``final_labels`` (0/1 inliers
-        under the refined transform).
+        ``extras`` holds ``source_features`` / ``target_features`` (encoder), ``corr_features`` ``(K, C)`` (raw
+        SCNonlocal features, differentiable, for :meth:`primary_loss`), ``seeds`` ``(S,)`` and ``final_labels``
+        ``(K,)`` (0/1 inliers of the best hypothesis before refinement, as the official testing mode).
         """
         src, tgt = self._checked_preprocess_pair(source, target)
         f_src, f_tgt = self.encode(src), self.encode(tgt)
@@ -593,15 +619,14 @@ class PointDSCModel(VoxelEncoderModel):
         feats = self.pointdsc.features(make_corr_pos(s, t), compat)
         logits = self.pointdsc.confidence(feats)
         with torch.no_grad():
-            T = self._solve(s, t, feats.detach(), logits.detach())
-            labels = (_residuals(T, s, t) < self.pointdsc.inlier_threshold).to(s.dtype)
+            T, labels, seeds = self._solve(s, t, feats.detach(), logits.detach())
         return RegistrationResult(
             transform=T[0],
             correspondences=corr,
             inlier_logits=logits[0],
             source_points=src_pts,
             target_points=tgt_pts,
-            extras={"corr_features": feats[0], "final_labels": labels[0]},
+            extras={"corr_features": feats[0], "final_labels": labels[0], "seeds": seeds[0]},
         )
 
     # ------------------------------------------------------------------------------------------- losses
@@ -640,9 +665,11 @@ class PointDSCModel(VoxelEncoderModel):
             )
         return src_pts[corr[:, 0]][None], tgt_pts[corr[:, 1]][None]
 
-    def _solve(self, s: Tensor, t: Tensor, feats: Tensor, scores: Tensor) -> Tensor:
+    def _solve(self, s: Tensor, t: Tensor, feats: Tensor, scores: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The testing-mode back half: ``(refined T (B,4,4), pre-refinement 0/1 labels (B,K), seeds (B,S))``."""
         p = self.pointdsc
         n = s.shape[1]
         seeds = p.pick_seeds(pairwise_distances(s, s), scores, p.nms_radius, max(1, int(n * p.ratio)))
         T = p.select_hypothesis(p.cal_seed_trans(seeds, feats, s, t), s, t)
-        return p.post_refinement(T, s, t)
+        labels = (_residuals(T, s, t) < p.inlier_threshold).to(s.dtype)
+        return p.post_refinement(T, s, t), labels, seeds
