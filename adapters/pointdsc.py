@@ -18,6 +18,7 @@ Transforms are 4x4 homogeneous, ``y = R x + t``, ``T_target_source``; points are
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import re
@@ -188,8 +189,15 @@ class PointDSCAdapter(PointDSCModel):
         """Build a native PointDSC from an official ``model_best.pkl`` (bare state_dict) and wrap it.
 
         ``in_dim``, ``num_layers`` and ``num_channels`` are read from the weights' shapes unless given; the
-        thresholds (``inlier_threshold``, ``sigma_d``, ``nms_radius``, …) come from ``pointdsc_kwargs``, else from
+        thresholds (``inlier_threshold``, ``sigma_d``, ``k``, …) come from ``pointdsc_kwargs``, else from
         ``config`` (the release's ``config.json`` path or a dict), else the 3DMatch defaults. The load is strict.
+
+        Two testing settings are not in the release's ``config.json``; unless given they follow the official test
+        scripts (``evaluation/test_3DMatch.py``, ``test_KITTI.py``), so upstream weights give upstream outputs:
+
+        * ``nms_radius = inlier_threshold`` (0.10 m on 3DMatch, 0.6 m on KITTI);
+        * ``refine_threshold`` (τ of the post-refinement) = 0.10 if ``inlier_threshold == 0.10``, else 1.2 (the
+          official ``post_refinement`` hard-codes this; 1.2 m on KITTI).
 
         Args:
             path: checkpoint file (``snapshot/PointDSC_3DMatch_release/models/model_best.pkl``).
@@ -198,7 +206,7 @@ class PointDSCAdapter(PointDSCModel):
             config: official ``config.json`` (path or dict); unknown keys are ignored.
             voxel_size, match_mode, max_correspondences: as in :class:`PointDSCAdapter`.
             map_location: forwarded to :func:`torch.load`.
-            **pointdsc_kwargs: :class:`PointDSC` constructor arguments (override ``config``).
+            **pointdsc_kwargs: :class:`PointDSC` constructor arguments (override ``config`` and the rules above).
 
         Raises:
             CheckpointError: unreadable file, digest mismatch, or keys/shapes that do not match PointDSC (the
@@ -210,6 +218,7 @@ class PointDSCAdapter(PointDSCModel):
         kwargs = _read_config(config)
         kwargs.update(_architecture_from_state(state))
         kwargs.update(pointdsc_kwargs)
+        kwargs = _official_test_settings(kwargs)
         module = PointDSC(**kwargs)
         own = module.state_dict()
         missing = [key for key in own if key not in state]
@@ -253,6 +262,16 @@ class PointDSCAdapter(PointDSCModel):
                 f"expected (1, 4, 4) and (1, {s.shape[1]})"
             )
         return out
+
+
+def _official_test_settings(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Fill ``nms_radius`` and ``refine_threshold`` as the official test scripts do, unless already set."""
+    out = dict(kwargs)
+    threshold = out.get("inlier_threshold", inspect.signature(PointDSC).parameters["inlier_threshold"].default)
+    out.setdefault("nms_radius", threshold)
+    # models/PointDSC.py post_refinement: τ = 0.10 for 3DMatch (inlier_threshold 0.10), else 1.2 (KITTI).
+    out.setdefault("refine_threshold", 0.10 if threshold == 0.10 else 1.2)
+    return out
 
 
 def _architecture_from_state(state: dict[str, Any]) -> dict[str, int]:

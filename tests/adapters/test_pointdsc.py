@@ -200,3 +200,47 @@ class TestFromCheckpoint:
         path = tmp_path / "m.pth"
         torch.save({"state_dict": native.state_dict(), "epoch": 3}, path)
         assert PointDSCAdapter.from_checkpoint(path).pointdsc.encoder.num_layers == 3
+
+
+class TestOfficialTestSettings:
+    """The release config.json has no nms_radius or τ; from_checkpoint fills them as the official test scripts do."""
+
+    #: The PointDSC-relevant keys of snapshot/PointDSC_KITTI_release/config.json (plus training keys it ignores).
+    KITTI_CONFIG = {"in_dim": 6, "num_layers": 3, "num_channels": 32, "num_iterations": 10, "ratio": 0.1, "k": 40,
+                    "inlier_threshold": 0.6, "sigma_d": 1.2, "downsample": 0.3, "lr": 1e-4, "balanced": False}
+    THREEDMATCH_CONFIG = {**KITTI_CONFIG, "inlier_threshold": 0.1, "sigma_d": 0.1, "downsample": 0.05}
+
+    def _checkpoint(self, tmp_path, sigma_d):
+        model = PointDSC(num_layers=3, num_channels=32, sigma_d=sigma_d, generator=gen(2)).eval()
+        path = tmp_path / "model_best.pkl"
+        torch.save(model.state_dict(), path)
+        return path, model
+
+    def test_kitti_config_gives_nms_06_and_tau_12(self, tmp_path):
+        path, native = self._checkpoint(tmp_path, 1.2)
+        adapter = PointDSCAdapter.from_checkpoint(path, config=self.KITTI_CONFIG).eval()
+        p = adapter.pointdsc
+        assert (p.inlier_threshold, p.nms_radius, p.refine_threshold) == (0.6, 0.6, 1.2)
+        # Same outputs as the official settings spelled out (test_KITTI.py: nms_radius = inlier_threshold = 0.6).
+        official = PointDSC(num_layers=3, num_channels=32, inlier_threshold=0.6, sigma_d=1.2, nms_radius=0.6,
+                            refine_threshold=1.2)
+        official.load_state_dict(native.state_dict())
+        src, tgt, corr, *_ = correspondences(150, inlier_ratio=0.6, seed=3)
+        src, tgt = src * 10, tgt * 10  # KITTI scale
+        a = adapter.register_correspondences(src, tgt, corr)
+        b = PointDSCAdapter(official.eval()).register_correspondences(src, tgt, corr)
+        assert torch.equal(a.transform, b.transform) and torch.equal(a.extras["seeds"], b.extras["seeds"])
+
+    def test_3dmatch_config_gives_nms_and_tau_010(self, tmp_path):
+        path, _ = self._checkpoint(tmp_path, 0.1)
+        p = PointDSCAdapter.from_checkpoint(path, config=self.THREEDMATCH_CONFIG).pointdsc
+        assert (p.inlier_threshold, p.nms_radius, p.refine_threshold) == (0.1, 0.1, 0.1)
+        p = PointDSCAdapter.from_checkpoint(path).pointdsc  # no config: the 3DMatch defaults
+        assert (p.inlier_threshold, p.nms_radius, p.refine_threshold) == (0.1, 0.1, 0.1)
+
+    def test_explicit_settings_win(self, tmp_path):
+        path, _ = self._checkpoint(tmp_path, 1.2)
+        p = PointDSCAdapter.from_checkpoint(path, config=self.KITTI_CONFIG, nms_radius=0.3, refine_threshold=0.9).pointdsc
+        assert (p.nms_radius, p.refine_threshold) == (0.3, 0.9)
+        p = PointDSCAdapter.from_checkpoint(path, config={**self.KITTI_CONFIG, "nms_radius": 0.45}).pointdsc
+        assert (p.nms_radius, p.refine_threshold) == (0.45, 1.2)

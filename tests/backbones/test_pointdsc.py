@@ -583,7 +583,12 @@ def upstream_pair(setting: str, seed: int = 0, n: int = 200):
 
 
 class TestMatchesOfficialForward:
-    """Same weights, same inputs: the native module reproduces the official forward's outputs."""
+    """Same weights, same inputs: the native module reproduces the official forward's outputs.
+
+    Tolerances (float64, no relative slack): 1e-9 on logits, features and M; 1e-7 on transforms (SVDs of small,
+    noisy neighbourhoods amplify round-off). The official centroid stabiliser (sum(w) + 1e-6) alone moves the
+    transforms by ~3e-7 on 3DMatch and ~3e-6 on KITTI scale, so it is resolved too.
+    """
 
     @pytest.mark.parametrize("setting", ["3dmatch", "kitti"])
     @pytest.mark.parametrize("seed", [0, 1])
@@ -601,11 +606,11 @@ class TestMatchesOfficialForward:
         assert (wrong_logits - ref["logits"]).abs().max() > 1e-2
         assert not torch.equal((_ref_residuals(ref["refined"], src, tgt) < cfg["inlier_threshold"]).double(),
                                ref["labels"])
-        assert torch.allclose(out["confidence"][0], ref["logits"], atol=1e-8, rtol=1e-8)
-        assert torch.allclose(out["corr_features"][0], ref["raw"], atol=1e-8, rtol=1e-8)
+        assert torch.allclose(out["confidence"][0], ref["logits"], atol=1e-9, rtol=0)
+        assert torch.allclose(out["corr_features"][0], ref["raw"], atol=1e-9, rtol=0)
         assert out["seeds"][0].tolist() == ref["seeds"].tolist()
         assert torch.equal(out["final_labels"][0], ref["labels"])
-        assert torch.allclose(out["final_trans"][0], ref["refined"], atol=1e-8)
+        assert torch.allclose(out["final_trans"][0], ref["refined"], atol=1e-7, rtol=0)
         assert out["M"] is None
 
     @pytest.mark.parametrize("setting", ["3dmatch", "kitti"])
@@ -617,10 +622,10 @@ class TestMatchesOfficialForward:
         out = model(batch(src, tgt))
         with torch.no_grad():
             ref = reference_pointdsc(sd, cfg, make_corr_pos(src, tgt), src, tgt, testing=False)
-        assert torch.allclose(out["final_labels"][0], ref["logits"], atol=1e-8, rtol=1e-8)
-        assert torch.allclose(out["M"][0], ref["M"], atol=1e-8)
+        assert torch.allclose(out["final_labels"][0], ref["logits"], atol=1e-9, rtol=0)
+        assert torch.allclose(out["M"][0], ref["M"], atol=1e-9, rtol=0)
         assert out["seeds"][0].tolist() == ref["seeds"].tolist()
-        assert torch.allclose(out["final_trans"][0], ref["initial"], atol=1e-8)
+        assert torch.allclose(out["final_trans"][0], ref["initial"], atol=1e-7, rtol=0)
 
     def test_protocol_wrapper_gives_the_same_outputs(self):
         model, cfg = randomised_pointdsc("3dmatch", 0)
@@ -634,11 +639,11 @@ class TestMatchesOfficialForward:
             logits = wrapper.reject(src, tgt, corr)
             T_stage = wrapper.procrustes(src, tgt, corr, torch.sigmoid(logits))  # the protocol passes probabilities
         for got in (result.inlier_logits, logits):
-            assert torch.allclose(got, ref["logits"], atol=1e-8, rtol=1e-8)
+            assert torch.allclose(got, ref["logits"], atol=1e-9, rtol=0)
         assert result.extras["seeds"].tolist() == ref["seeds"].tolist()
         assert torch.equal(result.extras["final_labels"], ref["labels"])
         for T in (result.transform, T_stage):
-            assert torch.allclose(T, ref["refined"], atol=1e-8)
+            assert torch.allclose(T, ref["refined"], atol=1e-7, rtol=0)
 
     def test_loss_gradient_reaches_the_head_through_raw_features(self):
         # With normalised inputs the head would be blind to the feature norm; with raw ones, scaling the encoder's

@@ -415,7 +415,8 @@ class PointDSC(nn.Module):
         w = power_iteration(total, self.num_iterations)
         w = w / (w.sum(dim=-1, keepdim=True) + 1e-6)
         # min_effective_points=0: a degenerate seed gives a junk hypothesis that the inlier count discards.
-        T = weighted_procrustes(src_knn, tgt_knn, w, min_effective_points=0).transform
+        # eps=1e-6: the official rigid_transform_3d divides the weighted centroids by sum(w) + 1e-6.
+        T = weighted_procrustes(src_knn, tgt_knn, w, eps=_CENTROID_EPS, min_effective_points=0).transform
         return T.view(bs, num_seeds, 4, 4)
 
     @torch.no_grad()
@@ -448,7 +449,7 @@ class PointDSC(nn.Module):
                 break
             previous = count
             w = torch.where(inlier, 1.0 / (1.0 + (residual / tau) ** 2), torch.zeros_like(residual))
-            fit = weighted_procrustes(src_keypts[active], tgt_keypts[active], w[active]).transform
+            fit = weighted_procrustes(src_keypts[active], tgt_keypts[active], w[active], eps=_CENTROID_EPS).transform
             trans[active] = fit
         return trans
 
@@ -522,6 +523,10 @@ class PointDSC(nn.Module):
             if not bool(torch.isfinite(x).all()):
                 raise ValueError(f"{name} contains NaN or infinite values")
         return corr_pos, src, tgt
+
+
+#: The official rigid_transform_3d's stabiliser of the weight sum in the weighted centroids.
+_CENTROID_EPS = 1e-6
 
 
 def _residuals(T: Tensor, src: Tensor, tgt: Tensor) -> Tensor:
