@@ -142,6 +142,27 @@ class TestPointDSCLoss:
         a, b = pointdsc_loss(logits, M, labels), pointdsc_loss(logits, M, labels, balanced=True)
         assert a.dim() == 0 and torch.isfinite(b) and not torch.isclose(a, b)
 
+    @pytest.mark.parametrize("balanced", [False, True])
+    def test_matches_official_loss_formulas(self, balanced):
+        # libs/loss.py (b009d53): ClassificationLoss + SpectralMatchingLoss, weights 1 and 1 in the release.
+        g = gen(9)
+        logits, M = torch.randn(3, 12, generator=g, dtype=torch.float64), torch.rand(3, 12, 12, generator=g, dtype=torch.float64)
+        labels = (torch.rand(3, 12, generator=g) > 0.6).double()
+        labels[2] = 0  # an item without inliers: the balanced denominators must not blow up
+        pos = torch.relu(labels.sum() - 1) + 1
+        neg = torch.relu((1 - labels).sum() - 1) + 1
+        bce = nn.functional.binary_cross_entropy_with_logits(logits, labels, pos_weight=neg / pos if balanced else None)
+        gt_M = ((labels[:, None, :] + labels[:, :, None]) == 2).double()
+        gt_M = gt_M * (1 - torch.eye(12, dtype=torch.float64))
+        if balanced:
+            p = ((M - 1) ** 2 * gt_M).sum((1, 2)) / (torch.relu(gt_M.sum((1, 2)) - 1) + 1)
+            n = (M**2 * (1 - gt_M)).sum((1, 2)) / (torch.relu((1 - gt_M).sum((1, 2)) - 1) + 1)
+            sm = (0.5 * p + 0.5 * n).mean()
+        else:
+            sm = ((M - gt_M) ** 2).mean()
+        got = pointdsc_loss(logits, M, labels, balanced=balanced)
+        assert torch.allclose(got, bce + sm, atol=1e-12, rtol=0)
+
     def test_shape_errors(self):
         with pytest.raises(ValueError, match="M must have shape"):
             pointdsc_loss(torch.zeros(5), torch.zeros(4, 4), torch.zeros(5))
