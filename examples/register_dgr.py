@@ -2,10 +2,12 @@
 
 Usage::
 
-    python examples/register_dgr.py [--pair PATH_TO_PAIR_DIR] [--out register_dgr.png]
+    python examples/register_dgr.py [--pair PATH_TO_PAIR_DIR] [--voxel 0.05] [--out register_dgr.png]
 
-The pair defaults to ``../shared/data/pairs/3dmatch_redkitchen/bin1_to_bin0`` (``source.npy``, ``target.npy``,
-``T_gt.npy``) when that folder exists, else a generated pair. No pretrained DGR/FCGF weights ship with pcr-tta, so
+``--pair`` is a pair folder (``source.*``, ``target.*`` and ``T_gt.npy``/``T_gt.txt``, see
+:class:`pcr_tta.data.FolderPairs`); a missing or unreadable one is an error (one line, exit status 2). Without
+``--pair`` the example uses ``../shared/data/pairs/3dmatch_redkitchen/bin1_to_bin0`` when that folder exists, else
+a generated pair, and says which. Use ``--voxel 0.3`` for outdoor LiDAR. No pretrained DGR/FCGF weights ship with pcr-tta, so
 this example uses FPFH descriptors (:class:`~pcr_tta.backbones.dgr.FPFHEncoder`) and first TRAINS the inlier
 network briefly (< 30 s) on pairs generated from the target cloud by random rigid motions. Prints RE (degrees), TE
 (metres) and wall time for plain registration and for TTA, and writes a before/after PNG (top-down view).
@@ -14,6 +16,7 @@ network briefly (< 30 s) on pairs generated from the target cloud by random rigi
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -21,20 +24,57 @@ import numpy as np
 import torch
 
 from pcr_tta.backbones.dgr import DGRConfig, DGRInlierNet, DGRModel, FPFHEncoder
+from pcr_tta.data.folder import FolderPairs
 from pcr_tta.geometry import apply_transform, random_transform
+from pcr_tta.io import PointCloudFormatError
 from pcr_tta.metrics import rotation_error, translation_error
 from pcr_tta.protocol import inlier_labels
 
 DEFAULT_PAIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "pairs" / "3dmatch_redkitchen" / "bin1_to_bin0"
 
 
+class PairError(Exception):
+    """The ``--pair`` folder cannot be used; the message is one line naming the folder and the problem."""
+
+
+def read_pair(pair_dir: Path) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, str]:
+    """One pair folder -> ``(source (N, 3) float32, target (M, 3) float32, T_target_source (4, 4) float64, name)``.
+
+    Raises:
+        PairError: missing folder, no ``source.*``/``target.*``, several pairs, no ground truth, or a corrupt file.
+    """
+    try:
+        pairs = FolderPairs(pair_dir)
+        if len(pairs) != 1:
+            raise PairError(f"--pair {pair_dir}: holds {len(pairs)} pair folders; pass one of them")
+        pair = pairs[0]
+    except (FileNotFoundError, PointCloudFormatError) as err:
+        message = _one_line(err)
+        if message.startswith(f"{pair_dir}: "):  # the reader names the folder already
+            message = message[len(f"{pair_dir}: "):]
+        raise PairError(f"--pair {pair_dir}: {message}") from err
+    if pair.T_target_source is None:
+        raise PairError(f"--pair {pair_dir}: no T_gt.npy or T_gt.txt (the example scores against the ground truth)")
+    return pair.source, pair.target, pair.T_target_source, str(Path(pair_dir).resolve())
+
+
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split())
+
+
 def load_pair(pair_dir: Path | None, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, str]:
-    """``(source (N, 3) float32, target (M, 3) float32, T_target_source (4, 4) float64, description)``."""
-    if pair_dir is not None and (pair_dir / "source.npy").is_file():
-        src = torch.from_numpy(np.load(pair_dir / "source.npy")).float()
-        tgt = torch.from_numpy(np.load(pair_dir / "target.npy")).float()
-        T = torch.from_numpy(np.load(pair_dir / "T_gt.npy")).double()
-        return src, tgt, T, str(pair_dir.resolve())
+    """``--pair`` if given (it must be a valid pair folder), else the shared 3DMatch pair if present, else generated.
+
+    Returns ``(source (N, 3) float32, target (M, 3) float32, T_target_source (4, 4) float64, description)``.
+
+    Raises:
+        PairError: ``pair_dir`` is given but unusable (see :func:`read_pair`).
+    """
+    if pair_dir is not None:
+        return read_pair(pair_dir)
+    if DEFAULT_PAIR.is_dir():
+        return read_pair(DEFAULT_PAIR)
+    print(f"no --pair and no shared data at {DEFAULT_PAIR}: using a generated pair", file=sys.stderr)
     # Generated: a noisy box-like room corner, moved by a random motion.
     pts = []
     for axis in range(3):
@@ -109,15 +149,57 @@ def train_inlier_net(model: DGRModel, cloud: torch.Tensor, generator: torch.Gene
     print(f"  {step} steps in {time.perf_counter() - start:.1f} s, last BCE {float(loss.detach()):.3f}")
 
 
-def main() -> None:
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (value > 0 and np.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text!r}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer > 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
+def output_png(text: str) -> Path:
+    """argparse type: a ``.png`` path whose folder exists (checked before minutes of work, not after)."""
+    path = Path(text)
+    if path.suffix.lower() != ".png":
+        raise argparse.ArgumentTypeError(f"must end in .png, got {text!r}")
+    if not path.parent.is_dir():
+        raise argparse.ArgumentTypeError(f"folder {str(path.parent)!r} does not exist")
+    return path
+
+
+def fail(message: str) -> int:
+    """Print a one-line error to stderr and return the exit status for a bad input."""
+    print(f"error: {message}", file=sys.stderr)
+    return 2
+
+
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--pair", type=Path, default=DEFAULT_PAIR, help="pair folder (source.npy, target.npy, T_gt.npy)")
-    parser.add_argument("--voxel", type=float, default=0.05, help="voxel size in metres")
-    parser.add_argument("--out", type=Path, default=Path("register_dgr.png"))
-    args = parser.parse_args()
+    parser.add_argument("--pair", type=Path, default=None,
+                        help="pair folder (source.*, target.*, T_gt.npy|txt); default: the shared 3DMatch pair")
+    parser.add_argument("--voxel", type=positive_float, default=0.05, help="voxel size in metres (0.3 for LiDAR)")
+    parser.add_argument("--out", type=output_png, default=Path("register_dgr.png"))
+    args = parser.parse_args(argv)
 
     g = torch.Generator().manual_seed(0)
-    src, tgt, T_gt, what = load_pair(args.pair, g)
+    try:
+        src, tgt, T_gt, what = load_pair(args.pair, g)
+    except PairError as err:
+        return fail(str(err))
     print(f"pair: {what}  ({src.shape[0]} -> {tgt.shape[0]} points)")
     config = DGRConfig(min_weight_sum=50.0, ransac_max_iteration=20_000)  # a 5 cm indoor pair has ~5k points
     with torch.random.fork_rng():  # deterministic initialisation without seeding the caller's global RNG
@@ -143,7 +225,8 @@ def main() -> None:
         transforms["TTA (5 steps)"] = adapted.transform
     transforms["ground truth"] = T_gt
     save_png(args.out, src, tgt, transforms, f"DGR-style registration: {what}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

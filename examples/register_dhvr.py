@@ -4,7 +4,9 @@ Usage::
 
     python examples/register_dhvr.py [--pair PATH_TO_PAIR_DIR] [--out register_dhvr.png] [--trials 20000]
 
-The pair defaults to ``../shared/data/pairs/3dmatch_redkitchen/bin1_to_bin0`` when present, else a generated pair.
+``--pair`` is a pair folder (``source.*``, ``target.*``, ``T_gt.npy``/``T_gt.txt``); a missing or unreadable one is
+an error (one line, exit status 2). Without ``--pair``: ``../shared/data/pairs/3dmatch_redkitchen/bin1_to_bin0``
+when present, else a generated pair.
 No pretrained weights ship with pcr-tta: descriptors are FPFH (:class:`~pcr_tta.backbones.dgr.FPFHEncoder`) and the
 Hough refiner is UNTRAINED, which by construction (zero-initialised residual head) is plain Hough voting on the
 vote counts; no training happens here. Prints RE (degrees), TE (metres) and wall time, writes a before/after PNG.
@@ -22,19 +24,23 @@ from pcr_tta.backbones.dgr import FPFHEncoder
 from pcr_tta.backbones.dhvr import DHVRConfig, DHVRModel, HoughRefiner
 
 # Shared helpers of the DGR example (this script's folder is on sys.path when run as a script).
-from register_dgr import DEFAULT_PAIR, load_pair, report, save_png
+from register_dgr import PairError, fail, load_pair, output_png, positive_float, positive_int, report, save_png
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--pair", type=Path, default=DEFAULT_PAIR, help="pair folder (source.npy, target.npy, T_gt.npy)")
-    parser.add_argument("--voxel", type=float, default=0.05, help="voxel size in metres")
-    parser.add_argument("--trials", type=int, default=20_000, help="triplets voted (DHVR: 100k-200k on a GPU)")
-    parser.add_argument("--out", type=Path, default=Path("register_dhvr.png"))
-    args = parser.parse_args()
+    parser.add_argument("--pair", type=Path, default=None,
+                        help="pair folder (source.*, target.*, T_gt.npy|txt); default: the shared 3DMatch pair")
+    parser.add_argument("--voxel", type=positive_float, default=0.05, help="voxel size in metres (0.3 for LiDAR)")
+    parser.add_argument("--trials", type=positive_int, default=20_000, help="triplets voted (DHVR: 100k-200k on a GPU)")
+    parser.add_argument("--out", type=output_png, default=Path("register_dhvr.png"))
+    args = parser.parse_args(argv)
 
     g = torch.Generator().manual_seed(0)
-    src, tgt, T_gt, what = load_pair(args.pair, g)
+    try:
+        src, tgt, T_gt, what = load_pair(args.pair, g)
+    except PairError as err:
+        return fail(str(err))
     print(f"pair: {what}  ({src.shape[0]} -> {tgt.shape[0]} points)")
     print("note: untrained Hough refiner (plain Hough voting); FPFH descriptors instead of FCGF")
     # DHVR's 0.02 bins suit 100k+ votes; with fewer CPU votes coarser bins keep the peak populated.
@@ -66,7 +72,8 @@ def main() -> None:
         transforms["TTA (5 steps)"] = adapted.transform
     transforms["ground truth"] = T_gt
     save_png(args.out, src, tgt, transforms, f"DHVR-style registration: {what}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
