@@ -34,7 +34,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--voxel", type=positive_float, default=0.05, help="voxel size in metres (0.3 for LiDAR)")
     parser.add_argument("--trials", type=positive_int, default=20_000, help="triplets voted (DHVR: 100k-200k on a GPU)")
     parser.add_argument("--out", type=output_png, default=Path("register_dhvr.png"))
+    parser.add_argument("--threads", type=positive_int, default=1,
+                        help="torch CPU threads (default 1: busy machines oversubscribe)")
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
 
     g = torch.Generator().manual_seed(0)
     try:
