@@ -666,9 +666,8 @@ class TestMatchesOfficialForward:
         for T in (result.transform, T_stage):
             assert torch.allclose(T, ref["refined"], atol=1e-7, rtol=0)
 
-    def test_loss_gradient_reaches_the_head_through_raw_features(self):
-        # With normalised inputs the head would be blind to the feature norm; with raw ones, scaling the encoder's
-        # last residual changes the logits but not M (which only sees directions).
+    def test_m_sees_feature_directions_only_the_head_sees_their_norm(self):
+        # feature_similarity normalises its input (so raw or unit features give the same M); the head does not.
         model, _ = randomised_pointdsc("3dmatch", 0)
         model.eval()
         src, tgt, *_ = upstream_pair("3dmatch", 0)
