@@ -9,7 +9,10 @@ Prints two tables:
 1. one 3x3x3 sparse convolution 32 -> 32 channels at ~20k voxels (forward, forward + backward), on several
    occupancy patterns, side by side with ``torch.nn.functional.conv3d`` on the dense bounding grid where that
    grid is small enough (<= ``--max-dense`` cells), and the dense / sparse time ratio;
-2. the full ResUNetBN2C encoder (official widths, conv1 kernel 7) at 5k and 20k points: first call (voxelisation
+2. kernel-map construction: 3-D maps of kernel 3 and 7 on a real fragment, and 6-D maps (kernel 3, 729
+   offsets; stride 1 and the stride-2 down map) on DGR-style correspondence coordinates ``[src voxel | tgt voxel]``,
+   with one 6-D sparse convolution 32 -> 32 channels on them;
+3. the full ResUNetBN2C encoder (official widths, conv1 kernel 7) at 5k and 20k points: first call (voxelisation
    and kernel maps built), cached inference, cached forward + backward.
 
 A real 3DMatch fragment from ``../shared/data`` is used when present, synthetic clouds otherwise.
@@ -26,7 +29,13 @@ import torch
 import torch.nn.functional as F
 
 from pcr_tta.backbones.fcgf import FCGFConfig, FCGFEncoder
-from pcr_tta.backbones.sparse import CoordinateCache, SparseConv3d, SparseTensor, unique_coordinates
+from pcr_tta.backbones.sparse import (
+    CoordinateCache,
+    SparseConv3d,
+    SparseConvolution,
+    SparseTensor,
+    unique_coordinates,
+)
 from pcr_tta.data.preprocessing import voxel_downsample
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -134,6 +143,61 @@ def bench_single_conv(args, device: torch.device) -> None:
               f"{ratio(d_fb, s_fb)} |")
 
 
+def correspondence_coords(n: int, gen: torch.Generator, fragment: torch.Tensor | None, voxel: float) -> torch.Tensor:
+    """DGR's 6-D inlier-network input: ``[floor(src / v) | floor(tgt / v)]`` of ``n`` one-way matches, 30% of them
+    true (target = source under a small motion), the rest random target voxels."""
+    src = encoder_points(n, gen, fragment, voxel)[2]
+    n = src.shape[0]
+    c_src = torch.floor(src / voxel).long()
+    moved = src + torch.tensor([0.05, -0.02, 0.03])
+    c_tgt = torch.floor(moved / voxel).long()
+    wrong = torch.rand(n, generator=gen) > 0.3
+    c_tgt[wrong] = c_tgt[torch.randperm(n, generator=gen)[: int(wrong.sum())]]
+    return unique_coordinates(torch.cat([c_src, c_tgt], dim=1))[0]
+
+
+def bench_maps(args, device: torch.device) -> None:
+    gen = torch.Generator().manual_seed(2)
+    fragment = real_fragment()
+    print(f"\n## Kernel maps ({device}, {torch.get_num_threads()} threads, best of {args.repeat})\n")
+    print("| coordinates | sites | kernel | offsets | map | pairs/site | build ms | conv 32->32 fwd ms | f+b ms |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    cases = []
+    for n in args.map_points:
+        name, voxel, pts = encoder_points(n, gen, fragment, args.voxel)
+        coords = unique_coordinates(torch.floor(pts / voxel).long())[0].to(device)
+        cases += [(f"3-D {name}", coords, 3, 3), (f"3-D {name}", coords, 7, 3)]
+        cases.append(("6-D correspondences", correspondence_coords(n, gen, fragment, args.voxel).to(device), 3, 6))
+    for name, coords, k, dim in cases:
+        for kind in ("stride 1", "down 1->2") if dim == 6 else ("stride 1",):
+
+            def build():
+                cache = CoordinateCache(coords)
+                return cache.kernel_map(1, k) if kind == "stride 1" else cache.down_map(1, k)
+
+            build_ms = best_of(build, args.repeat, device)
+            kmap = build()
+            conv_f = conv_fb = float("nan")
+            if dim == 6 and kind == "stride 1":
+                cache = CoordinateCache(coords)
+                cache.kernel_map(1, k)
+                conv = SparseConvolution(32, 32, k, dimension=dim).to(device)
+                x = SparseTensor.from_cache(
+                    torch.randn(coords.shape[0], 32, generator=gen).to(device).requires_grad_(True), cache)
+
+                def fwd():
+                    with torch.no_grad():
+                        conv(x)
+
+                def fb():
+                    conv(x).feats.sum().backward()
+
+                conv_f, conv_fb = best_of(fwd, args.repeat, device), best_of(fb, args.repeat, device)
+            fmt = lambda v: "-" if v != v else f"{v:.1f}"  # noqa: E731
+            print(f"| {name} | {coords.shape[0]} | {k} | {k ** dim} | {kind} | {kmap.num_pairs / kmap.n_out:.1f} | "
+                  f"{build_ms:.1f} | {fmt(conv_f)} | {fmt(conv_fb)} |")
+
+
 def encoder_points(
     n: int, gen: torch.Generator, fragment: torch.Tensor | None, voxel: float
 ) -> tuple[str, float, torch.Tensor]:
@@ -189,6 +253,7 @@ def main() -> None:
     parser.add_argument("--channels", type=int, default=32)
     parser.add_argument("--voxel", type=float, default=0.025, help="encoder voxel size, metres")
     parser.add_argument("--encoder-points", type=int, nargs="+", default=[5000, 20000])
+    parser.add_argument("--map-points", type=int, nargs="+", default=[5000, 12800])
     parser.add_argument("--max-dense", type=int, default=600_000, help="largest dense grid (cells) to run conv3d on")
     parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
     args = parser.parse_args()
@@ -196,10 +261,12 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     if args.quick:
         args.voxels, args.encoder_points, args.repeat, args.max_dense = 2000, [1000], 1, 50_000
+        args.map_points = [1000]
     device = torch.device(args.device)
     print(f"torch {torch.__version__}, device {device}"
           + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
     bench_single_conv(args, device)
+    bench_maps(args, device)
     bench_encoder(args, device)
 
 

@@ -80,7 +80,7 @@ class TestUniqueCoordinates:
         with pytest.raises(ValueError, match="empty"):
             unique_coordinates(torch.zeros(0, 3, dtype=torch.int64))
         with pytest.raises(ValueError, match="shape"):
-            unique_coordinates(torch.zeros(3, 2, dtype=torch.int64))
+            unique_coordinates(torch.zeros(3, dtype=torch.int64))  # rows of D coordinates, any D
 
 
 class TestKernelOffsets:

@@ -1,22 +1,23 @@
-"""Sparse 3D convolution in pure PyTorch (no compiled extension), twice differentiable.
+"""Sparse D-dimensional convolution in pure PyTorch (no compiled extension), twice differentiable.
 
-This is a small MinkowskiEngine-compatible subset: enough to run FCGF's ``ResUNetBN2C`` on CPU or GPU and to
-load its published weights. Everything is plain tensor indexing, matmul and ``index_add``, so autograd
+This is a small MinkowskiEngine-compatible subset: enough to run FCGF's 3-D ``ResUNetBN2C`` and DGR's / DHVR's
+6-D networks on CPU or GPU and to load their published weights. Everything is plain tensor indexing, matmul and ``index_add``, so autograd
 (including second-order gradients for MAML-style meta-learning) works out of the box.
 
 Coordinates
-    A sparse tensor lives on integer voxel coordinates ``(N, 3)`` int64. At *tensor stride* ``s`` the coordinates
+    A sparse tensor lives on integer voxel coordinates ``(N, D)`` int64 (any ``D >= 1``; 3 for point clouds,
+    6 for DGR's correspondence space and DHVR's Hough space). At *tensor stride* ``s`` the coordinates
     are ``floor(c / s)`` of the stride-1 coordinates ``c`` (MinkowskiEngine stores the same set multiplied by
     ``s``; only the scale differs).
 
 Hashing
-    A coordinate set is indexed by linearising each row inside the set's bounding box
-    (``key = x + X * (y + Y * z)``) and sorting the keys; looking up a query coordinate is one
+    A coordinate set is indexed by linearising each row inside the set's bounding box, first axis fastest
+    (``key = c0 + E0 * (c1 + E1 * (c2 + ...))`` for extents ``E``) and sorting the keys; looking up a query coordinate is one
     ``torch.searchsorted``. Queries outside the bounding box are absent by construction.
 
 Kernel maps
-    For kernel size ``k`` (odd), flat offset index ``i = ax + ay*k + az*k^2`` (x fastest, MinkowskiEngine's
-    order) with offset ``d = a - (k - 1) / 2`` per axis. A kernel map stores, for every offset, the pairs
+    For kernel size ``k`` (odd), flat offset index ``i = a0 + a1*k + a2*k^2 + ...`` (first axis fastest,
+    MinkowskiEngine's ``kernel_region`` order; ``k^D`` offsets) with offset ``d = a - (k - 1) / 2`` per axis. A kernel map stores, for every offset, the pairs
     ``(in_index, out_index)``; convolution is cross-correlation: ``out[o] += in[i] @ W[offset]`` for each pair.
 
     * stride 1 (submanifold): in and out are the same set; ``c_in = c_out + d``.
@@ -56,6 +57,8 @@ __all__ = [
     "cached_voxelize",
     "clear_voxelization_cache",
     "VOXELIZATION_CACHE_SIZE",
+    "SparseConvolution",
+    "SparseConvolutionTranspose",
     "SparseConv3d",
     "SparseConvTranspose3d",
     "SparseBatchNorm",
@@ -74,8 +77,28 @@ VOXELIZATION_CACHE_SIZE = 8
 
 
 # --------------------------------------------------------------------------------------------- hashing
+def _linear_keys(c: Tensor, dims: list[int]) -> Tensor:
+    """Row keys of non-negative coordinates ``(N, D)`` inside a box of extents ``dims``, first axis fastest."""
+    # Horner form: one multiply-add per axis, the same work as the explicit 3-D formula for D = 3.
+    key = c[:, -1]
+    for axis in range(c.shape[1] - 2, -1, -1):
+        key = c[:, axis] + dims[axis] * key
+    return key
+
+
+def _decode_keys(keys: Tensor, dims: list[int]) -> Tensor:
+    """Inverse of :func:`_linear_keys`: ``(N,)`` keys -> ``(N, D)`` coordinates (relative to the box corner)."""
+    cols = []
+    rest = keys
+    for extent in dims[:-1]:
+        cols.append(rest % extent)
+        rest = rest // extent
+    cols.append(rest)
+    return torch.stack(cols, dim=1)
+
+
 class _CoordinateIndex:
-    """Sorted linear keys of a unique coordinate set ``(N, 3)`` int64, for lookups of arbitrary queries."""
+    """Sorted linear keys of a unique coordinate set ``(N, D)`` int64, for lookups of arbitrary queries."""
 
     def __init__(self, coords: Tensor) -> None:
         self.lo = coords.min(dim=0).values
@@ -92,11 +115,10 @@ class _CoordinateIndex:
         self.n = coords.shape[0]
 
     def keys(self, coords: Tensor) -> Tensor:
-        c = coords - self.lo
-        return c[:, 0] + self.dims[0] * (c[:, 1] + self.dims[1] * c[:, 2])
+        return _linear_keys(coords - self.lo, self.dims)
 
     def lookup(self, query: Tensor) -> Tensor:
-        """Row index of each query coordinate ``(Q, 3)`` in the set, or -1 where absent."""
+        """Row index of each query coordinate ``(Q, D)`` in the set, or -1 where absent."""
         inside = ((query >= self.lo) & (query <= self.hi)).all(dim=1)
         keys = self.keys(torch.maximum(torch.minimum(query, self.hi), self.lo))
         pos = torch.searchsorted(self.sorted_keys, keys).clamp_(max=self.n - 1)
@@ -105,15 +127,15 @@ class _CoordinateIndex:
 
 
 def unique_coordinates(coords: Tensor) -> tuple[Tensor, Tensor]:
-    """Unique rows of integer coordinates ``(N, 3)`` int64 and the inverse map.
+    """Unique rows of integer coordinates ``(N, D)`` int64 and the inverse map.
 
     Faster than ``torch.unique(dim=0)`` because rows are linearised to one int64 key first.
 
     Returns:
-        ``(unique (M, 3) int64, inverse (N,) int64)`` with ``unique[inverse] == coords``. Rows are sorted by
-        (z, y, x), deterministically.
+        ``(unique (M, D) int64, inverse (N,) int64)`` with ``unique[inverse] == coords``. Rows are sorted by
+        their last coordinate first (z, y, x for 3-D), deterministically.
     """
-    check_shape(coords, ["N", 3], "coords")
+    check_shape(coords, ["N", "D"], "coords")
     if coords.dtype != torch.int64:
         raise TypeError(f"coords must be int64, got {coords.dtype}")
     if coords.shape[0] == 0:
@@ -122,30 +144,31 @@ def unique_coordinates(coords: Tensor) -> tuple[Tensor, Tensor]:
     dims = (coords.max(dim=0).values - lo + 1).tolist()
     if math.prod(dims) >= _MAX_KEY_SPACE:
         raise ValueError(f"coordinate extent {dims} voxels is too large to hash in int64; use a larger voxel size")
-    c = coords - lo
-    keys = c[:, 0] + dims[0] * (c[:, 1] + dims[1] * c[:, 2])
+    keys = _linear_keys(coords - lo, dims)
     ukeys, inverse = torch.unique(keys, sorted=True, return_inverse=True)
-    x = ukeys % dims[0]
-    rest = ukeys // dims[0]
-    y = rest % dims[1]
-    z = rest // dims[1]
-    return torch.stack([x, y, z], dim=1) + lo, inverse
+    return _decode_keys(ukeys, dims) + lo, inverse
 
 
-def kernel_offsets(kernel_size: int, device: torch.device | str | None = None) -> Tensor:
-    """Kernel offsets ``(k^3, 3)`` int64 in MinkowskiEngine's order: index ``ax + ay*k + az*k^2``, centred.
+def _check_dimension(dimension: int) -> None:
+    if not isinstance(dimension, int) or isinstance(dimension, bool) or dimension < 1:
+        raise ValueError(f"dimension must be a positive integer, got {dimension!r}")
+
+
+def kernel_offsets(kernel_size: int, device: torch.device | str | None = None, dimension: int = 3) -> Tensor:
+    """Kernel offsets ``(k^D, D)`` int64 in MinkowskiEngine's order, centred.
+
+    Flat index ``i = a0 + a1*k + a2*k^2 + ...`` (first axis fastest; ``ax + ay*k + az*k^2`` in 3-D), offset
+    ``a - (k - 1) / 2`` per axis; this is the row order of a ``(k^D, in, out)`` kernel.
 
     Raises:
-        ValueError: ``kernel_size`` is not a positive odd integer (even kernels are not centred).
+        ValueError: ``kernel_size`` is not a positive odd integer (even kernels are not centred), or
+            ``dimension`` is not a positive integer.
     """
     if not isinstance(kernel_size, int) or kernel_size < 1 or kernel_size % 2 == 0:
         raise ValueError(f"kernel_size must be a positive odd integer, got {kernel_size!r}")
-    idx = torch.arange(kernel_size**3, device=device)
+    _check_dimension(dimension)
     r = (kernel_size - 1) // 2
-    ax = idx % kernel_size
-    ay = (idx // kernel_size) % kernel_size
-    az = idx // (kernel_size * kernel_size)
-    return torch.stack([ax, ay, az], dim=1) - r
+    return _decode_keys(torch.arange(kernel_size**dimension, device=device), [kernel_size] * dimension) - r
 
 
 # --------------------------------------------------------------------------------------------- kernel maps
@@ -211,12 +234,18 @@ class KernelMap:
         return table
 
 
+# Entries of one (offsets x queries) key block in the sorted-lookup path (bounds its temporaries to ~100 MiB).
+_LOOKUP_BLOCK = 1 << 22
+
+
 def _build_map(in_index: _CoordinateIndex, queries_base: Tensor, offsets: Tensor) -> tuple[tuple, tuple]:
     """Pairs ``(in, out)`` where input site ``queries_base[out] + offset`` exists, for each offset.
 
-    No Python loop over the ``k^3`` offsets: while the box spanned by inputs and queries is small (a 3DMatch
-    fragment at 5 cm spans ~10^5 cells) a dense row table over it makes every query one integer add and one
-    gather, ``key(c + d) = key(c) + key(d)``; otherwise all ``K * n_out`` queries go through one sorted lookup.
+    No Python loop over the ``k^D`` offsets. All keys live in the box spanned by the inputs and every query, so
+    ``key(c + d) = key(c) + key(d)`` and a query costs one integer add: while that box is small (a 3DMatch
+    fragment at 5 cm spans ~10^5 cells) a dense row table over it answers with one gather; otherwise (6-D
+    correspondence or Hough spaces, where the box is astronomically large but sparse) one ``searchsorted`` over
+    the inputs' sorted keys does, in blocks of offsets to bound memory.
     """
     n_out, kv = queries_base.shape[0], offsets.shape[0]
     device = queries_base.device
@@ -224,19 +253,33 @@ def _build_map(in_index: _CoordinateIndex, queries_base: Tensor, offsets: Tensor
     lo = torch.minimum(coords.min(0).values, queries_base.min(0).values + offsets.min(0).values)
     hi = torch.maximum(coords.max(0).values, queries_base.max(0).values + offsets.max(0).values)
     dims = (hi - lo + 1).tolist()
-    if math.prod(dims) <= _DENSE_LOOKUP_CELLS:
-
-        def key(c: Tensor) -> Tensor:
-            return c[:, 0] + dims[0] * (c[:, 1] + dims[1] * c[:, 2])
-
-        table = torch.full((math.prod(dims),), -1, dtype=torch.int64, device=device)
-        table[key(coords - lo)] = torch.arange(coords.shape[0], device=device)
+    cells = math.prod(dims)
+    if cells <= _DENSE_LOOKUP_CELLS:
+        table = torch.full((cells,), -1, dtype=torch.int64, device=device)
+        table[_linear_keys(coords - lo, dims)] = torch.arange(coords.shape[0], device=device)
         # (K, n_out) keys; offsets are relative so lo is subtracted once, from the bases.
-        keys = key(offsets).unsqueeze(1) + key(queries_base - lo).unsqueeze(0)
+        keys = _linear_keys(offsets, dims).unsqueeze(1) + _linear_keys(queries_base - lo, dims).unsqueeze(0)
         found = table[keys]
+    elif cells < _MAX_KEY_SPACE:
+        sorted_keys, order = torch.sort(_linear_keys(coords - lo, dims))
+        base = _linear_keys(queries_base - lo, dims)
+        off = _linear_keys(offsets, dims)
+        step = max(1, _LOOKUP_BLOCK // max(n_out, 1))
+        blocks = []
+        for start in range(0, kv, step):
+            keys = off[start : start + step].unsqueeze(1) + base.unsqueeze(0)
+            pos = torch.searchsorted(sorted_keys, keys).clamp_(max=sorted_keys.shape[0] - 1)
+            hit = sorted_keys[pos] == keys
+            blocks.append(torch.where(hit, order[pos], torch.full_like(pos, -1)))
+        found = torch.cat(blocks)
     else:
-        queries = (offsets.unsqueeze(1) + queries_base.unsqueeze(0)).reshape(-1, queries_base.shape[1])
-        found = in_index.lookup(queries).reshape(kv, n_out)  # -1 where absent
+        # The padded box no longer fits int64 keys: look every query up explicitly in the inputs' own box.
+        step = max(1, _LOOKUP_BLOCK // max(n_out, 1))
+        blocks = []
+        for start in range(0, kv, step):
+            q = (offsets[start : start + step].unsqueeze(1) + queries_base.unsqueeze(0)).reshape(-1, coords.shape[1])
+            blocks.append(in_index.lookup(q).reshape(-1, n_out))
+        found = torch.cat(blocks)
     ok = found >= 0
     counts = ok.sum(dim=1).tolist()
     out_rows = torch.arange(n_out, device=device).expand(kv, n_out)
@@ -251,14 +294,14 @@ class CoordinateCache:
     tensors (no autograd graph), so reusing it across backward passes is safe.
 
     Args:
-        coords: ``(N, 3)`` int64 unique stride-1 voxel coordinates.
+        coords: ``(N, D)`` int64 unique stride-1 voxel coordinates (any dimension ``D``).
 
     Raises:
         ValueError / TypeError: wrong shape or dtype, empty, or duplicate rows.
     """
 
     def __init__(self, coords: Tensor) -> None:
-        check_shape(coords, ["N", 3], "coords")
+        check_shape(coords, ["N", "D"], "coords")
         if coords.dtype != torch.int64:
             raise TypeError(f"coords must be int64 voxel coordinates, got {coords.dtype}")
         if coords.shape[0] == 0:
@@ -277,12 +320,17 @@ class CoordinateCache:
     def device(self) -> torch.device:
         return self._coords[1].device
 
+    @property
+    def dimension(self) -> int:
+        """Coordinate dimension ``D``."""
+        return int(self._coords[1].shape[1])
+
     def num_maps(self) -> int:
         """How many kernel maps have been built so far (for tests and diagnostics)."""
         return len(self._maps)
 
     def coords(self, stride: int = 1) -> Tensor:
-        """``(N_s, 3)`` int64 coordinates at tensor stride ``stride``: ``unique(floor(c / stride))``."""
+        """``(N_s, D)`` int64 coordinates at tensor stride ``stride``: ``unique(floor(c / stride))``."""
         if not isinstance(stride, int) or stride < 1:
             raise ValueError(f"stride must be a positive integer, got {stride!r}")
         if stride not in self._coords:
@@ -300,10 +348,10 @@ class CoordinateCache:
         key = ("sub", stride, kernel_size)
         with self._lock:
             if key not in self._maps:
-                offsets = kernel_offsets(kernel_size, self.device)
+                offsets = kernel_offsets(kernel_size, self.device, self.dimension)
                 c = self.coords(stride)
                 ins, outs = _build_map(self._coord_index(stride), c, offsets)
-                centre = (kernel_size**3 - 1) // 2
+                centre = (kernel_size**self.dimension - 1) // 2
                 self._maps[key] = KernelMap(ins, outs, c.shape[0], c.shape[0], identity_offset=centre)
             return self._maps[key]
 
@@ -314,7 +362,7 @@ class CoordinateCache:
         key = ("down", stride, kernel_size, factor)
         with self._lock:
             if key not in self._maps:
-                offsets = kernel_offsets(kernel_size, self.device)
+                offsets = kernel_offsets(kernel_size, self.device, self.dimension)
                 fine = self.coords(stride)
                 coarse = self.coords(stride * factor)
                 ins, outs = _build_map(self._coord_index(stride), coarse * factor, offsets)
@@ -337,7 +385,7 @@ class SparseTensor:
     """Features on a sparse set of integer voxel coordinates.
 
     Attributes:
-        coords: ``(N, 3)`` int64 coordinates at tensor stride ``stride`` (``floor(c / stride)`` of stride-1 ones).
+        coords: ``(N, D)`` int64 coordinates at tensor stride ``stride`` (``floor(c / stride)`` of stride-1 ones).
         feats: ``(N, C)`` float features, row ``i`` at ``coords[i]``.
         stride: tensor stride (1, 2, 4, ...).
         cache: the cloud's :class:`CoordinateCache` (shared by every tensor derived from the same cloud).
@@ -437,14 +485,16 @@ def _init_kernel(kernel: Tensor, fan_in: int) -> None:
 
 
 class _SparseConvBase(nn.Module):
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, stride: int, bias: bool) -> None:
+    def __init__(
+        self, in_channels: int, out_channels: int, kernel_size: int, stride: int, bias: bool, dimension: int
+    ) -> None:
         super().__init__()
-        kernel_offsets(kernel_size)  # validates
+        kernel_offsets(kernel_size, dimension=dimension)  # validates kernel_size and dimension
         if not isinstance(stride, int) or stride < 1:
             raise ValueError(f"stride must be a positive integer, got {stride!r}")
         self.in_channels, self.out_channels = in_channels, out_channels
-        self.kernel_size, self.stride = kernel_size, stride
-        volume = kernel_size**3
+        self.kernel_size, self.stride, self.dimension = kernel_size, stride, dimension
+        volume = kernel_size**dimension
         # MinkowskiEngine stores kernel-size-1 kernels 2-D, so official state dicts load unchanged.
         shape = (volume, in_channels, out_channels) if volume > 1 else (in_channels, out_channels)
         self.kernel = nn.Parameter(torch.empty(shape))
@@ -455,11 +505,24 @@ class _SparseConvBase(nn.Module):
         if self.bias is not None:
             _init_kernel(self.bias, in_channels * volume)
 
+    @property
+    def kernel_volume(self) -> int:
+        """Number of kernel offsets ``k^D``."""
+        return self.kernel_size**self.dimension
+
     def extra_repr(self) -> str:
         return (
             f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, stride={self.stride}, "
-            f"bias={self.bias is not None}"
+            f"bias={self.bias is not None}, dimension={self.dimension}"
         )
+
+    def _check_input(self, x: SparseTensor) -> None:
+        if x.coords.shape[1] != self.dimension:
+            raise ValueError(
+                f"{type(self).__name__} is {self.dimension}-D but the input has {x.coords.shape[1]}-D coordinates"
+            )
+        if x.feats.shape[1] != self.in_channels:
+            raise ValueError(f"input has {x.feats.shape[1]} channels, expected {self.in_channels}")
 
     def _finish(self, out: Tensor, cache: CoordinateCache, stride: int) -> SparseTensor:
         if self.bias is not None:
@@ -467,28 +530,34 @@ class _SparseConvBase(nn.Module):
         return SparseTensor.from_cache(out, cache, stride)
 
 
-class SparseConv3d(_SparseConvBase):
-    """Sparse 3D convolution (MinkowskiConvolution equivalent).
+class SparseConvolution(_SparseConvBase):
+    """Sparse D-dimensional convolution (MinkowskiConvolution equivalent).
 
     Args:
         in_channels: input feature channels.
         out_channels: output feature channels.
-        kernel_size: odd kernel edge ``k``; the parameter ``kernel`` is ``(k^3, in, out)`` (``(in, out)`` for
+        kernel_size: odd kernel edge ``k``; the parameter ``kernel`` is ``(k^D, in, out)`` (``(in, out)`` for
             ``k == 1``) in MinkowskiEngine's offset order (see the module docstring).
         stride: 1 keeps the coordinates; ``s > 1`` downsamples to ``floor(c / s)``.
         bias: add a learned ``(1, out)`` bias.
+        dimension: coordinate dimension ``D`` (3 for point clouds, 6 for DGR / DHVR).
     """
 
     def __init__(
-        self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1, bias: bool = False
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int = 3,
+        stride: int = 1,
+        bias: bool = False,
+        dimension: int = 3,
     ) -> None:
-        super().__init__(in_channels, out_channels, kernel_size, stride, bias)
+        super().__init__(in_channels, out_channels, kernel_size, stride, bias, dimension)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         """``(N, in)`` features at tensor stride ``t`` -> ``(N', out)`` at stride ``t * stride``."""
+        self._check_input(x)
         if self.stride == 1 and self.kernel_size == 1:
-            if x.feats.shape[1] != self.in_channels:
-                raise ValueError(f"input has {x.feats.shape[1]} channels, expected {self.in_channels}")
             return self._finish(x.feats @ self.kernel, x.cache, x.stride)
         if self.stride == 1:
             kmap = x.cache.kernel_map(x.stride, self.kernel_size)
@@ -497,7 +566,7 @@ class SparseConv3d(_SparseConvBase):
         return self._finish(sparse_conv(x.feats, self.kernel, kmap), x.cache, x.stride * self.stride)
 
 
-class SparseConvTranspose3d(_SparseConvBase):
+class SparseConvolutionTranspose(_SparseConvBase):
     """Transposed sparse convolution (MinkowskiConvolutionTranspose equivalent) back onto the finer coordinates.
 
     Output sites are the cloud's existing coordinates at tensor stride ``t / stride`` (the set that was
@@ -506,25 +575,51 @@ class SparseConvTranspose3d(_SparseConvBase):
     Args:
         in_channels: input feature channels.
         out_channels: output feature channels.
-        kernel_size: odd kernel edge; ``kernel`` is ``(k^3, in, out)``.
+        kernel_size: odd kernel edge; ``kernel`` is ``(k^D, in, out)``.
         stride: upsampling factor (>= 2); the input tensor stride must be divisible by it.
         bias: add a learned ``(1, out)`` bias.
+        dimension: coordinate dimension ``D``.
     """
 
     def __init__(
-        self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 2, bias: bool = False
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int = 3,
+        stride: int = 2,
+        bias: bool = False,
+        dimension: int = 3,
     ) -> None:
         if not isinstance(stride, int) or stride < 2:
             raise ValueError(f"a transposed convolution needs stride >= 2, got {stride!r}")
-        super().__init__(in_channels, out_channels, kernel_size, stride, bias)
+        super().__init__(in_channels, out_channels, kernel_size, stride, bias, dimension)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         """``(N, in)`` features at tensor stride ``t`` -> ``(N', out)`` at stride ``t / stride``."""
+        self._check_input(x)
         if x.stride % self.stride:
             raise ValueError(f"input tensor stride {x.stride} is not divisible by the upsampling stride {self.stride}")
         fine = x.stride // self.stride
         kmap = x.cache.up_map(fine, self.kernel_size, self.stride)
         return self._finish(sparse_conv(x.feats, self.kernel, kmap), x.cache, fine)
+
+
+class SparseConv3d(SparseConvolution):
+    """:class:`SparseConvolution` on 3-D coordinates (``kernel`` ``(k^3, in, out)``)."""
+
+    def __init__(
+        self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1, bias: bool = False
+    ) -> None:
+        super().__init__(in_channels, out_channels, kernel_size, stride, bias, dimension=3)
+
+
+class SparseConvTranspose3d(SparseConvolutionTranspose):
+    """:class:`SparseConvolutionTranspose` on 3-D coordinates."""
+
+    def __init__(
+        self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 2, bias: bool = False
+    ) -> None:
+        super().__init__(in_channels, out_channels, kernel_size, stride, bias, dimension=3)
 
 
 class SparseBatchNorm(nn.Module):
