@@ -12,6 +12,11 @@ modules in place. Networks built on MinkowskiEngine are fed SparseTensors throug
 imported only when such a network is actually called (never at import time), with an error saying what to install.
 ``official_register`` calls the object's own ``register`` unchanged.
 
+:meth:`DGRAdapter.from_checkpoint` loads an official DGR file (``ResUNetBN2C-feat32-3dmatch-v0.05.pth`` etc.:
+FCGF ``state_dict``, 6-D ``state_dict_inlier``, pickled EasyDict ``config``) strictly into the pure-PyTorch
+networks -- no MinkowskiEngine, CPU or GPU -- and runs upstream's pipeline with upstream's settings
+(:meth:`~pcr_tta.backbones.dgr.DGRConfig.upstream`).
+
 Transforms are ``T_target_source`` (4x4, ``y = R x + t``, source -> target, metres).
 """
 
@@ -26,7 +31,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from pcr_tta.backbones.dgr import DGRConfig, DGRInlierNet, DGRModel
+from pcr_tta.backbones.dgr import DGRConfig, DGRSparseInlierNet, DGRModel, KNNGraphInlierNet
+from pcr_tta.backbones.dgr import voxel_correspondence_coordinates
 from pcr_tta.types import RegistrationResult
 
 from ._checkpoint import CheckpointError, load_checkpoint
@@ -72,7 +78,10 @@ class _MinkowskiFCGF(nn.Module):
 
 
 class _MinkowskiInlier(nn.Module):
-    """(K, 6) correspondence coordinates (voxel units) -> (K,) logits through DGR's official 6-D ConvNet."""
+    """Correspondences -> (K,) logits through DGR's official MinkowskiEngine 6-D ConvNet, fed upstream's input
+    (``[batch | floor(src / v) | floor(tgt / v)]``, ones or ``cos(xyz)`` features)."""
+
+    takes_points = True
 
     def __init__(self, net: nn.Module, feature_type: str = "ones") -> None:
         super().__init__()
@@ -80,13 +89,16 @@ class _MinkowskiInlier(nn.Module):
             raise ValueError(f"inlier_feature_type must be 'ones' or 'coords', got {feature_type!r}")
         self.net, self.feature_type = net, feature_type
 
-    def forward(self, coords6: Tensor) -> Tensor:
+    def forward(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor, voxel_size: float) -> Tensor:
         ME = import_minkowski(f"DGR's 6-D inlier ConvNet ({type(self.net).__name__})")
-        q = torch.floor(coords6.detach()).int()
+        q = voxel_correspondence_coordinates(src_pts, tgt_pts, corr, voxel_size).int()
         bcoords = torch.cat([torch.zeros_like(q[:, :1]), q], dim=1)
-        feats = torch.ones(q.shape[0], 1, device=q.device) if self.feature_type == "ones" else coords6.float()
+        if self.feature_type == "ones":
+            feats = torch.ones(q.shape[0], 1, device=q.device)
+        else:
+            feats = torch.cat([torch.cos(src_pts[corr[:, 0]]), torch.cos(tgt_pts[corr[:, 1]])], dim=1).float()
         out = self.net(ME.SparseTensor(feats, coordinates=bcoords))
-        return out.features_at_coordinates(bcoords.float()).reshape(-1).to(coords6.dtype)
+        return out.features_at_coordinates(bcoords.float()).reshape(-1).to(src_pts.dtype)
 
 
 def _looks_official_dgr(obj: Any) -> bool:
@@ -191,21 +203,29 @@ class DGRAdapter(DelegatingAdapter):
     def checkpoint_dict(self) -> dict[str, Any]:
         """This model in DGR's checkpoint layout: ``state_dict`` (encoder), ``state_dict_inlier``, ``config``.
 
-        ``config`` is a plain dict (``voxel_size``, the inlier net's ``inlier_k``), so the file loads with
-        ``torch.load(weights_only=True)``. Save it with ``torch.save(adapter.checkpoint_dict(), path)``.
+        ``config`` is a plain dict (``voxel_size`` and upstream's model keys, or the k-NN head's ``inlier_k``), so
+        the file loads with ``torch.load(weights_only=True)``. With a :class:`DGRSparseInlierNet` and the native FCGF
+        the file has upstream's layout and key names. Save it with ``torch.save(adapter.checkpoint_dict(), path)``.
         """
         cfg: dict[str, Any] = {"voxel_size": self.voxel_size}
         inlier = _unwrap(self.model.inlier_net)
-        if isinstance(inlier, DGRInlierNet):
+        if isinstance(inlier, KNNGraphInlierNet):
             cfg.update(inlier_k=inlier.k, inlier_offset_scale=inlier.offset_scale)
+        inlier_sd = inlier.state_dict()
+        if isinstance(inlier, DGRSparseInlierNet):
+            cfg.update(inlier_model="ResUNetBN2C", inlier_feature_type=inlier.feature_type,
+                       inlier_conv1_kernel_size=inlier.net.conv1_kernel_size, bn_momentum=inlier.net.norm1.bn.momentum)
+            inlier_sd = inlier.official_state_dict()
         encoder = _unwrap(self.model.encoder)
         # The native FCGF wraps the official-layout ResUNetBN2C in `.net`; DGR's file stores the bare network.
         fcgf = importlib.import_module("pcr_tta.backbones.fcgf") if "pcr_tta.backbones.fcgf" in _sys.modules else None
         if fcgf is not None and isinstance(encoder, getattr(fcgf, "FCGFEncoder", ())):
             encoder = encoder.net
+            cfg.update(feat_model="ResUNetBN2C", feat_model_n_out=encoder.out_channels,
+                       feat_conv1_kernel_size=encoder.conv1_kernel_size, normalize_feature=encoder.normalize_feature)
         return {
             "state_dict": encoder.state_dict(),
-            "state_dict_inlier": inlier.state_dict(),
+            "state_dict_inlier": inlier_sd,
             "config": cfg,
         }
 
@@ -221,17 +241,18 @@ class DGRAdapter(DelegatingAdapter):
         config: DGRConfig | None = None,
         map_location: Any = "cpu",
     ) -> "DGRAdapter":
-        """Build a native DGR model from a checkpoint in DGR's layout.
+        """Build a native DGR model from a checkpoint in DGR's layout (official files included).
 
         Layout: top-level ``state_dict`` (FCGF), ``state_dict_inlier`` (inlier net), ``config`` (``voxel_size``
         etc.; official files pickle an EasyDict, which needs ``trusted=True``).
 
         * Encoder: ``encoder`` if given (used as is; the checkpoint's ``state_dict`` is then ignored), otherwise the
-          native FCGF from ``pcr_tta.backbones.fcgf`` loaded with ``state_dict`` (error if that module is absent).
-        * Inlier net: ``inlier_net`` if given (used as is), otherwise ``state_dict_inlier`` loaded into a
-          :class:`DGRInlierNet`. DGR's official inlier weights belong to a MinkowskiEngine 6-D sparse ResUNet and
-          cannot load into the k-NN approximation: that raises :class:`CheckpointError` (pass ``inlier_net=`` to use
-          the checkpoint's FCGF with your own inlier net).
+          native FCGF ``ResUNetBN2C`` loaded strictly with ``state_dict``.
+        * Inlier net: ``inlier_net`` if given (used as is). Otherwise official weights (``*.kernel`` tensors, the
+          6-D ``ResUNetBN2C``) load strictly into a :class:`DGRSparseInlierNet` (``inlier_feature_type`` and
+          ``bn_momentum`` from the config); weights of the k-NN head load into a :class:`KNNGraphInlierNet`.
+        * Settings: ``config`` if given; for an official inlier net :meth:`DGRConfig.upstream` (upstream's
+          ``register``: GlobalRegistration and ICP on), else :class:`DGRConfig` defaults.
 
         Args:
             path: checkpoint file.
@@ -243,7 +264,8 @@ class DGRAdapter(DelegatingAdapter):
             map_location: forwarded to ``torch.load``.
 
         Raises:
-            CheckpointError: not a DGR-layout file, missing ``voxel_size``, or incompatible inlier weights.
+            CheckpointError: not a DGR-layout file, missing ``voxel_size``, an unsupported ``inlier_model`` /
+                ``feat_model``, or weights whose keys or shapes do not match (strict loading).
             ImportError: no ``encoder`` given and ``pcr_tta.backbones.fcgf`` is unavailable.
         """
         ckpt = load_checkpoint(path, sha256=sha256, trusted=trusted, map_location=map_location)
@@ -261,20 +283,29 @@ class DGRAdapter(DelegatingAdapter):
             inlier_net = _load_inlier(ckpt["state_dict_inlier"], cfg, path)
         if encoder is None:
             encoder = _load_fcgf(ckpt["state_dict"], cfg, path)
+        if config is None:
+            config = DGRConfig.upstream() if isinstance(inlier_net, DGRSparseInlierNet) else DGRConfig()
         return cls(DGRModel(encoder, inlier_net, voxel_size=float(voxel_size), config=config))
 
 
-def _load_inlier(state_dict: Mapping[str, Any], cfg: Any, path: Any) -> DGRInlierNet:
+def _load_inlier(state_dict: Mapping[str, Any], cfg: Any, path: Any) -> nn.Module:
     if has_minkowski_kernels(state_dict):
-        raise CheckpointError(
-            f"{path}: 'state_dict_inlier' holds DGR's official 6-D sparse ConvNet weights (MinkowskiEngine "
-            "'*.kernel' tensors). They cannot be loaded into pcr-tta's DGRInlierNet, a k-NN graph approximation "
-            "with a different architecture. Pass inlier_net=... (e.g. a DGRInlierNet to train) to use the "
-            "checkpoint's FCGF weights, or run the official DeepGlobalRegistration object through DGRAdapter(obj)."
-        )
+        name = _cfg_get(cfg, "inlier_model", "ResUNetBN2C")
+        if name != "ResUNetBN2C":
+            raise CheckpointError(
+                f"{path}: inlier_model {name!r} is not supported; the official DGR checkpoints use 'ResUNetBN2C'"
+            )
+        feature_type = str(_cfg_get(cfg, "inlier_feature_type", "ones"))
+        try:
+            return DGRSparseInlierNet.from_official_state_dict(
+                dict(_strip_module(state_dict)), feature_type=feature_type,
+                bn_momentum=float(_cfg_get(cfg, "bn_momentum", 0.05)),
+            )
+        except ValueError as exc:
+            raise CheckpointError(f"{path}: 'state_dict_inlier' is not DGR's 6-D ResUNetBN2C: {exc}") from exc
     return load_graph_net(
         state_dict,
-        DGRInlierNet,
+        KNNGraphInlierNet,
         path=path,
         what="'state_dict_inlier'",
         official="an official DGR state_dict",
@@ -283,7 +314,16 @@ def _load_inlier(state_dict: Mapping[str, Any], cfg: Any, path: Any) -> DGRInlie
     )
 
 
+def _strip_module(state_dict: Mapping[str, Any]) -> dict[str, Any]:
+    # DataParallel checkpoints prefix every key with "module."
+    return {(k[len("module."):] if str(k).startswith("module.") else k): v for k, v in state_dict.items()}
+
+
 def _load_fcgf(state_dict: Mapping[str, Any], cfg: Any, path: Any) -> nn.Module:
+    # Current configs name the FCGF model feat_model; legacy (pre-DGR FCGF) ones name it model.
+    name = _cfg_get(cfg, "feat_model", _cfg_get(cfg, "model", "ResUNetBN2C"))
+    if name != "ResUNetBN2C":
+        raise CheckpointError(f"{path}: feat_model {name!r} is not supported (the official checkpoints use 'ResUNetBN2C')")
     try:
         fcgf = importlib.import_module("pcr_tta.backbones.fcgf")
     except ImportError as exc:
@@ -298,6 +338,11 @@ def _load_fcgf(state_dict: Mapping[str, Any], cfg: Any, path: Any) -> nn.Module:
         )
     except ValueError as exc:
         raise CheckpointError(f"{path}: 'state_dict' is not an FCGF ResUNetBN2C: {exc}") from exc
+    for keys, actual in ((("feat_conv1_kernel_size", "conv1_kernel_size"), net.conv1_kernel_size),
+                         (("feat_model_n_out", "model_n_out"), net.out_channels)):
+        declared = next((_cfg_get(cfg, k) for k in keys if _cfg_get(cfg, k) is not None), None)
+        if declared is not None and int(declared) != actual:
+            raise CheckpointError(f"{path}: the config says {keys[0]}={declared} but 'state_dict' has {actual}")
     config = fcgf.FCGFConfig(
         voxel_size=float(_cfg_get(cfg, "voxel_size")), out_channels=net.out_channels,
         conv1_kernel_size=net.conv1_kernel_size, normalize_feature=net.normalize_feature,

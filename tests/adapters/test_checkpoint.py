@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import sys
-import types
 from collections import OrderedDict
 
 import pytest
@@ -16,30 +15,6 @@ from pcr_tta.adapters._checkpoint import CheckpointError, load_checkpoint, sha25
 def _state_dict() -> OrderedDict:
     g = torch.Generator().manual_seed(0)
     return OrderedDict(weight=torch.randn(4, 3, generator=g), bias=torch.randn(4, generator=g))
-
-
-class _FakeEasyDict(dict):
-    """Mimics easydict.EasyDict: items mirrored as attributes (so pickling carries a __dict__ state too)."""
-
-    def __init__(self, d=None):
-        super().__init__()
-        for k, v in (d or {}).items():
-            setattr(self, k, v)
-
-    def __setattr__(self, name, value):
-        super().__setattr__(name, value)
-        super().__setitem__(name, value)
-
-
-@pytest.fixture
-def easydict_module(monkeypatch):
-    """Registers _FakeEasyDict as ``easydict.EasyDict`` while saving, as DGR/FCGF checkpoints reference it."""
-    mod = types.ModuleType("easydict")
-    _FakeEasyDict.__module__ = "easydict"
-    _FakeEasyDict.__qualname__ = "EasyDict"
-    mod.EasyDict = _FakeEasyDict
-    monkeypatch.setitem(sys.modules, "easydict", mod)
-    yield mod
 
 
 def _save_dgr_like(path, easydict_module):

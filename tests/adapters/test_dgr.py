@@ -14,7 +14,7 @@ from pcr_tta.adapters._checkpoint import CheckpointError
 from pcr_tta.adapters.dgr import DGRAdapter, is_minkowski_module
 from torch import nn
 
-from pcr_tta.backbones.dgr import DGRConfig, DGRInlierNet, DGRModel
+from pcr_tta.backbones.dgr import DGRConfig, DGRInlierNet, DGRModel, DGRSparseInlierNet
 from pcr_tta.geometry import apply_transform, random_transform
 
 HAS_ME = importlib.util.find_spec("MinkowskiEngine") is not None
@@ -158,11 +158,11 @@ class TestDGRAdapterFromCheckpoint:
         assert torch.allclose(a.inlier_logits, b.inlier_logits, atol=1e-5)
         assert loaded.model.inlier_net.k == 6
 
-    def test_official_inlier_weights_are_refused(self, tmp_path):
+    def test_corrupt_official_inlier_weights_are_refused(self, tmp_path):
         path = tmp_path / "official.pth"
-        torch.save({"state_dict": {}, "state_dict_inlier": {"conv1.kernel": torch.zeros(27, 1, 32)},
+        torch.save({"state_dict": {}, "state_dict_inlier": {"conv1.kernel": torch.zeros(729, 1, 32)},
                     "config": {"voxel_size": 0.05}}, path)
-        with pytest.raises(CheckpointError, match="k-NN graph approximation"):
+        with pytest.raises(CheckpointError, match="not DGR's 6-D ResUNetBN2C.*missing or malformed 'conv2.kernel'"):
             DGRAdapter.from_checkpoint(path)
 
     def test_own_inlier_net_with_official_layout(self, tmp_path):
@@ -197,3 +197,92 @@ class TestDGRAdapterFromCheckpoint:
         torch.save({"state_dict": {"foo": torch.zeros(1)}, "state_dict_inlier": sd, "config": {"voxel_size": 0.05}}, path)
         with pytest.raises(CheckpointError, match="FCGF"):
             DGRAdapter.from_checkpoint(path)
+
+
+# ------------------------------------------------------------------------------------------- official files
+TINY_INLIER = dict(channels=(4, 4, 8, 8), tr_channels=(4, 4, 4, 8))
+
+
+def official_dgr_file(path, easydict_module, **config_overrides):
+    """A file in the layout of DGR's released checkpoints (tiny widths, official key names and kernel layouts):
+    FCGF ``state_dict``, 6-D ``state_dict_inlier``, optimizer/scheduler states and a pickled EasyDict config."""
+    from pcr_tta.backbones.fcgf import FCGFConfig, ResUNetBN2C
+
+    fcgf = seeded(lambda: ResUNetBN2C.from_config(FCGFConfig.tiny(0.05)))
+    inlier = seeded(lambda: DGRSparseInlierNet(**TINY_INLIER), seed=1)
+    values = dict(
+        voxel_size=0.05, feat_model="ResUNetBN2C", feat_model_n_out=8, feat_conv1_kernel_size=3,
+        normalize_feature=True, inlier_model="ResUNetBN2C", inlier_feature_type="ones", inlier_conv1_kernel_size=3,
+        bn_momentum=0.05, nn_max_n=250, clip_weight_thresh=0.05,
+    )
+    config = easydict_module.EasyDict({**values, **config_overrides})
+    torch.save({"epoch": 100, "state_dict": fcgf.state_dict(), "state_dict_inlier": inlier.official_state_dict(),
+                "optimizer": {"state": {}, "param_groups": []}, "scheduler": {"last_epoch": 100}, "config": config,
+                "best_val": 0.91, "best_val_epoch": 87, "best_val_metric": "succ_rate"}, path)
+    return fcgf, inlier
+
+
+class TestOfficialDGRCheckpoint:
+    def test_loads_strictly_with_upstream_settings_and_registers(self, tmp_path, easydict_module):
+        path = tmp_path / "ResUNetBN2C-feat32-3dmatch-v0.05.pth"
+        fcgf, inlier = official_dgr_file(path, easydict_module)
+        with pytest.raises(CheckpointError, match="trusted=True"):
+            DGRAdapter.from_checkpoint(path)
+        adapter = DGRAdapter.from_checkpoint(path, trusted=True)
+        assert adapter.voxel_size == 0.05 and adapter.model.config == DGRConfig.upstream()
+        net = adapter.model.inlier_net
+        assert isinstance(net, DGRSparseInlierNet) and net.feature_type == "ones"
+        for name, value in inlier.official_state_dict().items():
+            assert torch.equal(net.official_state_dict()[name], value), name
+        for name, value in fcgf.state_dict().items():
+            assert torch.equal(adapter.model.encoder.net.state_dict()[name], value), name
+
+        # The pipeline end to end (a smaller RANSAC budget keeps a possible safeguard call quick).
+        fast = DGRAdapter.from_checkpoint(path, trusted=True,
+                                          config=DGRConfig.upstream(ransac_max_iteration=2000, min_weight_sum=0))
+        fast.eval()
+        src, tgt, _ = pair(400)
+        with torch.no_grad():
+            res = fast(src, tgt)
+            s, t = fast.preprocess(src), fast.preprocess(tgt)
+            corr = res.correspondences
+            torch.testing.assert_close(res.inlier_logits, inlier.eval()(s, t, corr, 0.05))
+        assert res.extras["solver"] == "procrustes+global_refine" and res.extras["icp_refined"]
+        assert torch.equal(res.correspondences[:, 0], torch.arange(s.shape[0]))  # one-way NN from every source point
+
+    @pytest.mark.parametrize("change,match", [
+        (dict(feat_model="SimpleNetBN2C"), "feat_model 'SimpleNetBN2C'"),
+        (dict(inlier_model="ResUNetBNF"), "inlier_model 'ResUNetBNF'"),
+        (dict(feat_conv1_kernel_size=7), "feat_conv1_kernel_size=7"),
+    ])
+    def test_config_contradicting_the_weights_is_refused(self, tmp_path, easydict_module, change, match):
+        path = tmp_path / "dgr.pth"
+        official_dgr_file(path, easydict_module, **{k: v for k, v in change.items() if k != "feat_conv1_kernel_size"})
+        if "feat_conv1_kernel_size" in change:
+            ckpt = torch.load(path, weights_only=False)
+            ckpt["config"]["feat_conv1_kernel_size"] = 7
+            torch.save(ckpt, path)
+        with pytest.raises(CheckpointError, match=match):
+            DGRAdapter.from_checkpoint(path, trusted=True)
+
+    def test_unexpected_inlier_key_is_refused(self, tmp_path, easydict_module):
+        path = tmp_path / "dgr.pth"
+        official_dgr_file(path, easydict_module)
+        ckpt = torch.load(path, weights_only=False)
+        ckpt["state_dict_inlier"]["block1.conv1.bias"] = torch.zeros(1, 4)
+        torch.save(ckpt, path)
+        with pytest.raises(CheckpointError, match="unexpected.*block1.conv1.bias"):
+            DGRAdapter.from_checkpoint(path, trusted=True)
+
+    def test_checkpoint_dict_round_trips_in_the_official_layout(self, tmp_path, easydict_module):
+        path = tmp_path / "dgr.pth"
+        official_dgr_file(path, easydict_module)
+        adapter = DGRAdapter.from_checkpoint(path, trusted=True)
+        out = adapter.checkpoint_dict()
+        assert set(out["state_dict_inlier"]) == set(torch.load(path, weights_only=False)["state_dict_inlier"])
+        assert out["config"]["inlier_model"] == "ResUNetBN2C" and out["config"]["feat_model_n_out"] == 8
+        again = tmp_path / "again.pth"
+        torch.save(out, again)
+        reloaded = DGRAdapter.from_checkpoint(again)  # plain-dict config: no trust needed
+        for (n, a), b in zip(adapter.state_dict().items(), reloaded.state_dict().values()):
+            assert torch.equal(a, b), n

@@ -154,8 +154,8 @@ class TestResUNetBN2C:
         torch.testing.assert_close(a, b)
 
     def test_bad_arguments(self):
-        with pytest.raises(ValueError, match="D=3"):
-            ResUNetBN2C(D=2)
+        with pytest.raises(ValueError, match="coordinate dimension"):
+            ResUNetBN2C(D=0)
         net = ResUNetBN2C.from_config(FCGFConfig.tiny())
         x = SparseTensor(torch.tensor([[0, 0, 0], [1, 0, 0]]), torch.ones(2, 1))
         with pytest.raises(ValueError, match="stride-1"):

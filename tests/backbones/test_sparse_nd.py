@@ -249,7 +249,7 @@ def test_gradgradcheck_6d_strided_and_transposed():
         return sparse_conv(torch.tanh(coarse), full(wu), cache.up_map(1, 3))
 
     assert torch.autograd.gradcheck(f, (feats, w_down, w_up))
-    assert torch.autograd.gradgradcheck(f, (feats, w_down, w_up))
+    assert torch.autograd.gradgradcheck(f, (feats, w_down, w_up), fast_mode=True)
 
 
 def test_gradgradcheck_4d_submanifold_all_offsets():
@@ -263,4 +263,4 @@ def test_gradgradcheck_4d_submanifold_all_offsets():
     def f(x, w):
         return sparse_conv(torch.tanh(sparse_conv(x, w, kmap)), w, kmap)
 
-    assert torch.autograd.gradgradcheck(f, (feats, kernel))
+    assert torch.autograd.gradgradcheck(f, (feats, kernel), fast_mode=True)

@@ -1,25 +1,28 @@
-"""DGR-style registration (Deep Global Registration, Choy et al., CVPR 2020), pure PyTorch.
+"""DGR (Deep Global Registration, Choy et al., CVPR 2020) in pure PyTorch, faithful to the official pipeline.
 
 Pipeline (``T_target_source`` is 4x4, ``y = R x + t``, mapping source points into the target frame, metres)::
 
-    voxel_downsample -> encoder (N, C) -> one-way NN matching (K, 2) -> DGRInlierNet logits (K,)
-      -> sigmoid, weights < 0.05 set to 0 -> weight-sum guard
+    voxel_downsample -> FCGF (N, C) -> one-way NN matching (K, 2) -> inlier network logits (K,)
+      -> sigmoid, weights < 0.05 set to 0 -> weight-sum guard sum(w) >= max(200, 0.05 K)
            passed: weighted Procrustes (differentiable through the weights)
+                   [+ GlobalRegistration: Adam over a 6-D rotation + t on a weighted smooth-L1, eval only]
            failed: safeguard = Open3D RANSAC on the correspondences (not differentiable)
-      -> optional point-to-point ICP (not differentiable, off by default)
+      -> [point-to-point ICP at 2 voxels, eval only]
 
-Approximation. DGR classifies correspondences with a 6-D sparse ConvNet (MinkowskiEngine ResUNet over the
-quantised ``[src xyz | tgt xyz]`` coordinates). :class:`DGRInlierNet` replaces it by a graph network over the same
-6-D coordinates: each correspondence is connected to its ``k`` nearest correspondences in 6-D (the neighbourhood a
-sparse convolution would see), EdgeConv layers aggregate the neighbours' offsets and features with a max, PointCN
-context normalisation (per-channel normalisation over all correspondences) gives every layer global context, and
-each block is residual. Inliers lie on a 3-D affine subspace of the 6-D space and therefore have dense, consistent
-6-D neighbourhoods; outliers are scattered. The graph is fixed by the input coordinates (like a sparse conv's
-kernel map), so it is cheap and its weights do not depend on a voxel grid. DGR's official inlier-network weights
-do not load into this network (different architecture).
+Two inlier networks:
 
-DGR's GlobalRegistration refinement (Adam over a 6-D rotation + t) is not reproduced; ICP refinement is available
-through :meth:`DGRModel.refine` or ``DGRConfig.icp_refine``.
+* :class:`DGRSparseInlierNet`, the official one: FCGF's ``ResUNetBN2C`` with ``D = 6`` on the pure-PyTorch sparse
+  convolution, fed DGR's own input -- the integer 6-D coordinates ``[floor(src / v) | floor(tgt / v)]`` of every
+  correspondence with a constant-one feature (``inlier_feature_type='ones'``; ``'coords'`` gives
+  ``cos(xyz)`` features). Official ``state_dict_inlier`` weights load into it strictly (see
+  :meth:`DGRSparseInlierNet.load_official_state_dict`).
+* :class:`KNNGraphInlierNet`, a small, fast alternative (not DGR's network): EdgeConv layers over each
+  correspondence's ``k`` nearest correspondences in 6-D, with PointCN context normalisation. It trains quickly
+  from scratch and costs a fraction of the 6-D ConvNet, but no official weights load into it.
+  ``DGRInlierNet`` is a deprecated alias of it.
+
+:meth:`DGRConfig.upstream` gives the settings of upstream's ``DeepGlobalRegistration.register`` (GlobalRegistration
+and ICP on, upstream's RANSAC budget).
 """
 
 from __future__ import annotations
@@ -38,13 +41,21 @@ from ..geometry import InsufficientPointsError, pairwise_distances, rotation_err
 from ..protocol import inlier_labels
 from ..types import RegistrationResult
 from ._common import VoxelEncoderModel, infer_feature_dim
+from .fcgf import ResUNetBN2C, from_official_state_dict, official_state_dict_shapes
+from .sparse import CoordinateCache, SparseTensor, unique_coordinates
 
 __all__ = [
     "DGRConfig",
+    "DGRSparseInlierNet",
+    "KNNGraphInlierNet",
     "DGRInlierNet",
     "DGRModel",
     "FPFHEncoder",
     "correspondence_coordinates",
+    "voxel_correspondence_coordinates",
+    "official_inlier_state_dict_shapes",
+    "global_registration",
+    "rotation_from_6d",
     "knn_graph",
     "ransac_on_correspondences",
     "icp_point_to_point",
@@ -91,6 +102,26 @@ def correspondence_coordinates(src_pts: Tensor, tgt_pts: Tensor, corr: Tensor, v
     s = s - s.mean(dim=0, keepdim=True)
     t = t - t.mean(dim=0, keepdim=True)
     return torch.cat([s, t], dim=1) / voxel_size
+
+
+def voxel_correspondence_coordinates(src_pts: Tensor, tgt_pts: Tensor, corr: Tensor, voxel_size: float) -> Tensor:
+    """DGR's inlier-network coordinates ``(K, 6)`` int64: ``[floor(src / v) | floor(tgt / v)]`` per correspondence.
+
+    Exactly upstream's ``cat(coords0[idx0], coords1[idx1, 1:])``: the voxel indices of the two matched points,
+    not centred (the 6-D ConvNet sees the lattice DGR was trained on).
+
+    Args:
+        src_pts: ``(N, 3)`` source points, metres.
+        tgt_pts: ``(M, 3)`` target points, metres.
+        corr: ``(K, 2)`` int64 ``(source_index, target_index)``.
+        voxel_size: metres.
+    """
+    check_shape(corr, ["K", 2], "corr")
+    if not voxel_size > 0:
+        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
+    s = torch.floor(src_pts.detach()[corr[:, 0]] / voxel_size)
+    t = torch.floor(tgt_pts.detach()[corr[:, 1]] / voxel_size)
+    return torch.cat([s, t], dim=1).to(torch.int64)
 
 
 def _as_numpy64(x: Tensor) -> np.ndarray:
@@ -195,10 +226,14 @@ class _EdgeBlock(nn.Module):
         return h + m
 
 
-class DGRInlierNet(nn.Module):
-    """Correspondence inlier classifier over DGR's 6-D coordinates (k-NN graph approximation of DGR's 6-D ConvNet).
+class KNNGraphInlierNet(nn.Module):
+    """Correspondence inlier classifier on a k-NN graph in DGR's 6-D correspondence space (not DGR's network).
 
-    See the module docstring for the approximation. Input ``(K, 6)`` coordinates from
+    Each correspondence is connected to its ``k`` nearest correspondences in 6-D (the neighbourhood a sparse
+    convolution would see); residual EdgeConv blocks aggregate the neighbours' offsets and features with a max and
+    PointCN context normalisation gives every layer global context. Inliers lie on a 3-D affine subspace of the 6-D
+    space and have dense, consistent neighbourhoods; outliers are scattered. A fast, trainable alternative to
+    :class:`DGRSparseInlierNet`; official DGR weights do not load into it. Input ``(K, 6)`` coordinates from
     :func:`correspondence_coordinates` (voxel units); output ``(K,)`` inlier logits. Differentiable (also to second
     order) with respect to its parameters and the coordinates; the k-NN graph itself is a constant.
 
@@ -231,7 +266,7 @@ class DGRInlierNet(nn.Module):
         """Inlier logits ``(K,)`` for ``(K, 6)`` correspondence coordinates (voxel units, ``K >= 2``)."""
         check_shape(coords, ["K", self.in_dim], "coords")
         if coords.shape[0] < 2:
-            raise ValueError(f"DGRInlierNet needs at least 2 correspondences, got {coords.shape[0]}")
+            raise ValueError(f"KNNGraphInlierNet needs at least 2 correspondences, got {coords.shape[0]}")
         idx = knn_graph(coords.detach(), self.k)  # (K, k)
         off = (coords[idx] - coords.unsqueeze(1)) / self.offset_scale  # (K, k, 6)
         # sqrt(x + eps): the self-edge has zero offset, where a plain norm has a NaN gradient.
@@ -241,6 +276,214 @@ class DGRInlierNet(nn.Module):
         for block in self.blocks:
             h = block(h, idx, geo)
         return self.head(h).squeeze(-1)
+
+
+#: Deprecated alias of :class:`KNNGraphInlierNet` (the name predates the faithful :class:`DGRSparseInlierNet`).
+DGRInlierNet = KNNGraphInlierNet
+
+
+def official_inlier_state_dict_shapes(
+    in_channels: int = 1,
+    conv1_kernel_size: int = 3,
+    channels: tuple[int, int, int, int] = (32, 64, 128, 256),
+    tr_channels: tuple[int, int, int, int] = (64, 64, 64, 128),
+) -> dict[str, tuple[int, ...]]:
+    """Names and shapes of DGR's official ``state_dict_inlier`` (``ResUNetBN2C(in, 1, D=6)``; 3^6 = 729 offsets).
+
+    ``in_channels`` is 1 for ``inlier_feature_type='ones'`` (the released models), 6 for ``'coords'``.
+    """
+    return official_state_dict_shapes(in_channels, 1, conv1_kernel_size, channels, tr_channels, dimension=6)
+
+
+class DGRSparseInlierNet(nn.Module):
+    """DGR's official inlier network: ``ResUNetBN2C(in_channels, 1, normalize_feature=False, D=6)`` over the
+    6-D correspondence coordinates, on the pure-PyTorch sparse convolution.
+
+    Called as ``net(src_pts, tgt_pts, corr, voxel_size) -> (K,)`` logits (flag :attr:`takes_points`): it builds
+    upstream's input itself -- :func:`voxel_correspondence_coordinates` with one feature row per correspondence
+    (ones, or ``cos`` of both points' xyz for ``feature_type='coords'``). Correspondences that share a 6-D voxel
+    share one site (their features averaged) and receive its logit. The kernel maps of the last coordinate set
+    are kept, so repeated calls on unchanged correspondences (a TTA loop with a frozen encoder) skip rebuilding.
+    Differentiable (also to second order) w.r.t. the parameters.
+
+    Args:
+        in_channels: 1 for ``feature_type='ones'``, 6 for ``'coords'`` (checked).
+        bn_momentum: BatchNorm momentum (DGR: 0.05).
+        conv1_kernel_size: first kernel (DGR's ``inlier_conv1_kernel_size``, default 3).
+        feature_type: ``"ones"`` (the released models) or ``"coords"``.
+        channels / tr_channels: widths (official ``(32, 64, 128, 256)`` / ``(64, 64, 64, 128)``; smaller for tests).
+    """
+
+    takes_points = True
+
+    def __init__(
+        self,
+        in_channels: int = 1,
+        bn_momentum: float = 0.05,
+        conv1_kernel_size: int = 3,
+        *,
+        feature_type: str = "ones",
+        channels: tuple[int, int, int, int] = (32, 64, 128, 256),
+        tr_channels: tuple[int, int, int, int] = (64, 64, 64, 128),
+    ) -> None:
+        super().__init__()
+        expected = {"ones": 1, "coords": 6}
+        if feature_type not in expected:
+            raise ValueError(f"feature_type must be 'ones' or 'coords' (DGR's inlier_feature_type), got {feature_type!r}")
+        if in_channels != expected[feature_type]:
+            raise ValueError(f"feature_type={feature_type!r} needs in_channels={expected[feature_type]}, got {in_channels}")
+        self.feature_type = feature_type
+        self.net = ResUNetBN2C(in_channels, 1, bn_momentum, False, conv1_kernel_size, D=6, channels=channels,
+                               tr_channels=tr_channels)
+        self._last: tuple[Tensor, Tensor, CoordinateCache] | None = None
+
+    @classmethod
+    def from_official_state_dict(
+        cls, state_dict: dict[str, Tensor], *, feature_type: str = "ones", bn_momentum: float = 0.05
+    ) -> DGRSparseInlierNet:
+        """Build the network sized from an official ``state_dict_inlier`` and load it strictly.
+
+        Raises:
+            ValueError: a key is missing or unexpected, or a shape disagrees with the 6-D ``ResUNetBN2C`` layout.
+        """
+        net = from_official_state_dict(state_dict, normalize_feature=False, bn_momentum=bn_momentum, dimension=6)
+        if net.out_channels != 1:
+            raise ValueError(f"an inlier network has 1 output channel, this state dict has {net.out_channels}")
+        out = cls(net.in_channels, bn_momentum, net.conv1_kernel_size, feature_type=feature_type,
+                  channels=_widths(net)[0], tr_channels=_widths(net)[1])
+        out.net = net
+        return out
+
+    def official_state_dict(self) -> dict[str, Tensor]:
+        """The weights under upstream's key names (what DGR stores as ``state_dict_inlier``)."""
+        return self.net.state_dict()
+
+    def _cache(self, coords: Tensor) -> tuple[Tensor, CoordinateCache]:
+        last = self._last
+        if last is not None and last[0].shape == coords.shape and last[0].device == coords.device \
+                and torch.equal(last[0], coords):
+            return last[1], last[2]
+        uniq, inverse = unique_coordinates(coords)
+        cache = CoordinateCache(uniq)
+        self._last = (coords.clone(), inverse, cache)
+        return inverse, cache
+
+    def forward(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor, voxel_size: float) -> Tensor:
+        """Inlier logits ``(K,)`` for correspondences ``corr`` ``(K, 2)`` between ``src_pts`` and ``tgt_pts``."""
+        if corr.shape[0] == 0:
+            raise ValueError("DGRSparseInlierNet needs at least one correspondence")
+        coords = voxel_correspondence_coordinates(src_pts, tgt_pts, corr, voxel_size)
+        inverse, cache = self._cache(coords)
+        weight = self.net.conv1.kernel
+        n_sites = cache.coords(1).shape[0]
+        if self.feature_type == "ones":
+            feats = weight.new_ones(n_sites, 1)
+        else:
+            per_corr = torch.cat([torch.cos(src_pts[corr[:, 0]]), torch.cos(tgt_pts[corr[:, 1]])], dim=1)
+            summed = weight.new_zeros(n_sites, 6).index_add(0, inverse, per_corr.to(weight.dtype))
+            counts = torch.bincount(inverse, minlength=n_sites).to(weight.dtype).unsqueeze(1)
+            feats = summed / counts
+        out = self.net(SparseTensor.from_cache(feats, cache, 1)).feats
+        return out.reshape(-1).index_select(0, inverse)
+
+
+def _widths(net: ResUNetBN2C) -> tuple[tuple[int, int, int, int], tuple[int, int, int, int]]:
+    return (
+        (net.conv1.out_channels, net.conv2.out_channels, net.conv3.out_channels, net.conv4.out_channels),
+        (net.conv1_tr.out_channels, net.conv2_tr.out_channels, net.conv3_tr.out_channels, net.conv4_tr.out_channels),
+    )
+
+
+# ------------------------------------------------------------------------------------ GlobalRegistration
+def rotation_from_6d(rot6d: Tensor) -> Tensor:
+    """Rotation ``(3, 3)`` from a 6-D representation ``(6,)`` (two columns, Gram-Schmidt; Zhou et al. 2019).
+
+    Columns ``x = a / |a|``, ``y`` = ``b`` minus its projection on ``x``, normalised, ``z = x × y``; norms are
+    clamped at 1e-8 as upstream's ``ortho2rotation`` does.
+    """
+    a, b = rot6d[:3], rot6d[3:6]
+    x = a / a.norm().clamp_min(1e-8)
+    b = b - (x * b).sum() / (x * x).sum().clamp_min(1e-8) * x
+    y = b / b.norm().clamp_min(1e-8)
+    z = torch.linalg.cross(x, y)
+    return torch.stack([x, y, z], dim=1)
+
+
+def _smooth_l1_high_dim(moved: Tensor, target: Tensor, weights: Tensor, scale: float, eps: float) -> Tensor:
+    # DGR's HighDimSmoothL1Loss: quadratic 0.5 d^2 inside one `scale`, 0.5 (d - 0.5) outside, weighted mean.
+    sq = (((moved - target) / scale) ** 2).sum(dim=1)
+    inside = sq < 1
+    loss = torch.where(inside, 0.5 * sq, 0.5 * (torch.sqrt(sq + eps) - 0.5))
+    return (loss * weights).sum() / weights.sum()
+
+
+@torch.enable_grad()
+def global_registration(
+    src: Tensor,
+    tgt: Tensor,
+    weights: Tensor,
+    T_init: Tensor,
+    *,
+    scale: float,
+    max_iter: int = 1000,
+    lr: float = 0.1,
+    gamma: float = 0.999,
+    break_threshold_ratio: float = 1e-4,
+    max_break_count: int = 20,
+) -> tuple[Tensor, dict[str, Any]]:
+    """DGR's GlobalRegistration: refine ``T_init`` by Adam on a weighted smooth-L1 over the correspondences.
+
+    The pose is a 6-D rotation (the first two columns of ``R``, see :func:`rotation_from_6d`) plus ``t``; Adam
+    (``lr``, exponential decay ``gamma`` per step) minimises ``sum_i w_i rho(|R s_i + t - t_i| / scale) / sum w``
+    with DGR's ``HighDimSmoothL1Loss`` ``rho``. It stops after ``max_iter`` steps, when the loss drops below 1e-7,
+    or after ``max_break_count`` steps whose relative change is below ``break_threshold_ratio``. Runs on detached
+    copies: the result is a constant (upstream detaches the weights too).
+
+    Args:
+        src: ``(K, 3)`` source points of the correspondences, metres.
+        tgt: ``(K, 3)`` target points.
+        weights: ``(K,)`` non-negative weights (DGR's pruned inlier probabilities).
+        T_init: ``(4, 4)`` initial ``T_target_source`` (DGR: the weighted Procrustes solution).
+        scale: residual scale, metres (DGR: ``2 * voxel_size``).
+
+    Returns:
+        ``(T (4, 4) in T_init's dtype, {"iterations", "loss", "break_count"})``.
+    """
+    check_transform(T_init, "T_init")
+    if not scale > 0:
+        raise ValueError(f"scale must be positive (metres), got {scale}")
+    src, tgt, w = src.detach(), tgt.detach(), weights.detach().to(src.dtype)
+    R0, t0 = T_init.detach()[:3, :3].to(src.dtype), T_init.detach()[:3, 3].to(src.dtype)
+    rot6d = torch.cat([R0[:, 0], R0[:, 1]]).clone().requires_grad_(True)
+    trans = t0.clone().requires_grad_(True)
+    optimizer = torch.optim.Adam([rot6d, trans], lr=lr)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=gamma)
+    eps = float(np.finfo(np.float32).eps)
+
+    def loss_fn() -> Tensor:
+        return _smooth_l1_high_dim(src @ rotation_from_6d(rot6d).T + trans, tgt, w, scale, eps)
+
+    loss_prev = float(loss_fn().detach())
+    break_count, it, loss_value = 0, 0, loss_prev
+    for it in range(max_iter):
+        loss = loss_fn()
+        loss_value = float(loss.detach())
+        if loss_value < 1e-7:
+            break
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        scheduler.step()
+        if abs(loss_prev - loss_value) < loss_prev * break_threshold_ratio:
+            break_count += 1
+            if break_count >= max_break_count:
+                break
+        loss_prev = loss_value
+    T = torch.eye(4, dtype=T_init.dtype, device=T_init.device)
+    with torch.no_grad():
+        T[:3, :3] = rotation_from_6d(rot6d).to(T.dtype)
+        T[:3, 3] = trans.to(T.dtype)
+    return T, {"iterations": it, "loss": loss_value, "break_count": break_count}
 
 
 class FPFHEncoder(nn.Module):
@@ -292,6 +535,12 @@ class DGRConfig:
         ransac_max_iteration: RANSAC iterations.
         ransac_confidence: RANSAC early-stop confidence.
         ransac_seed: optional seed for Open3D's global RNG (see :func:`ransac_on_correspondences`); None: unseeded.
+        global_refine: refine the Procrustes pose with DGR's GlobalRegistration (:func:`global_registration`) in
+            eval mode (never in training mode; the refined pose is a constant).
+        global_refine_scale: its residual scale in voxels (DGR: 2).
+        global_refine_max_iter: its Adam steps (DGR: 1000).
+        global_refine_lr: its Adam learning rate (DGR: 0.1).
+        global_refine_break_ratio: its relative-change stopping ratio (DGR's ``register``: 1e-4).
         icp_refine: run point-to-point ICP after the solver in eval mode (never in training mode).
         icp_distance: ICP correspondence distance in voxels (DGR: 2).
         icp_max_iteration: ICP iterations.
@@ -310,6 +559,11 @@ class DGRConfig:
     ransac_max_iteration: int = 100_000
     ransac_confidence: float = 0.999
     ransac_seed: int | None = None
+    global_refine: bool = False
+    global_refine_scale: float = 2.0
+    global_refine_max_iter: int = 1000
+    global_refine_lr: float = 0.1
+    global_refine_break_ratio: float = 1e-4
     icp_refine: bool = False
     icp_distance: float = 2.0
     icp_max_iteration: int = 30
@@ -324,11 +578,24 @@ class DGRConfig:
         for name in ("min_weight_sum", "min_weight_ratio", "trans_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
-        for name in ("ransac_distance", "icp_distance", "label_multiplier"):
+        for name in ("ransac_distance", "icp_distance", "label_multiplier", "global_refine_scale", "global_refine_lr"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.ransac_n < 3:
             raise ValueError(f"ransac_n must be >= 3, got {self.ransac_n}")
+        if self.global_refine_max_iter < 0:
+            raise ValueError(f"global_refine_max_iter must be >= 0, got {self.global_refine_max_iter}")
+
+    @classmethod
+    def upstream(cls, **overrides: Any) -> DGRConfig:
+        """The settings of upstream's ``DeepGlobalRegistration.register``: GlobalRegistration and ICP on, and
+        its safeguard budget ``RANSACConvergenceCriteria(4000000, 80000)`` -- Open3D clamps that confidence to
+        1.0, so the safeguard runs all 4M iterations (slow on a CPU; lower ``ransac_max_iteration`` to trade
+        accuracy on hard pairs for time)."""
+        values: dict[str, Any] = dict(global_refine=True, icp_refine=True, ransac_max_iteration=4_000_000,
+                                      ransac_confidence=1.0)
+        values.update(overrides)
+        return cls(**values)
 
 
 class DGRModel(VoxelEncoderModel):
@@ -345,7 +612,9 @@ class DGRModel(VoxelEncoderModel):
 
     Args:
         encoder: any module mapping ``(N, 3)`` points (metres) to ``(N, C)`` features (FCGF in DGR).
-        inlier_net: correspondence classifier on ``(K, 6)`` coordinates (default: a fresh :class:`DGRInlierNet`).
+        inlier_net: correspondence classifier: a :class:`DGRSparseInlierNet` (DGR's own network; called with the
+            points, see its ``takes_points``) or any module on ``(K, 6)`` centred coordinates from
+            :func:`correspondence_coordinates` (default: a fresh :class:`KNNGraphInlierNet`, the fast option).
         voxel_size: metres (DGR: 0.05 indoor, 0.3 outdoor).
         config: :class:`DGRConfig`.
         feature_dim: encoder output channels (default: read from the encoder, see :func:`infer_feature_dim`).
@@ -363,7 +632,7 @@ class DGRModel(VoxelEncoderModel):
         feature_dim: int | None = None,
     ) -> None:
         super().__init__(encoder, voxel_size, feature_dim=feature_dim)
-        self.inlier_net = inlier_net if inlier_net is not None else DGRInlierNet()
+        self.inlier_net = inlier_net if inlier_net is not None else KNNGraphInlierNet()
         self.config = config if config is not None else DGRConfig()
         self.max_correspondences = self.config.max_correspondences
         self.weight_threshold = self.config.weight_threshold
@@ -373,8 +642,10 @@ class DGRModel(VoxelEncoderModel):
     # ------------------------------------------------------------------------------------------- stages
     def reject(self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor) -> Tensor:
         """Inlier logits ``(K,)`` from the inlier network on the 6-D correspondence coordinates."""
-        coords = correspondence_coordinates(src_pts, tgt_pts, corr, self.voxel_size)
-        logits = self.inlier_net(coords)
+        if getattr(self.inlier_net, "takes_points", False):
+            logits = self.inlier_net(src_pts, tgt_pts, corr, self.voxel_size)
+        else:
+            logits = self.inlier_net(correspondence_coordinates(src_pts, tgt_pts, corr, self.voxel_size))
         if not isinstance(logits, Tensor) or logits.reshape(-1).shape[0] != corr.shape[0]:
             raise ValueError(f"inlier_net must return {corr.shape[0]} logits, got {getattr(logits, 'shape', logits)}")
         return logits.reshape(-1)
@@ -445,8 +716,21 @@ class DGRModel(VoxelEncoderModel):
         }
         effective = int((weights.detach() > 0).sum())
         if wsum >= threshold and effective >= 3:
-            T = weighted_procrustes(src[corr[:, 0]], tgt[corr[:, 1]], weights).transform
-            extras["solver"] = "procrustes"
+            try:
+                T = weighted_procrustes(src[corr[:, 0]], tgt[corr[:, 1]], weights).transform
+                extras["solver"] = "procrustes"
+            except RuntimeError:  # an SVD failure; upstream keeps the identity (then ICP)
+                T = torch.eye(4, dtype=src.dtype, device=src.device)
+                extras["solver"] = "svd_failed_identity"
+            if extras["solver"] == "procrustes" and self.config.global_refine and not self.training:
+                c = self.config
+                extras["transform_before_global_refine"] = T
+                T, extras["global_refine"] = global_registration(
+                    src[corr[:, 0]], tgt[corr[:, 1]], weights, T, scale=c.global_refine_scale * self.voxel_size,
+                    max_iter=c.global_refine_max_iter, lr=c.global_refine_lr,
+                    break_threshold_ratio=c.global_refine_break_ratio,
+                )
+                extras["solver"] = "procrustes+global_refine"
         elif self.config.safeguard and corr.shape[0] >= self.config.ransac_n:
             with torch.no_grad():
                 T, fitness = self.safeguard(src, tgt, corr)

@@ -20,8 +20,8 @@ from torch import Tensor, nn
 from .._checks import check_points
 from .sparse import (
     SparseBatchNorm,
-    SparseConv3d,
-    SparseConvTranspose3d,
+    SparseConvolution,
+    SparseConvolutionTranspose,
     SparseTensor,
     Voxelization,
     cached_voxelize,
@@ -90,13 +90,16 @@ class FCGFConfig:
 
 
 class BasicBlockBN(nn.Module):
-    """FCGF's residual block: conv3 → BN → ReLU → conv3 → BN → (+ input) → ReLU; no biases, like the original."""
+    """FCGF's residual block: conv3 → BN → ReLU → conv3 → BN → (+ input) → ReLU; no biases, like the original.
 
-    def __init__(self, channels: int, bn_momentum: float = 0.05) -> None:
+    ``dimension`` is the coordinate dimension (3 for FCGF, 6 for DGR's inlier network).
+    """
+
+    def __init__(self, channels: int, bn_momentum: float = 0.05, dimension: int = 3) -> None:
         super().__init__()
-        self.conv1 = SparseConv3d(channels, channels, kernel_size=3)
+        self.conv1 = SparseConvolution(channels, channels, kernel_size=3, dimension=dimension)
         self.norm1 = SparseBatchNorm(channels, momentum=bn_momentum)
-        self.conv2 = SparseConv3d(channels, channels, kernel_size=3)
+        self.conv2 = SparseConvolution(channels, channels, kernel_size=3, dimension=dimension)
         self.norm2 = SparseBatchNorm(channels, momentum=bn_momentum)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
@@ -108,8 +111,10 @@ class BasicBlockBN(nn.Module):
 class ResUNetBN2C(nn.Module):
     """FCGF ``ResUNetBN2C``: a 4-level sparse residual U-Net giving one descriptor per voxel.
 
-    Args mirror the official constructor (``D`` must be 3). ``channels`` / ``tr_channels`` override the widths
-    (defaults: the official ``[32, 64, 128, 256]`` / ``[64, 64, 64, 128]``), for tiny test configurations.
+    Args mirror the official constructor, including the coordinate dimension ``D`` (3 for FCGF; DGR builds its
+    inlier network as ``ResUNetBN2C(1, 1, normalize_feature=False, conv1_kernel_size=3, D=6)``, every kernel then
+    has ``k^6`` offsets). ``channels`` / ``tr_channels`` override the widths (defaults: the official
+    ``[32, 64, 128, 256]`` / ``[64, 64, 64, 128]``), for tiny test configurations.
 
     Forward: :class:`SparseTensor` at tensor stride 1 with ``(M, in_channels)`` features → :class:`SparseTensor`
     on the same voxels with ``(M, out_channels)`` features (unit L2 norm if ``normalize_feature``).
@@ -128,38 +133,44 @@ class ResUNetBN2C(nn.Module):
         tr_channels: tuple[int, int, int, int] = (64, 64, 64, 128),
     ) -> None:
         super().__init__()
-        if D != 3:
-            raise ValueError(f"only D=3 is supported, got D={D}")
+        if not isinstance(D, int) or D < 1:
+            raise ValueError(f"D (coordinate dimension) must be a positive integer, got {D!r}")
         c1, c2, c3, c4 = channels
         t1, t2, t3, t4 = tr_channels
         m = bn_momentum
         self.normalize_feature = normalize_feature
-        self.in_channels, self.out_channels = in_channels, out_channels
+        self.in_channels, self.out_channels, self.D = in_channels, out_channels, D
 
-        self.conv1 = SparseConv3d(in_channels, c1, kernel_size=conv1_kernel_size)
+        def conv(cin: int, cout: int, k: int, stride: int = 1, bias: bool = False) -> SparseConvolution:
+            return SparseConvolution(cin, cout, kernel_size=k, stride=stride, bias=bias, dimension=D)
+
+        def up(cin: int, cout: int) -> SparseConvolutionTranspose:
+            return SparseConvolutionTranspose(cin, cout, kernel_size=3, stride=2, dimension=D)
+
+        self.conv1 = conv(in_channels, c1, conv1_kernel_size)
         self.norm1 = SparseBatchNorm(c1, momentum=m)
-        self.block1 = BasicBlockBN(c1, m)
-        self.conv2 = SparseConv3d(c1, c2, kernel_size=3, stride=2)
+        self.block1 = BasicBlockBN(c1, m, D)
+        self.conv2 = conv(c1, c2, 3, stride=2)
         self.norm2 = SparseBatchNorm(c2, momentum=m)
-        self.block2 = BasicBlockBN(c2, m)
-        self.conv3 = SparseConv3d(c2, c3, kernel_size=3, stride=2)
+        self.block2 = BasicBlockBN(c2, m, D)
+        self.conv3 = conv(c2, c3, 3, stride=2)
         self.norm3 = SparseBatchNorm(c3, momentum=m)
-        self.block3 = BasicBlockBN(c3, m)
-        self.conv4 = SparseConv3d(c3, c4, kernel_size=3, stride=2)
+        self.block3 = BasicBlockBN(c3, m, D)
+        self.conv4 = conv(c3, c4, 3, stride=2)
         self.norm4 = SparseBatchNorm(c4, momentum=m)
-        self.block4 = BasicBlockBN(c4, m)
+        self.block4 = BasicBlockBN(c4, m, D)
 
-        self.conv4_tr = SparseConvTranspose3d(c4, t4, kernel_size=3, stride=2)
+        self.conv4_tr = up(c4, t4)
         self.norm4_tr = SparseBatchNorm(t4, momentum=m)
-        self.block4_tr = BasicBlockBN(t4, m)
-        self.conv3_tr = SparseConvTranspose3d(c3 + t4, t3, kernel_size=3, stride=2)
+        self.block4_tr = BasicBlockBN(t4, m, D)
+        self.conv3_tr = up(c3 + t4, t3)
         self.norm3_tr = SparseBatchNorm(t3, momentum=m)
-        self.block3_tr = BasicBlockBN(t3, m)
-        self.conv2_tr = SparseConvTranspose3d(c2 + t3, t2, kernel_size=3, stride=2)
+        self.block3_tr = BasicBlockBN(t3, m, D)
+        self.conv2_tr = up(c2 + t3, t2)
         self.norm2_tr = SparseBatchNorm(t2, momentum=m)
-        self.block2_tr = BasicBlockBN(t2, m)
-        self.conv1_tr = SparseConv3d(c1 + t2, t1, kernel_size=1)
-        self.final = SparseConv3d(t1, out_channels, kernel_size=1, bias=True)
+        self.block2_tr = BasicBlockBN(t2, m, D)
+        self.conv1_tr = conv(c1 + t2, t1, 1)
+        self.final = conv(t1, out_channels, 1, bias=True)
 
     @property
     def conv1_kernel_size(self) -> int:
@@ -200,10 +211,12 @@ def official_state_dict_shapes(
     conv1_kernel_size: int = 7,
     channels: tuple[int, int, int, int] = (32, 64, 128, 256),
     tr_channels: tuple[int, int, int, int] = (64, 64, 64, 128),
+    dimension: int = 3,
 ) -> dict[str, tuple[int, ...]]:
     """Names and shapes of the official MinkowskiEngine ``ResUNetBN2C`` state dict (BatchNorm counters: ``()``).
 
-    Useful to validate a checkpoint before loading it.
+    Useful to validate a checkpoint before loading it. ``dimension`` is the network's ``D`` (3 for FCGF, 6 for
+    DGR's inlier network, whose kernel-3 tensors then have ``3^6 = 729`` rows).
     """
     c1, c2, c3, c4 = channels
     t1, t2, t3, t4 = tr_channels
@@ -214,22 +227,24 @@ def official_state_dict_shapes(
             shapes[f"{name}.bn.{p}"] = (c,)
         shapes[f"{name}.bn.num_batches_tracked"] = ()
 
+    k3 = 3**dimension
+
     def block(name: str, c: int) -> None:
-        shapes[f"{name}.conv1.kernel"] = (27, c, c)
+        shapes[f"{name}.conv1.kernel"] = (k3, c, c)
         bn(f"{name}.norm1", c)
-        shapes[f"{name}.conv2.kernel"] = (27, c, c)
+        shapes[f"{name}.conv2.kernel"] = (k3, c, c)
         bn(f"{name}.norm2", c)
 
-    k1 = conv1_kernel_size**3
+    k1 = conv1_kernel_size**dimension
     shapes["conv1.kernel"] = (k1, in_channels, c1) if k1 > 1 else (in_channels, c1)
     bn("norm1", c1)
     block("block1", c1)
     for i, (cin, cout) in enumerate([(c1, c2), (c2, c3), (c3, c4)], start=2):
-        shapes[f"conv{i}.kernel"] = (27, cin, cout)
+        shapes[f"conv{i}.kernel"] = (k3, cin, cout)
         bn(f"norm{i}", cout)
         block(f"block{i}", cout)
     for i, (cin, cout) in [(4, (c4, t4)), (3, (c3 + t4, t3)), (2, (c2 + t3, t2))]:
-        shapes[f"conv{i}_tr.kernel"] = (27, cin, cout)
+        shapes[f"conv{i}_tr.kernel"] = (k3, cin, cout)
         bn(f"norm{i}_tr", cout)
         block(f"block{i}_tr", cout)
     shapes["conv1_tr.kernel"] = (c1 + t2, t1)
@@ -260,6 +275,7 @@ def from_official_state_dict(
     *,
     normalize_feature: bool | None = None,
     bn_momentum: float = 0.05,
+    dimension: int = 3,
 ) -> ResUNetBN2C:
     """Build a :class:`ResUNetBN2C` from an official FCGF/DGR state dict (or the checkpoint dict holding it).
 
@@ -273,6 +289,8 @@ def from_official_state_dict(
             ``"config"``); a ``module.`` key prefix is removed.
         normalize_feature: override; default: the checkpoint config's ``normalize_feature``, else ``True``.
         bn_momentum: BatchNorm momentum for further training/adaptation (not stored in state dicts).
+        dimension: the network's coordinate dimension ``D`` (3 for FCGF, 6 for DGR's ``state_dict_inlier``); it
+            cannot be read from the shapes alone (``729 = 3^6 = 9^3``).
 
     Raises:
         ValueError: a key is missing or unexpected, or a shape disagrees with the official layout.
@@ -292,11 +310,13 @@ def from_official_state_dict(
                        int(sd["conv3_tr.kernel"].shape[2]), int(sd["conv4_tr.kernel"].shape[2]))
         out_channels = int(sd["final.kernel"].shape[-1])
     except (KeyError, IndexError, AttributeError) as err:
-        raise ValueError(f"not an FCGF ResUNetBN2C state dict: cannot read {err} (keys: {sorted(sd)[:6]}...)") from err
-    k = round(int(k3) ** (1.0 / 3.0))
-    if k**3 != int(k3):
-        raise ValueError(f"conv1.kernel has {k3} offsets, which is not a cube k^3")
-    expected = official_state_dict_shapes(int(in_channels), out_channels, k, channels, tr_channels)
+        raise ValueError(
+            f"not an FCGF ResUNetBN2C state dict: missing or malformed {err} (keys: {sorted(sd)[:6]}...)"
+        ) from err
+    k = round(int(k3) ** (1.0 / dimension))
+    if k**dimension != int(k3):
+        raise ValueError(f"conv1.kernel has {k3} offsets, which is not k^{dimension} for a {dimension}-D network")
+    expected = official_state_dict_shapes(int(in_channels), out_channels, k, channels, tr_channels, dimension)
     missing = sorted(set(expected) - set(sd))
     unexpected = sorted(set(sd) - set(expected))
     wrong = [f"{n}: {tuple(sd[n].shape)} != {s}" for n, s in expected.items() if n in sd and tuple(sd[n].shape) != s]
@@ -307,8 +327,8 @@ def from_official_state_dict(
         )
     if normalize_feature is None:
         normalize_feature = bool(config.get("normalize_feature", True))
-    net = ResUNetBN2C(int(in_channels), out_channels, bn_momentum, normalize_feature, k, channels=channels,
-                      tr_channels=tr_channels)
+    net = ResUNetBN2C(int(in_channels), out_channels, bn_momentum, normalize_feature, k, D=dimension,
+                      channels=channels, tr_channels=tr_channels)
     net.load_state_dict(sd, strict=True)
     return net
 

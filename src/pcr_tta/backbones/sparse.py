@@ -149,6 +149,11 @@ def unique_coordinates(coords: Tensor) -> tuple[Tensor, Tensor]:
     return _decode_keys(ukeys, dims) + lo, inverse
 
 
+def _check_kernel_size(kernel_size: int) -> None:
+    if not isinstance(kernel_size, int) or kernel_size < 1 or kernel_size % 2 == 0:
+        raise ValueError(f"kernel_size must be a positive odd integer, got {kernel_size!r}")
+
+
 def _check_dimension(dimension: int) -> None:
     if not isinstance(dimension, int) or isinstance(dimension, bool) or dimension < 1:
         raise ValueError(f"dimension must be a positive integer, got {dimension!r}")
@@ -164,8 +169,7 @@ def kernel_offsets(kernel_size: int, device: torch.device | str | None = None, d
         ValueError: ``kernel_size`` is not a positive odd integer (even kernels are not centred), or
             ``dimension`` is not a positive integer.
     """
-    if not isinstance(kernel_size, int) or kernel_size < 1 or kernel_size % 2 == 0:
-        raise ValueError(f"kernel_size must be a positive odd integer, got {kernel_size!r}")
+    _check_kernel_size(kernel_size)
     _check_dimension(dimension)
     r = (kernel_size - 1) // 2
     return _decode_keys(torch.arange(kernel_size**dimension, device=device), [kernel_size] * dimension) - r
@@ -489,7 +493,8 @@ class _SparseConvBase(nn.Module):
         self, in_channels: int, out_channels: int, kernel_size: int, stride: int, bias: bool, dimension: int
     ) -> None:
         super().__init__()
-        kernel_offsets(kernel_size, dimension=dimension)  # validates kernel_size and dimension
+        _check_kernel_size(kernel_size)
+        _check_dimension(dimension)
         if not isinstance(stride, int) or stride < 1:
             raise ValueError(f"stride must be a positive integer, got {stride!r}")
         self.in_channels, self.out_channels = in_channels, out_channels
