@@ -13,6 +13,12 @@ refiner is called. The official DHVR module is never imported (its ``knn`` modul
 import time), and its ``register`` -- which drops into ``pdb.set_trace()`` on any exception -- runs only through
 the explicit :meth:`DHVRAdapter.official_register`.
 
+:meth:`DHVRAdapter.from_checkpoint` loads the official Lightning checkpoint (``model.``-prefixed ``SimpleNetBN``
+weights) strictly into the pure-PyTorch :class:`~pcr_tta.backbones.dhvr.DHVRSparseRefiner` and the FCGF weights
+DHVR uses (``fcgf_checkpoint=``, e.g. ``2019-08-16_19-21-47.pth``) into the native FCGF -- no MinkowskiEngine,
+faiss or CUDA -- and runs upstream's pipeline with upstream's test settings
+(:meth:`~pcr_tta.backbones.dhvr.DHVRConfig.upstream`).
+
 Transforms are ``T_target_source`` (4x4, ``y = R x + t``, source -> target, metres).
 """
 
@@ -26,7 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from pcr_tta.backbones.dhvr import DHVRConfig, DHVRModel, HoughRefiner
+from pcr_tta.backbones.dhvr import DHVRConfig, DHVRModel, DHVRSparseRefiner, HoughRefiner, official_refiner_state_dict_shapes
 from pcr_tta.matching import nearest_neighbors
 from pcr_tta.types import RegistrationResult
 
@@ -180,6 +186,8 @@ class DHVRAdapter(DelegatingAdapter):
         trusted: bool = False,
         *,
         encoder: nn.Module | None = None,
+        fcgf_checkpoint: str | PathLike | None = None,
+        fcgf_sha256: str | None = None,
         voxel_size: float = 0.05,
         config: DHVRConfig | None = None,
         map_location: Any = "cpu",
@@ -187,18 +195,23 @@ class DHVRAdapter(DelegatingAdapter):
         """Build a native DHVR model from a Lightning checkpoint (refiner weights under ``state_dict`` with a
         ``model.`` prefix, stripped with :func:`~pcr_tta.adapters._checkpoint.strip_prefix`).
 
-        DHVR checkpoints hold only the refiner, so the encoder must be supplied (e.g. FCGF loaded from DGR/FCGF
-        weights). DHVR's official refiner is a MinkowskiEngine 6-D sparse ConvNet whose weights cannot load into
-        :class:`HoughRefiner` (a k-NN graph approximation): that raises :class:`CheckpointError`.
+        * Refiner: official weights (``*.kernel`` tensors of DHVR's 6-D ``SimpleNetBN``) load strictly into a
+          :class:`~pcr_tta.backbones.dhvr.DHVRSparseRefiner` (widths read from the shapes, every key and shape
+          checked); weights of the k-NN :class:`~pcr_tta.backbones.dhvr.HoughRefiner` load into that.
+        * Encoder: DHVR checkpoints hold only the refiner. Pass ``encoder=`` (any ``(N, 3) -> (N, C)`` module) or
+          ``fcgf_checkpoint=`` (an official FCGF/DGR file, loaded strictly into the native FCGF at ``voxel_size``;
+          its EasyDict config needs ``trusted=True``).
+        * Settings: ``config`` if given; for an official refiner :meth:`DHVRConfig.upstream`, else defaults.
 
         Raises:
-            ValueError: ``encoder`` is missing.
-            CheckpointError: not a Lightning/refiner checkpoint, or official MinkowskiEngine refiner weights.
+            ValueError: neither ``encoder`` nor ``fcgf_checkpoint`` given.
+            CheckpointError: not a Lightning/refiner checkpoint, or refiner weights whose keys or shapes do not
+                match (strict loading).
         """
-        if encoder is None:
+        if encoder is None and fcgf_checkpoint is None:
             raise ValueError(
-                "DHVR checkpoints contain only the Hough refiner; pass encoder=... (an (N, 3) -> (N, C) module, e.g. "
-                "FCGF loaded from DGR/FCGF weights)"
+                "DHVR checkpoints contain only the Hough refiner; pass encoder=... (an (N, 3) -> (N, C) module) or "
+                "fcgf_checkpoint=... (the FCGF weights DHVR uses, e.g. 2019-08-16_19-21-47.pth)"
             )
         ckpt = load_checkpoint(path, sha256=sha256, trusted=trusted, map_location=map_location)
         sd = ckpt.get("state_dict", ckpt)
@@ -208,12 +221,49 @@ class DHVRAdapter(DelegatingAdapter):
         if not sd:
             raise CheckpointError(f"{path}: no 'model.'-prefixed keys; not a DHVR Lightning checkpoint")
         if has_minkowski_kernels(sd):
-            raise CheckpointError(
-                f"{path}: holds DHVR's official 6-D sparse ConvNet refiner (MinkowskiEngine '*.kernel' tensors). "
-                "It cannot be loaded into pcr-tta's HoughRefiner, a k-NN graph approximation with a different "
-                "architecture; run the official DHVR object through DHVRAdapter(obj) instead."
+            refiner: nn.Module = _load_sparse_refiner(sd, path)
+        else:
+            refiner = load_graph_net(
+                sd, HoughRefiner, path=path, what="the refiner state_dict", official="an official DHVR one"
             )
-        refiner = load_graph_net(
-            sd, HoughRefiner, path=path, what="the refiner state_dict", official="an official DHVR one"
-        )
+        if encoder is None:
+            from pcr_tta.backbones.fcgf import FCGFEncoder
+
+            try:
+                encoder = FCGFEncoder.from_official_checkpoint(fcgf_checkpoint, voxel_size, sha256=fcgf_sha256,
+                                                               trusted=trusted)
+            except CheckpointError:
+                raise
+            except ValueError as exc:
+                raise CheckpointError(f"{fcgf_checkpoint}: not an FCGF ResUNetBN2C checkpoint: {exc}") from exc
+        if config is None:
+            config = DHVRConfig.upstream() if isinstance(refiner, DHVRSparseRefiner) else DHVRConfig()
         return cls(DHVRModel(encoder, refiner, voxel_size=voxel_size, config=config))
+
+
+def _load_sparse_refiner(sd: Mapping[str, Any], path: Any) -> DHVRSparseRefiner:
+    """DHVR's ``SimpleNetBN`` weights, sized from their shapes and loaded strictly."""
+    try:
+        k1, in_channels, c1 = sd["conv1.kernel"].shape
+        c2, c3 = int(sd["conv2.kernel"].shape[2]), int(sd["conv3.kernel"].shape[2])
+        t3, t2, t1 = (int(sd[f"conv{i}_tr.kernel"].shape[2]) for i in (3, 2, 1))
+        out_channels = int(sd["final.kernel"].shape[-1])
+    except (KeyError, ValueError, IndexError, AttributeError) as exc:
+        raise CheckpointError(
+            f"{path}: the refiner state_dict is not DHVR's SimpleNetBN: missing or malformed {exc} "
+            f"(keys: {sorted(sd)[:6]}...)"
+        ) from exc
+    k = round(int(k1) ** (1 / 6))
+    expected = official_refiner_state_dict_shapes(int(in_channels), out_channels, k, (int(c1), c2, c3), (t1, t2, t3))
+    missing = sorted(set(expected) - set(sd))
+    unexpected = sorted(set(sd) - set(expected))
+    wrong = [f"{n}: {tuple(sd[n].shape)} != {s}" for n, s in expected.items() if n in sd and tuple(sd[n].shape) != s]
+    if missing or unexpected or wrong:
+        raise CheckpointError(
+            f"{path}: the refiner state_dict does not match DHVR's 6-D SimpleNetBN layout: missing {missing[:5]}, "
+            f"unexpected {unexpected[:5]}, wrong shapes {wrong[:5]}"
+        )
+    refiner = DHVRSparseRefiner(int(in_channels), out_channels, conv1_kernel_size=k, channels=(int(c1), c2, c3),
+                                tr_channels=(t1, t2, t3))
+    refiner.load_state_dict(dict(sd), strict=True)
+    return refiner

@@ -12,7 +12,7 @@ from pcr_tta.adapters._checkpoint import CheckpointError
 from pcr_tta.adapters.dhvr import DHVRAdapter
 from torch import nn
 
-from pcr_tta.backbones.dhvr import DHVRConfig, DHVRModel, HoughRefiner
+from pcr_tta.backbones.dhvr import DHVRConfig, DHVRModel, DHVRSparseRefiner, HoughRefiner
 
 HAS_ME = importlib.util.find_spec("MinkowskiEngine") is not None
 
@@ -137,13 +137,13 @@ class TestDHVRAdapterFromCheckpoint:
         assert torch.allclose(loaded.model.refiner(coords, counts), refiner(coords, counts), atol=1e-6)
 
     def test_needs_encoder(self, tmp_path):
-        with pytest.raises(ValueError, match="encoder"):
+        with pytest.raises(ValueError, match="encoder=.*fcgf_checkpoint="):
             DHVRAdapter.from_checkpoint(tmp_path / "x.ckpt")
 
-    def test_official_refiner_refused(self, tmp_path):
+    def test_corrupt_official_refiner_refused(self, tmp_path):
         path = tmp_path / "official.ckpt"
         torch.save({"state_dict": {"model.conv1.kernel": torch.zeros(729, 1, 32)}}, path)
-        with pytest.raises(CheckpointError, match="k-NN graph approximation"):
+        with pytest.raises(CheckpointError, match="not DHVR's SimpleNetBN: missing or malformed 'conv2.kernel'"):
             DHVRAdapter.from_checkpoint(path, encoder=CoordEncoder())
 
     def test_no_model_prefix(self, tmp_path):
@@ -151,3 +151,72 @@ class TestDHVRAdapterFromCheckpoint:
         torch.save({"state_dict": {"stem.weight": torch.zeros(8, 9)}}, path)
         with pytest.raises(CheckpointError, match="model."):
             DHVRAdapter.from_checkpoint(path, encoder=CoordEncoder())
+
+
+# ------------------------------------------------------------------------------------------- official files
+TINY_REFINER = dict(channels=(4, 4, 8), tr_channels=(4, 4, 4))
+
+
+def official_dhvr_files(tmp_path, easydict_module):
+    """DHVR's released layout (tiny widths, official names): a PyTorch Lightning checkpoint whose ``state_dict``
+    holds the ``model.``-prefixed SimpleNetBN refiner, and the FCGF file it is used with (EasyDict config)."""
+    from pcr_tta.backbones.fcgf import FCGFConfig, ResUNetBN2C
+
+    refiner = seeded(lambda: DHVRSparseRefiner(**TINY_REFINER))
+    fcgf = seeded(lambda: ResUNetBN2C.from_config(FCGFConfig.tiny(0.05)), seed=1)
+    ckpt_path, fcgf_path = tmp_path / "dhvr_3dmatch.ckpt", tmp_path / "fcgf_3dmatch_50.pth"
+    torch.save({
+        "epoch": 9, "global_step": 12345, "pytorch-lightning_version": "1.4.9",
+        "state_dict": {f"model.{k}": v for k, v in refiner.state_dict().items()},
+        "callbacks": {}, "optimizer_states": [{"state": {}, "param_groups": []}],
+        "lr_schedulers": [{"last_epoch": 9}],
+    }, ckpt_path)
+    config = easydict_module.EasyDict({"model": "ResUNetBN2C", "model_n_out": 8, "conv1_kernel_size": 3,
+                                       "normalize_feature": True, "voxel_size": 0.05})
+    torch.save({"epoch": 50, "state_dict": fcgf.state_dict(), "config": config}, fcgf_path)
+    return ckpt_path, fcgf_path, refiner, fcgf
+
+
+class TestOfficialDHVRCheckpoint:
+    def test_loads_strictly_with_upstream_settings_and_registers(self, tmp_path, easydict_module):
+        ckpt, fcgf_file, refiner, fcgf = official_dhvr_files(tmp_path, easydict_module)
+        adapter = DHVRAdapter.from_checkpoint(ckpt, fcgf_checkpoint=fcgf_file, trusted=True)
+        assert adapter.model.config == DHVRConfig.upstream()
+        loaded = adapter.model.refiner
+        assert isinstance(loaded, DHVRSparseRefiner)
+        for name, value in refiner.state_dict().items():
+            assert torch.equal(loaded.state_dict()[name], value), name
+        for name, value in fcgf.state_dict().items():
+            assert torch.equal(adapter.model.encoder.net.state_dict()[name], value), name
+
+        fast = DHVRAdapter.from_checkpoint(ckpt, fcgf_checkpoint=fcgf_file, trusted=True,
+                                           config=DHVRConfig.upstream(num_trial=2000))
+        fast.eval()
+        src = cloud(300)
+        with torch.no_grad():
+            res = fast(src, src.clone())
+            votes = res.extras["votes"]
+            torch.testing.assert_close(res.extras["bin_logits"], refiner.eval()(votes.coords, votes.counts))
+        assert torch.equal(res.transform, res.extras["peak_transform"])
+
+    def test_fcgf_file_needs_trust_for_its_easydict(self, tmp_path, easydict_module):
+        ckpt, fcgf_file, _, _ = official_dhvr_files(tmp_path, easydict_module)
+        with pytest.raises(CheckpointError, match="trusted=True"):
+            DHVRAdapter.from_checkpoint(ckpt, fcgf_checkpoint=fcgf_file)
+
+    def test_wrong_shape_is_refused(self, tmp_path, easydict_module):
+        ckpt, _, _, _ = official_dhvr_files(tmp_path, easydict_module)
+        data = torch.load(ckpt, weights_only=False)
+        data["state_dict"]["model.norm2_tr.bn.weight"] = torch.ones(5)
+        torch.save(data, ckpt)
+        with pytest.raises(CheckpointError, match=r"wrong shapes \['norm2_tr.bn.weight: \(5,\) != \(4,\)'\]"):
+            DHVRAdapter.from_checkpoint(ckpt, encoder=CoordEncoder())
+
+    def test_checkpoint_dict_round_trips(self, tmp_path, easydict_module):
+        ckpt, _, refiner, _ = official_dhvr_files(tmp_path, easydict_module)
+        adapter = DHVRAdapter.from_checkpoint(ckpt, encoder=CoordEncoder())
+        out = tmp_path / "again.ckpt"
+        torch.save(adapter.checkpoint_dict(), out)
+        again = DHVRAdapter.from_checkpoint(out, encoder=CoordEncoder())
+        for (n, a), b in zip(refiner.state_dict().items(), again.model.refiner.state_dict().values()):
+            assert torch.equal(a, b), n

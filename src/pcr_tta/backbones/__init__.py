@@ -33,6 +33,7 @@ _LOCATIONS = {
     "DHVRConfig": ".dhvr",
     "DHVRModel": ".dhvr",
     "HoughRefiner": ".dhvr",
+    "DHVRSparseRefiner": ".dhvr",
 }
 
 __all__ = sorted(_LOCATIONS)

@@ -1,20 +1,25 @@
-"""DHVR-style registration (Deep Hough Voting for Robust Global Registration, Lee et al., ICCV 2021), pure PyTorch.
+"""DHVR (Deep Hough Voting for Robust Global Registration, Lee et al., ICCV 2021) in pure PyTorch.
 
 Pipeline (``T_target_source`` is 4x4, ``y = R x + t``, mapping source points into the target frame, metres)::
 
-    voxel_downsample -> encoder (N, C) -> bidirectional NN matching (K, 2)
+    voxel_downsample -> FCGF (N, C) -> NN matching both ways, concatenated (K, 2)
       -> triplet sampling with DHVR's edge checks (explicit torch.Generator)
       -> batched Kabsch per triplet -> (axis-angle r, t) 6-D votes
-      -> sparse 6-D Hough accumulation (floor into bins, linearised keys, unique + index_add)
-      -> HoughRefiner: per-bin logits over the occupied bins
-      -> peak bin centre -> re-estimated by Procrustes on the correspondences that agree with the peak
+      -> sparse 6-D Hough accumulation (floor into bins; the vote count per occupied bin)
+      -> refiner: per-bin logits over the occupied bins
+      -> peak bin centre [-> optional Procrustes re-estimation on the correspondences that agree with it]
 
-Approximation. DHVR refines the vote space with a 6-D sparse ConvNet (MinkowskiEngine ``SimpleNetBN``).
-:class:`HoughRefiner` replaces it by a graph network over the occupied bins: every bin is linked to its ``k`` nearest
-occupied bins in 6-D bin space (the sites a sparse convolution would touch, without a fixed kernel extent), EdgeConv
-layers aggregate the neighbours' bin offsets and log vote counts, and the output is a residual on top of the
-log vote count. With its zero-initialised head an untrained refiner therefore reproduces plain Hough voting (argmax of
-the votes), and training only has to learn a correction. DHVR's official refiner weights do not load into it.
+Two refiners:
+
+* :class:`DHVRSparseRefiner`, the official one: DHVR's ``SimpleNetBN(1, 1, D=6)`` (a 3-level sparse U-Net, no
+  residual blocks) on the pure-PyTorch 6-D sparse convolution, fed the vote counts as the feature of each occupied
+  bin. The official Lightning checkpoint's ``model.``-prefixed weights load into it strictly.
+* :class:`HoughRefiner`, a small, fast alternative (not DHVR's network): EdgeConv layers over each occupied bin's
+  ``k`` nearest occupied bins, predicting a residual on the log vote count, so an untrained one reproduces plain
+  Hough voting. No official weights load into it.
+
+:meth:`DHVRConfig.upstream` gives upstream's test settings (200k triplets, evenly spaced subsampling of the
+survivors, the bin centre as the answer, DHVR's L1 bin distance for the training target).
 
 What is differentiable (and what each loss trains):
 
@@ -41,11 +46,22 @@ from ..geometry import InsufficientPointsError, apply_transform, axis_angle_to_m
 from ..types import RegistrationResult
 from ._common import VoxelEncoderModel
 from .dgr import _context_norm, knn_graph
+from .sparse import (
+    CoordinateCache,
+    SparseBatchNorm,
+    SparseConvolution,
+    SparseConvolutionTranspose,
+    SparseTensor,
+    sparse_cat,
+    sparse_relu,
+)
 
 __all__ = [
     "DHVRConfig",
     "DHVRModel",
     "HoughRefiner",
+    "DHVRSparseRefiner",
+    "official_refiner_state_dict_shapes",
     "HoughVotes",
     "triplet_edge_mask",
     "sample_triplets",
@@ -95,12 +111,13 @@ def sample_triplets(
     *,
     voxel_size: float,
     generator: torch.Generator | None = None,
-    sample_factor: int = 5,
+    sample_factor: int | float = 5,
     min_edge: float = 1.5,
     max_edge_diff: float = 3.0,
+    subsample: str = "random",
 ) -> Tensor:
-    """Draw ``num_trial * sample_factor`` random correspondence triplets, keep those passing the edge checks and
-    subsample the survivors to at most ``num_trial`` (DHVR's sampling).
+    """Draw ``int(num_trial * sample_factor)`` random correspondence triplets, keep those passing the edge checks
+    and subsample the survivors to at most ``num_trial`` (DHVR's sampling).
 
     Args:
         src_pts: ``(N, 3)`` source points, metres.
@@ -109,9 +126,11 @@ def sample_triplets(
         num_trial: maximum number of triplets returned.
         voxel_size: metres; ``min_edge`` and ``max_edge_diff`` are in voxels.
         generator: CPU ``torch.Generator`` (the only source of randomness).
-        sample_factor: oversampling factor before the checks (DHVR: 5).
+        sample_factor: oversampling factor before the checks (DHVR draws ``5 * 1.2``, then drops triplets with a
+            repeated index, which the edge checks reject too).
         min_edge: minimum edge length in voxels (DHVR: 1.5).
         max_edge_diff: maximum source/target edge-length difference in voxels (DHVR: 3).
+        subsample: ``"random"`` (a random subset) or ``"linspace"`` (DHVR: survivors at evenly spaced positions).
 
     Returns:
         ``(T, 3)`` int64 row indices into ``corr``, ``T <= num_trial`` (possibly 0).
@@ -121,14 +140,19 @@ def sample_triplets(
         raise InsufficientPointsError(f"triplet sampling needs at least 3 correspondences, got {corr.shape[0]}")
     if num_trial < 1 or sample_factor < 1:
         raise ValueError(f"num_trial and sample_factor must be >= 1, got {num_trial}, {sample_factor}")
-    draws = torch.randint(corr.shape[0], (num_trial * sample_factor, 3), generator=generator).to(corr.device)
+    if subsample not in ("random", "linspace"):
+        raise ValueError(f"subsample must be 'random' or 'linspace', got {subsample!r}")
+    draws = torch.randint(corr.shape[0], (int(num_trial * sample_factor), 3), generator=generator).to(corr.device)
     s = src_pts[corr[draws, 0]]  # (T, 3, 3)
     t = tgt_pts[corr[draws, 1]]
     keep = triplet_edge_mask(s, t, min_edge=min_edge * voxel_size, max_edge_diff=max_edge_diff * voxel_size)
     survivors = draws[keep]
     if survivors.shape[0] > num_trial:
-        pick = torch.randperm(survivors.shape[0], generator=generator)[:num_trial].to(corr.device)
-        survivors = survivors[pick]
+        if subsample == "linspace":
+            pick = torch.linspace(0, survivors.shape[0] - 1, num_trial, dtype=torch.float64).round().long()
+        else:
+            pick = torch.randperm(survivors.shape[0], generator=generator)[:num_trial]
+        survivors = survivors[pick.to(corr.device)]
     return survivors
 
 
@@ -246,8 +270,8 @@ class _BinBlock(nn.Module):
 
 
 class HoughRefiner(nn.Module):
-    """Learned refiner of the sparse 6-D vote space: per-bin logits (k-NN graph approximation of DHVR's 6-D
-    sparse ConvNet; see the module docstring).
+    """Learned refiner of the sparse 6-D vote space on a k-NN graph of the occupied bins: per-bin logits (a fast
+    alternative to :class:`DHVRSparseRefiner`, not DHVR's network; official weights do not load into it).
 
     ``logit = log(1 + score) + head(features)``, where ``score`` is the vote count (Gaussian-smoothed over the
     neighbouring occupied bins when ``smoothing``, DHVR's optional smoothing) and the head starts at zero.
@@ -315,6 +339,128 @@ class HoughRefiner(nn.Module):
         return out.index_put((sel,), out_net)
 
 
+def official_refiner_state_dict_shapes(
+    in_channels: int = 1,
+    out_channels: int = 1,
+    conv1_kernel_size: int = 3,
+    channels: tuple[int, int, int] = (32, 64, 128),
+    tr_channels: tuple[int, int, int] = (32, 32, 64),
+    dimension: int = 6,
+) -> dict[str, tuple[int, ...]]:
+    """Names and shapes of DHVR's ``SimpleNetBN`` state dict (the Lightning checkpoint's keys without ``model.``)."""
+    c1, c2, c3 = channels
+    t1, t2, t3 = tr_channels
+    k3 = 3**dimension
+    shapes: dict[str, tuple[int, ...]] = {}
+
+    def bn(name: str, c: int) -> None:
+        for p in ("weight", "bias", "running_mean", "running_var"):
+            shapes[f"{name}.bn.{p}"] = (c,)
+        shapes[f"{name}.bn.num_batches_tracked"] = ()
+
+    k1 = conv1_kernel_size**dimension
+    shapes["conv1.kernel"] = (k1, in_channels, c1) if k1 > 1 else (in_channels, c1)
+    bn("norm1", c1)
+    shapes["conv2.kernel"] = (k3, c1, c2)
+    bn("norm2", c2)
+    shapes["conv3.kernel"] = (k3, c2, c3)
+    bn("norm3", c3)
+    shapes["conv3_tr.kernel"] = (k3, c3, t3)
+    bn("norm3_tr", t3)
+    shapes["conv2_tr.kernel"] = (k3, c2 + t3, t2)
+    bn("norm2_tr", t2)
+    shapes["conv1_tr.kernel"] = (k3, c1 + t2, t1)
+    bn("norm1_tr", t1)
+    shapes["final.kernel"] = (t1, out_channels)
+    shapes["final.bias"] = (1, out_channels)
+    return shapes
+
+
+class DHVRSparseRefiner(nn.Module):
+    """DHVR's official vote refiner, ``SimpleNetBN(1, 1, D=6)``, on the pure-PyTorch 6-D sparse convolution.
+
+    A 3-level sparse U-Net without residual blocks: conv1 (kernel ``conv1_kernel_size``) / conv2 / conv3
+    (stride 2), each BN + ReLU; two transposed stride-2 convs back, each BN + ReLU and concatenated with the
+    encoder tensor of the same stride (taken after BN, before its ReLU, as upstream does); ``conv1_tr`` (kernel 3)
+    + BN + ReLU; ``final`` (kernel 1, bias). Parameter names, kernel layouts ``(3^6, in, out)`` and BatchNorm
+    placement match upstream, so the official weights load with ``load_state_dict(strict=True)``.
+
+    Called as ``refiner(coords (B, 6) int64 bins, counts (B,)) -> (B,)`` logits, the interface of
+    :class:`HoughRefiner`: the occupied bins become a stride-1 6-D sparse tensor whose feature is the vote count
+    (what upstream's ``UNWEIGHTED_SUM`` quantisation of one-valued votes produces). Kernel maps of the last bin set
+    are kept, so repeated calls on the same votes (a TTA loop) skip rebuilding them.
+
+    Args:
+        bn_momentum: BatchNorm momentum (upstream leaves ``SimpleNetBase``'s default, 0.1).
+        conv1_kernel_size: first kernel (3).
+        channels / tr_channels: widths (official ``(32, 64, 128)`` / ``(32, 32, 64)``; smaller for tests).
+        dimension: coordinate dimension (6).
+    """
+
+    def __init__(
+        self,
+        in_channels: int = 1,
+        out_channels: int = 1,
+        bn_momentum: float = 0.1,
+        conv1_kernel_size: int = 3,
+        *,
+        channels: tuple[int, int, int] = (32, 64, 128),
+        tr_channels: tuple[int, int, int] = (32, 32, 64),
+        dimension: int = 6,
+    ) -> None:
+        super().__init__()
+        c1, c2, c3 = channels
+        t1, t2, t3 = tr_channels
+        m, D = bn_momentum, dimension
+        self.in_channels, self.out_channels, self.dimension = in_channels, out_channels, dimension
+        self.conv1 = SparseConvolution(in_channels, c1, conv1_kernel_size, dimension=D)
+        self.norm1 = SparseBatchNorm(c1, momentum=m)
+        self.conv2 = SparseConvolution(c1, c2, 3, stride=2, dimension=D)
+        self.norm2 = SparseBatchNorm(c2, momentum=m)
+        self.conv3 = SparseConvolution(c2, c3, 3, stride=2, dimension=D)
+        self.norm3 = SparseBatchNorm(c3, momentum=m)
+        self.conv3_tr = SparseConvolutionTranspose(c3, t3, 3, stride=2, dimension=D)
+        self.norm3_tr = SparseBatchNorm(t3, momentum=m)
+        self.conv2_tr = SparseConvolutionTranspose(c2 + t3, t2, 3, stride=2, dimension=D)
+        self.norm2_tr = SparseBatchNorm(t2, momentum=m)
+        self.conv1_tr = SparseConvolution(c1 + t2, t1, 3, dimension=D)
+        self.norm1_tr = SparseBatchNorm(t1, momentum=m)
+        self.final = SparseConvolution(t1, out_channels, 1, bias=True, dimension=D)
+        self._last: tuple[Tensor, CoordinateCache] | None = None
+
+    def forward_sparse(self, x: SparseTensor) -> SparseTensor:
+        """The network on a stride-1 sparse tensor (features ``(B, in_channels)``) -> ``(B, out_channels)``."""
+        if x.stride != 1:
+            raise ValueError(f"DHVRSparseRefiner expects a stride-1 input, got tensor stride {x.stride}")
+        out_s1 = self.norm1(self.conv1(x))
+        out_s2 = self.norm2(self.conv2(sparse_relu(out_s1)))
+        out_s4 = self.norm3(self.conv3(sparse_relu(out_s2)))
+        out = sparse_relu(self.norm3_tr(self.conv3_tr(sparse_relu(out_s4))))
+        out = sparse_relu(self.norm2_tr(self.conv2_tr(sparse_cat(out, out_s2))))
+        out = sparse_relu(self.norm1_tr(self.conv1_tr(sparse_cat(out, out_s1))))
+        return self.final(out)
+
+    def _cache(self, coords: Tensor) -> CoordinateCache:
+        last = self._last
+        if last is not None and last[0].shape == coords.shape and last[0].device == coords.device \
+                and torch.equal(last[0], coords):
+            return last[1]
+        cache = CoordinateCache(coords)
+        self._last = (coords.clone(), cache)
+        return cache
+
+    def forward(self, coords: Tensor, counts: Tensor) -> Tensor:
+        """Per-bin logits ``(B,)`` for unique occupied bins ``coords`` ``(B, 6)`` int64 with vote ``counts``."""
+        check_shape(coords, ["B", self.dimension], "coords")
+        check_shape(counts, [coords.shape[0]], "counts")
+        if coords.shape[0] == 0:
+            raise ValueError("DHVRSparseRefiner needs at least one occupied bin")
+        weight = self.conv1.kernel
+        feats = counts.to(weight.dtype).unsqueeze(1).expand(-1, self.in_channels)
+        out = self.forward_sparse(SparseTensor.from_cache(feats, self._cache(coords), 1))
+        return out.feats[:, 0]
+
+
 # ---------------------------------------------------------------------------------------------------- model
 @dataclass
 class DHVRConfig:
@@ -333,13 +479,16 @@ class DHVRConfig:
         pseudo_logit_sharpness: pseudo logit = ``sharpness * (1 - residual / threshold)``.
         max_target_bin_distance: bins; the BCE target is skipped when the nearest occupied bin to the ground truth
             is farther (DHVR: 3).
+        target_distance: how that distance is measured: ``"euclidean"`` (between bin centres and the ground-truth
+            6-D vector, in bins) or ``"index_l1"`` (DHVR: L1 between integer bin indices and ``floor(gt / bin)``).
+        subsample: ``"random"`` or ``"linspace"`` (DHVR) subsampling of the triplets that pass the checks.
         bin_pos_weight: ``pos_weight`` of the bin BCE (DHVR: 1, plain BCE).
         seed: seed of the per-call generator when ``forward`` gets none (deterministic by default).
         max_correspondences: optional cap on correspondences (best feature distance first).
     """
 
     num_trial: int = 100_000
-    sample_factor: int = 5
+    sample_factor: int | float = 5
     min_edge: float = 1.5
     max_edge_diff: float = 3.0
     r_binsize: float = 0.02
@@ -348,6 +497,8 @@ class DHVRConfig:
     refine_iterations: int = 2
     pseudo_logit_sharpness: float = 4.0
     max_target_bin_distance: float = 3.0
+    target_distance: str = "euclidean"
+    subsample: str = "random"
     bin_pos_weight: float = 1.0
     seed: int = 0
     max_correspondences: int | None = None
@@ -361,6 +512,20 @@ class DHVRConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.refine_iterations < 0:
             raise ValueError(f"refine_iterations must be >= 0, got {self.refine_iterations}")
+        if self.target_distance not in ("euclidean", "index_l1"):
+            raise ValueError(f"target_distance must be 'euclidean' or 'index_l1', got {self.target_distance!r}")
+        if self.subsample not in ("random", "linspace"):
+            raise ValueError(f"subsample must be 'random' or 'linspace', got {self.subsample!r}")
+
+    @classmethod
+    def upstream(cls, **overrides: Any) -> DHVRConfig:
+        """Upstream's test settings (``config/test_3dmatch.gin`` and ``DHVR``): 200k triplets from ``5 * 1.2``
+        times as many draws, evenly spaced subsampling, 0.02 bins, the peak bin centre as the answer (no
+        re-estimation), and DHVR's L1 bin-index distance (at most 3) for the training target."""
+        values: dict[str, Any] = dict(num_trial=200_000, sample_factor=6, subsample="linspace", refine_iterations=0,
+                                      target_distance="index_l1", r_binsize=0.02, t_binsize=0.02)
+        values.update(overrides)
+        return cls(**values)
 
 
 class DHVRModel(VoxelEncoderModel):
@@ -412,7 +577,7 @@ class DHVRModel(VoxelEncoderModel):
             generator = torch.Generator().manual_seed(c.seed)
         tri = sample_triplets(
             src_pts, tgt_pts, corr, c.num_trial, voxel_size=self.voxel_size, generator=generator,
-            sample_factor=c.sample_factor, min_edge=c.min_edge, max_edge_diff=c.max_edge_diff,
+            sample_factor=c.sample_factor, min_edge=c.min_edge, max_edge_diff=c.max_edge_diff, subsample=c.subsample,
         )
         s_all, t_all = src_pts[corr[:, 0]].detach(), tgt_pts[corr[:, 1]].detach()
         out: dict[str, Any] = {"num_triplets": int(tri.shape[0])}
@@ -466,15 +631,19 @@ class DHVRModel(VoxelEncoderModel):
     # ------------------------------------------------------------------------------------------- losses
     def hough_target(self, result: RegistrationResult, T_target_source: Tensor) -> tuple[int | None, float]:
         """The occupied bin nearest the ground truth: ``(bin index or None if beyond max_target_bin_distance,
-        distance in bins)``. Distances are Euclidean in bin units between the ground-truth 6-D vector and bin
-        centres."""
+        distance in bins)``. With ``target_distance="euclidean"`` distances are Euclidean in bin units between the
+        ground-truth 6-D vector and bin centres; with ``"index_l1"`` (DHVR) they are the L1 distance between bin
+        indices and ``floor(gt / bin size)``."""
         check_transform(T_target_source, "T_target_source")
         votes = result.extras.get("votes")
         if votes is None:
             return None, float("inf")
         gt = transform_to_params(T_target_source.to(torch.float64))
         scale = _bin_scale(votes.r_binsize, votes.t_binsize, gt)
-        d = ((votes.coords.to(torch.float64) + 0.5) - gt / scale).norm(dim=1)
+        if self.config.target_distance == "index_l1":
+            d = (votes.coords.to(torch.float64) - torch.floor(gt / scale)).abs().sum(dim=1)
+        else:
+            d = ((votes.coords.to(torch.float64) + 0.5) - gt / scale).norm(dim=1)
         j = int(d.argmin())
         dist = float(d[j])
         return (j if dist <= self.config.max_target_bin_distance else None), dist
