@@ -23,8 +23,10 @@ from pcr_tta.backbones import (
     DGRConfig,
     DGRInlierNet,
     DGRModel,
+    DGRSparseInlierNet,
     DHVRConfig,
     DHVRModel,
+    DHVRSparseRefiner,
     FCGFConfig,
     FCGFEncoder,
     HoughRefiner,
@@ -189,3 +191,35 @@ class TestDHVRModelTTA(_BackboneChecks):
         assert out.extras["tta"].finite
         assert _changed(wrapper, wrapper.adapt(pair).params, "model.encoder.")
         assert_bit_identical(wrapper, before)
+
+
+# ------------------------------------------------------------------------ faithful heads (official architectures)
+def dgr_faithful_model() -> DGRModel:
+    """DGR with its own inlier network, ResUNetBN2C(D=6), at tiny widths."""
+    enc = _encoder()
+    net = DGRSparseInlierNet(channels=(4, 4, 8, 8), tr_channels=(4, 4, 4, 8))
+    cfg = DGRConfig(min_weight_sum=0, min_weight_ratio=0, max_correspondences=64)
+    return DGRModel(enc, net, voxel_size=VOXEL, config=cfg)
+
+
+def dhvr_faithful_model() -> DHVRModel:
+    """DHVR with its own refiner, SimpleNetBN(D=6), at tiny widths and upstream's settings (fewer triplets)."""
+    enc = _encoder()
+    refiner = DHVRSparseRefiner(channels=(4, 4, 8), tr_channels=(4, 4, 4))
+    cfg = DHVRConfig.upstream(num_trial=500, max_correspondences=128, r_binsize=0.05, t_binsize=0.05,
+                              max_target_bin_distance=1e6)
+    return DHVRModel(enc, refiner, voxel_size=VOXEL, config=cfg)
+
+
+class TestDGRSparseInlierNetTTA(_BackboneChecks):
+    build = staticmethod(dgr_faithful_model)
+    head_prefix = "model.inlier_net."
+    # The correspondence task runs the 6-D inlier network several times per step; the two cheaper tasks keep this
+    # class fast while still adapting the encoder (the correspondence task is covered with the k-NN head above).
+    tta_tasks = ("reconstruction", "byol")
+
+
+class TestDHVRSparseRefinerTTA(_BackboneChecks):
+    build = staticmethod(dhvr_faithful_model)
+    head_prefix = "model.refiner."
+    tta_tasks = ("reconstruction", "byol")
