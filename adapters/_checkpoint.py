@@ -80,7 +80,7 @@ def load_checkpoint(
     path: PathLike,
     *,
     sha256: str | None = None,
-    trusted: bool = False,
+    trusted: bool | str = False,
     map_location: Any = "cpu",
 ) -> dict[str, Any]:
     """Load a checkpoint dict, verifying its digest and refusing arbitrary pickled code by default.
@@ -88,7 +88,9 @@ def load_checkpoint(
     Args:
         path: the checkpoint file (``.pth``, ``.pkl``, ``.ckpt``).
         sha256: expected hex SHA-256 of the file; checked before anything is unpickled.
-        trusted: allow configs pickled as ``EasyDict`` / ``argparse.Namespace`` (returned as plain ``dict``) and,
+        trusted: ``"configs"`` allows only configs pickled as ``EasyDict`` / ``argparse.Namespace`` (rebuilt as plain
+            ``dict`` by a restricted unpickler that runs none of their code; anything else is still refused).
+            ``True`` allows those configs (returned as plain ``dict``) and,
             if even that is not enough, full unpickling. Only pass it for files whose origin you trust.
         map_location: forwarded to :func:`torch.load` (default ``"cpu"``).
 
@@ -100,6 +102,8 @@ def load_checkpoint(
         CheckpointError: digest mismatch, corrupt/truncated file, a top level that is not a dict, or pickled
             objects beyond plain tensors and containers while ``trusted=False``.
     """
+    if trusted not in (False, True, "configs"):
+        raise ValueError(f"trusted must be False, True or 'configs', got {trusted!r}")
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
@@ -116,14 +120,14 @@ def load_checkpoint(
     except pickle.UnpicklingError as err:
         if not _needs_globals(err):
             raise CheckpointError(f"cannot read checkpoint {path}: the file is corrupt or not a torch file ({_reason(err)})") from err
-        if not trusted:
+        if trusted is False:
             raise CheckpointError(
                 f"checkpoint {path} pickles objects other than tensors and plain containers "
                 f"(torch.load(weights_only=True) refused: {_reason(err)}). DGR and FCGF checkpoints store an "
                 "EasyDict 'config' like this. If you trust this file, pass trusted=True; it is loaded with an "
                 "allow-list that turns such configs into plain dicts."
             ) from err
-        obj = _load_trusted(path, map_location)
+        obj = _load_trusted(path, map_location, full_fallback=trusted is True)
     except Exception as err:  # torch raises RuntimeError/EOFError/IndexError/... on damaged files
         raise CheckpointError(f"cannot read checkpoint {path}: the file is corrupt or truncated ({_reason(err)})") from err
     if not isinstance(obj, Mapping):
@@ -199,10 +203,15 @@ def _restricted_pickle_module() -> types.ModuleType:
     return mod
 
 
-def _load_trusted(path: Path, map_location: Any) -> Any:
+def _load_trusted(path: Path, map_location: Any, full_fallback: bool = True) -> Any:
     try:
         obj = torch.load(path, map_location=map_location, weights_only=False, pickle_module=_restricted_pickle_module())
     except _UnknownGlobal as err:
+        if not full_fallback:
+            raise CheckpointError(
+                f"checkpoint {path} pickles objects beyond tensors, containers and EasyDict/Namespace configs ({err}); "
+                "refused (trusted='configs'). Load it with trusted=True only if you trust its origin."
+            ) from err
         warnings.warn(
             f"checkpoint {path} needs full unpickling ({err}); loading it with weights_only=False because "
             "trusted=True was passed",

@@ -8,7 +8,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import os
+import warnings
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -20,7 +22,7 @@ from pcr_tta.types import RegistrationResult
 
 from ._checkpoint import CheckpointError
 
-__all__ = ["DelegatingAdapter", "has_minkowski_kernels", "load_graph_net", "official_transform"]
+__all__ = ["DelegatingAdapter", "has_minkowski_kernels", "load_graph_net", "official_method", "official_transform"]
 
 
 def _as_points(points: Any) -> Tensor:
@@ -114,3 +116,82 @@ class DelegatingAdapter(RegistrationModel):
         """
         with torch.no_grad():
             return self.model(_as_points(source), _as_points(target)).transform.detach().to(torch.float64)
+
+
+def official_method(
+    kind: str,
+    *,
+    preset: str,
+    checkpoint: str | os.PathLike[str] | None,
+    tta: bool,
+    voxel_size: float | None = None,
+    seed: int | None = 0,
+    fcgf_checkpoint: str | os.PathLike[str] | None = None,
+    trusted: bool | str = "configs",
+    config: Any = None,
+    **wrapper_options: Any,
+) -> Callable[[Any], RegistrationResult]:
+    """A ``pair -> RegistrationResult`` callable around an official DGR or DHVR checkpoint (the CLI's ``dgr`` /
+    ``dhvr`` methods), inside a :class:`~pcr_tta.TTAWrapper`.
+
+    Args:
+        kind: ``"dgr"`` or ``"dhvr"``.
+        preset: the CLI preset (unused: the voxel size belongs to the weights).
+        checkpoint: the official file (DGR: ``ResUNetBN2C-feat32-*.pth``; DHVR: the Lightning refiner checkpoint).
+        tta: adapt per pair (the auxiliary heads are freshly initialised: official files carry none).
+        voxel_size: metres. DGR: must equal the checkpoint's (it is read from there); DHVR: default 0.05, the
+            voxel size of its released 3DMatch weights.
+        seed: the wrapper's seed.
+        fcgf_checkpoint: DHVR only: the FCGF file DHVR is used with (its checkpoint holds only the refiner).
+        trusted: forwarded to :func:`~pcr_tta.adapters._checkpoint.load_checkpoint`; the default ``"configs"``
+            accepts the EasyDict configs the official files pickle without running any pickled code.
+        config: a :class:`~pcr_tta.backbones.dgr.DGRConfig` / :class:`~pcr_tta.backbones.dhvr.DHVRConfig`
+            (default: upstream's settings).
+        **wrapper_options: :class:`~pcr_tta.TTAWrapper` keywords (``steps=``, ``lr=``, ``aux_tasks=`` ...).
+
+    Raises:
+        ValueError: no checkpoint, an unknown ``kind``, a voxel size contradicting the weights, or (DHVR) no
+            ``fcgf_checkpoint``.
+    """
+    from pcr_tta.wrapper import TTAWrapper
+
+    if checkpoint is None:
+        raise ValueError(f"method {kind!r} needs a checkpoint: the official {kind.upper()} weights file")
+    if kind == "dgr":
+        from .dgr import DGRAdapter
+
+        adapter: RegistrationModel = DGRAdapter.from_checkpoint(checkpoint, trusted=trusted, config=config)
+        if voxel_size is not None and abs(float(voxel_size) - adapter.voxel_size) > 1e-9:
+            raise ValueError(
+                f"voxel_size {voxel_size} contradicts the checkpoint's {adapter.voxel_size} m (DGR's weights are "
+                "trained at one voxel size); leave it unset"
+            )
+    elif kind == "dhvr":
+        from .dhvr import DHVRAdapter
+
+        if fcgf_checkpoint is None:
+            raise ValueError(
+                "method 'dhvr' needs fcgf_checkpoint=...: DHVR's checkpoint holds only the refiner, FCGF comes from "
+                "its own file (e.g. 2019-08-16_19-21-47.pth)"
+            )
+        adapter = DHVRAdapter.from_checkpoint(
+            checkpoint, fcgf_checkpoint=fcgf_checkpoint, trusted=trusted,
+            voxel_size=0.05 if voxel_size is None else float(voxel_size), config=config,
+        )
+    else:
+        raise ValueError(f"kind must be 'dgr' or 'dhvr', got {kind!r}")
+    wrapper = TTAWrapper(adapter, seed=0 if seed is None else int(seed), **wrapper_options)
+    if tta:
+        warnings.warn(
+            f"method {kind!r} with TTA: official checkpoints carry no auxiliary heads, so the auxiliary tasks start "
+            "from random initialisation (meta-train them with MetaAuxTrainer for the paper's setting)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    wrapper.eval()
+
+    def run(pair: Any) -> RegistrationResult:
+        return wrapper(pair) if tta else wrapper.register(pair)
+
+    run.wrapper = wrapper  # type: ignore[attr-defined]
+    return run

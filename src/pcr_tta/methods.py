@@ -4,12 +4,12 @@ Every method is built as ``build_method(name, preset=..., checkpoint=..., tta=..
 callable ``pair -> RegistrationResult`` whose ``transform`` is ``T_target_source`` (4x4, ``y = R x + t``, source →
 target). The callable never reads ``pair.T_target_source`` (the evaluator hides it anyway).
 
-Registered names: ``fpfh-ransac`` (1M iterations), ``fpfh-ransac-4m`` (4M), ``fgr``, ``fpfh-ransac-icp`` and
-``reference`` (the library's :class:`~pcr_tta.models.ReferenceModel` inside a :class:`~pcr_tta.TTAWrapper`).
+Registered names: ``fpfh-ransac`` (1M iterations), ``fpfh-ransac-4m`` (4M), ``fgr``, ``fpfh-ransac-icp``,
+``reference`` (the library's :class:`~pcr_tta.models.ReferenceModel` inside a :class:`~pcr_tta.TTAWrapper`),
+``dgr`` and ``dhvr``.
 
-Note:
-    The learned backbones of :mod:`pcr_tta.backbones` (PointDSC, DGR, DHVR) can be added with
-    :func:`register_method` once their checkpoint loading is settled; they are not registered yet.
+``dgr`` and ``dhvr`` run an official DGR / DHVR checkpoint (pure PyTorch, no MinkowskiEngine), see
+:func:`pcr_tta.adapters._common.official_method`; ``dhvr`` also needs ``fcgf_checkpoint=``.
 """
 
 from __future__ import annotations
@@ -220,3 +220,17 @@ def _build_reference(*, preset: str, checkpoint: str | os.PathLike[str] | None, 
 
     run.wrapper = wrapper  # type: ignore[attr-defined]
     return run
+
+
+@register_method("dgr")
+def _build_dgr(**kwargs: Any) -> Method:
+    from .adapters._common import official_method
+
+    return official_method("dgr", **kwargs)
+
+
+@register_method("dhvr")
+def _build_dhvr(**kwargs: Any) -> Method:
+    from .adapters._common import official_method
+
+    return official_method("dhvr", **kwargs)

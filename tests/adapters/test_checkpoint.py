@@ -98,6 +98,18 @@ class TestLoadCheckpoint:
             out = load_checkpoint(f, trusted=True)
         assert out["extra"].value == 5
 
+    def test_configs_only_trust_loads_easydict_configs_but_never_runs_other_code(self, tmp_path, easydict_module):
+        f = tmp_path / "dgr.pth"
+        _save_dgr_like(f, easydict_module)
+        out = load_checkpoint(f, trusted="configs")
+        assert type(out["config"]) is dict and out["config"]["model_n_out"] == 32
+        odd = tmp_path / "odd.pth"
+        torch.save({"state_dict": _state_dict(), "extra": _Opaque(5)}, odd)
+        with pytest.raises(CheckpointError, match=r"odd\.pth.*_Opaque.*trusted='configs'"):
+            load_checkpoint(odd, trusted="configs")
+        with pytest.raises(ValueError, match="trusted must be"):
+            load_checkpoint(f, trusted="yes")
+
     def test_non_dict_top_level_rejected(self, tmp_path):
         f = tmp_path / "t.pth"
         torch.save(torch.zeros(3), f)

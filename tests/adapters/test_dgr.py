@@ -200,32 +200,10 @@ class TestDGRAdapterFromCheckpoint:
 
 
 # ------------------------------------------------------------------------------------------- official files
-TINY_INLIER = dict(channels=(4, 4, 8, 8), tr_channels=(4, 4, 4, 8))
-
-
-def official_dgr_file(path, easydict_module, **config_overrides):
-    """A file in the layout of DGR's released checkpoints (tiny widths, official key names and kernel layouts):
-    FCGF ``state_dict``, 6-D ``state_dict_inlier``, optimizer/scheduler states and a pickled EasyDict config."""
-    from pcr_tta.backbones.fcgf import FCGFConfig, ResUNetBN2C
-
-    fcgf = seeded(lambda: ResUNetBN2C.from_config(FCGFConfig.tiny(0.05)))
-    inlier = seeded(lambda: DGRSparseInlierNet(**TINY_INLIER), seed=1)
-    values = dict(
-        voxel_size=0.05, feat_model="ResUNetBN2C", feat_model_n_out=8, feat_conv1_kernel_size=3,
-        normalize_feature=True, inlier_model="ResUNetBN2C", inlier_feature_type="ones", inlier_conv1_kernel_size=3,
-        bn_momentum=0.05, nn_max_n=250, clip_weight_thresh=0.05,
-    )
-    config = easydict_module.EasyDict({**values, **config_overrides})
-    torch.save({"epoch": 100, "state_dict": fcgf.state_dict(), "state_dict_inlier": inlier.official_state_dict(),
-                "optimizer": {"state": {}, "param_groups": []}, "scheduler": {"last_epoch": 100}, "config": config,
-                "best_val": 0.91, "best_val_epoch": 87, "best_val_metric": "succ_rate"}, path)
-    return fcgf, inlier
-
-
 class TestOfficialDGRCheckpoint:
-    def test_loads_strictly_with_upstream_settings_and_registers(self, tmp_path, easydict_module):
+    def test_loads_strictly_with_upstream_settings_and_registers(self, tmp_path, official_dgr_file):
         path = tmp_path / "ResUNetBN2C-feat32-3dmatch-v0.05.pth"
-        fcgf, inlier = official_dgr_file(path, easydict_module)
+        fcgf, inlier = official_dgr_file(path)
         with pytest.raises(CheckpointError, match="trusted=True"):
             DGRAdapter.from_checkpoint(path)
         adapter = DGRAdapter.from_checkpoint(path, trusted=True)
@@ -255,9 +233,9 @@ class TestOfficialDGRCheckpoint:
         (dict(inlier_model="ResUNetBNF"), "inlier_model 'ResUNetBNF'"),
         (dict(feat_conv1_kernel_size=7), "feat_conv1_kernel_size=7"),
     ])
-    def test_config_contradicting_the_weights_is_refused(self, tmp_path, easydict_module, change, match):
+    def test_config_contradicting_the_weights_is_refused(self, tmp_path, official_dgr_file, change, match):
         path = tmp_path / "dgr.pth"
-        official_dgr_file(path, easydict_module, **{k: v for k, v in change.items() if k != "feat_conv1_kernel_size"})
+        official_dgr_file(path, **{k: v for k, v in change.items() if k != "feat_conv1_kernel_size"})
         if "feat_conv1_kernel_size" in change:
             ckpt = torch.load(path, weights_only=False)
             ckpt["config"]["feat_conv1_kernel_size"] = 7
@@ -265,18 +243,18 @@ class TestOfficialDGRCheckpoint:
         with pytest.raises(CheckpointError, match=match):
             DGRAdapter.from_checkpoint(path, trusted=True)
 
-    def test_unexpected_inlier_key_is_refused(self, tmp_path, easydict_module):
+    def test_unexpected_inlier_key_is_refused(self, tmp_path, official_dgr_file):
         path = tmp_path / "dgr.pth"
-        official_dgr_file(path, easydict_module)
+        official_dgr_file(path)
         ckpt = torch.load(path, weights_only=False)
         ckpt["state_dict_inlier"]["block1.conv1.bias"] = torch.zeros(1, 4)
         torch.save(ckpt, path)
         with pytest.raises(CheckpointError, match="unexpected.*block1.conv1.bias"):
             DGRAdapter.from_checkpoint(path, trusted=True)
 
-    def test_checkpoint_dict_round_trips_in_the_official_layout(self, tmp_path, easydict_module):
+    def test_checkpoint_dict_round_trips_in_the_official_layout(self, tmp_path, official_dgr_file):
         path = tmp_path / "dgr.pth"
-        official_dgr_file(path, easydict_module)
+        official_dgr_file(path)
         adapter = DGRAdapter.from_checkpoint(path, trusted=True)
         out = adapter.checkpoint_dict()
         assert set(out["state_dict_inlier"]) == set(torch.load(path, weights_only=False)["state_dict_inlier"])

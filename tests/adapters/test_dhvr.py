@@ -154,32 +154,9 @@ class TestDHVRAdapterFromCheckpoint:
 
 
 # ------------------------------------------------------------------------------------------- official files
-TINY_REFINER = dict(channels=(4, 4, 8), tr_channels=(4, 4, 4))
-
-
-def official_dhvr_files(tmp_path, easydict_module):
-    """DHVR's released layout (tiny widths, official names): a PyTorch Lightning checkpoint whose ``state_dict``
-    holds the ``model.``-prefixed SimpleNetBN refiner, and the FCGF file it is used with (EasyDict config)."""
-    from pcr_tta.backbones.fcgf import FCGFConfig, ResUNetBN2C
-
-    refiner = seeded(lambda: DHVRSparseRefiner(**TINY_REFINER))
-    fcgf = seeded(lambda: ResUNetBN2C.from_config(FCGFConfig.tiny(0.05)), seed=1)
-    ckpt_path, fcgf_path = tmp_path / "dhvr_3dmatch.ckpt", tmp_path / "fcgf_3dmatch_50.pth"
-    torch.save({
-        "epoch": 9, "global_step": 12345, "pytorch-lightning_version": "1.4.9",
-        "state_dict": {f"model.{k}": v for k, v in refiner.state_dict().items()},
-        "callbacks": {}, "optimizer_states": [{"state": {}, "param_groups": []}],
-        "lr_schedulers": [{"last_epoch": 9}],
-    }, ckpt_path)
-    config = easydict_module.EasyDict({"model": "ResUNetBN2C", "model_n_out": 8, "conv1_kernel_size": 3,
-                                       "normalize_feature": True, "voxel_size": 0.05})
-    torch.save({"epoch": 50, "state_dict": fcgf.state_dict(), "config": config}, fcgf_path)
-    return ckpt_path, fcgf_path, refiner, fcgf
-
-
 class TestOfficialDHVRCheckpoint:
-    def test_loads_strictly_with_upstream_settings_and_registers(self, tmp_path, easydict_module):
-        ckpt, fcgf_file, refiner, fcgf = official_dhvr_files(tmp_path, easydict_module)
+    def test_loads_strictly_with_upstream_settings_and_registers(self, tmp_path, official_dhvr_files):
+        ckpt, fcgf_file, refiner, fcgf = official_dhvr_files(tmp_path)
         adapter = DHVRAdapter.from_checkpoint(ckpt, fcgf_checkpoint=fcgf_file, trusted=True)
         assert adapter.model.config == DHVRConfig.upstream()
         loaded = adapter.model.refiner
@@ -199,21 +176,21 @@ class TestOfficialDHVRCheckpoint:
             torch.testing.assert_close(res.extras["bin_logits"], refiner.eval()(votes.coords, votes.counts))
         assert torch.equal(res.transform, res.extras["peak_transform"])
 
-    def test_fcgf_file_needs_trust_for_its_easydict(self, tmp_path, easydict_module):
-        ckpt, fcgf_file, _, _ = official_dhvr_files(tmp_path, easydict_module)
+    def test_fcgf_file_needs_trust_for_its_easydict(self, tmp_path, official_dhvr_files):
+        ckpt, fcgf_file, _, _ = official_dhvr_files(tmp_path)
         with pytest.raises(CheckpointError, match="trusted=True"):
             DHVRAdapter.from_checkpoint(ckpt, fcgf_checkpoint=fcgf_file)
 
-    def test_wrong_shape_is_refused(self, tmp_path, easydict_module):
-        ckpt, _, _, _ = official_dhvr_files(tmp_path, easydict_module)
+    def test_wrong_shape_is_refused(self, tmp_path, official_dhvr_files):
+        ckpt, _, _, _ = official_dhvr_files(tmp_path)
         data = torch.load(ckpt, weights_only=False)
         data["state_dict"]["model.norm2_tr.bn.weight"] = torch.ones(5)
         torch.save(data, ckpt)
         with pytest.raises(CheckpointError, match=r"wrong shapes \['norm2_tr.bn.weight: \(5,\) != \(4,\)'\]"):
             DHVRAdapter.from_checkpoint(ckpt, encoder=CoordEncoder())
 
-    def test_checkpoint_dict_round_trips(self, tmp_path, easydict_module):
-        ckpt, _, refiner, _ = official_dhvr_files(tmp_path, easydict_module)
+    def test_checkpoint_dict_round_trips(self, tmp_path, official_dhvr_files):
+        ckpt, _, refiner, _ = official_dhvr_files(tmp_path)
         adapter = DHVRAdapter.from_checkpoint(ckpt, encoder=CoordEncoder())
         out = tmp_path / "again.ckpt"
         torch.save(adapter.checkpoint_dict(), out)
