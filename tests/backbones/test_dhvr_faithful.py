@@ -92,6 +92,7 @@ def test_upstream_config():
     assert (c.num_trial, c.sample_factor, c.subsample, c.refine_iterations) == (200_000, 6, "linspace", 0)
     assert (c.r_binsize, c.t_binsize, c.min_edge, c.max_edge_diff) == (0.02, 0.02, 1.5, 3.0)
     assert (c.target_distance, c.max_target_bin_distance) == ("index_l1", 3.0)
+    assert c.concatenate_matches
     with pytest.raises(ValueError, match="target_distance"):
         DHVRConfig(target_distance="cosine")
 
@@ -144,3 +145,20 @@ def test_pipeline_with_the_sparse_refiner_returns_the_peak_bin_centre():
     loss = model.primary_loss(src, src, res, T.double())
     loss.backward()
     assert model.refiner.conv1.kernel.grad is not None
+
+
+def test_concatenated_matches_keep_mutual_pairs_twice_like_dhvr():
+    g = torch.Generator().manual_seed(5)
+    f_src, f_tgt = torch.randn(30, 8, generator=g), torch.randn(20, 8, generator=g)
+    f_tgt[:10] = f_src[:10] + 1e-3  # ten mutual matches (i, i)
+    model = DHVRModel(CoordEncoder(), tiny_refiner(), config=DHVRConfig(concatenate_matches=True))
+    corr = model.match(f_src, f_tgt)
+    assert corr.shape == (50, 2)
+    fwd = torch.cdist(f_src, f_tgt).argmin(1)
+    bwd = torch.cdist(f_tgt, f_src).argmin(1)
+    assert torch.equal(corr[:30], torch.stack([torch.arange(30), fwd], 1))
+    assert torch.equal(corr[30:], torch.stack([bwd, torch.arange(20)], 1))
+    pairs = [tuple(r) for r in corr.tolist()]
+    assert all(pairs.count((i, i)) == 2 for i in range(10))
+    union = DHVRModel(CoordEncoder(), tiny_refiner()).match(f_src, f_tgt)
+    assert union.shape[0] == len(set(pairs)) < 50

@@ -43,6 +43,7 @@ from torch import Tensor, nn
 
 from .._checks import check_shape, check_transform
 from ..geometry import InsufficientPointsError, apply_transform, axis_angle_to_matrix, make_transform, weighted_procrustes
+from ..matching import match_features
 from ..types import RegistrationResult
 from ._common import VoxelEncoderModel
 from .dgr import _context_norm, knn_graph
@@ -482,6 +483,10 @@ class DHVRConfig:
         target_distance: how that distance is measured: ``"euclidean"`` (between bin centres and the ground-truth
             6-D vector, in bins) or ``"index_l1"`` (DHVR: L1 between integer bin indices and ``floor(gt / bin)``).
         subsample: ``"random"`` or ``"linspace"`` (DHVR) subsampling of the triplets that pass the checks.
+        concatenate_matches: match as DHVR does, the source -> target and target -> source nearest neighbours
+            concatenated with duplicates kept (a mutual match appears twice, so triplet sampling draws it twice as
+            often); ``False`` uses the deduplicated union (``match_mode="bidirectional"``). With
+            ``max_correspondences`` each direction is capped separately.
         bin_pos_weight: ``pos_weight`` of the bin BCE (DHVR: 1, plain BCE).
         seed: seed of the per-call generator when ``forward`` gets none (deterministic by default).
         max_correspondences: optional cap on correspondences (best feature distance first).
@@ -499,6 +504,7 @@ class DHVRConfig:
     max_target_bin_distance: float = 3.0
     target_distance: str = "euclidean"
     subsample: str = "random"
+    concatenate_matches: bool = False
     bin_pos_weight: float = 1.0
     seed: int = 0
     max_correspondences: int | None = None
@@ -519,11 +525,12 @@ class DHVRConfig:
 
     @classmethod
     def upstream(cls, **overrides: Any) -> DHVRConfig:
-        """Upstream's test settings (``config/test_3dmatch.gin`` and ``DHVR``): 200k triplets from ``5 * 1.2``
-        times as many draws, evenly spaced subsampling, 0.02 bins, the peak bin centre as the answer (no
-        re-estimation), and DHVR's L1 bin-index distance (at most 3) for the training target."""
+        """Upstream's test settings (``config/test_3dmatch.gin`` and ``DHVR``): both-way matches concatenated, 200k
+        triplets from ``5 * 1.2`` times as many draws, evenly spaced subsampling, 0.02 bins, the peak bin centre as
+        the answer (no re-estimation), and DHVR's L1 bin-index distance (at most 3) for the training target."""
         values: dict[str, Any] = dict(num_trial=200_000, sample_factor=6, subsample="linspace", refine_iterations=0,
-                                      target_distance="index_l1", r_binsize=0.02, t_binsize=0.02)
+                                      target_distance="index_l1", r_binsize=0.02, t_binsize=0.02,
+                                      concatenate_matches=True)
         values.update(overrides)
         return cls(**values)
 
@@ -564,6 +571,16 @@ class DHVRModel(VoxelEncoderModel):
         self.inlier_threshold = self.config.inlier_threshold * self.voxel_size
 
     # ------------------------------------------------------------------------------------------- stages
+    def match(self, src_feats: Tensor, tgt_feats: Tensor) -> Tensor:
+        """Correspondences ``(K, 2)``: the deduplicated union of both NN directions, or with
+        ``config.concatenate_matches`` DHVR's concatenation ``[src -> tgt ; tgt -> src]`` (``K = N + M``)."""
+        if not self.config.concatenate_matches:
+            return super().match(src_feats, tgt_feats)
+        cap = self.max_correspondences
+        forward = match_features(src_feats, tgt_feats, mode="nn", max_correspondences=cap)
+        backward = match_features(tgt_feats, src_feats, mode="nn", max_correspondences=cap).flip(1)
+        return torch.cat([forward, backward])
+
     def hough(
         self, src_pts: Tensor, tgt_pts: Tensor, corr: Tensor, generator: torch.Generator | None = None
     ) -> dict[str, Any]:
