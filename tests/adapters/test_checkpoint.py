@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import sys
-import types
 from collections import OrderedDict
 
 import pytest
@@ -16,30 +15,6 @@ from pcr_tta.adapters._checkpoint import CheckpointError, load_checkpoint, sha25
 def _state_dict() -> OrderedDict:
     g = torch.Generator().manual_seed(0)
     return OrderedDict(weight=torch.randn(4, 3, generator=g), bias=torch.randn(4, generator=g))
-
-
-class _FakeEasyDict(dict):
-    """Mimics easydict.EasyDict: items mirrored as attributes (so pickling carries a __dict__ state too)."""
-
-    def __init__(self, d=None):
-        super().__init__()
-        for k, v in (d or {}).items():
-            setattr(self, k, v)
-
-    def __setattr__(self, name, value):
-        super().__setattr__(name, value)
-        super().__setitem__(name, value)
-
-
-@pytest.fixture
-def easydict_module(monkeypatch):
-    """Registers _FakeEasyDict as ``easydict.EasyDict`` while saving, as DGR/FCGF checkpoints reference it."""
-    mod = types.ModuleType("easydict")
-    _FakeEasyDict.__module__ = "easydict"
-    _FakeEasyDict.__qualname__ = "EasyDict"
-    mod.EasyDict = _FakeEasyDict
-    monkeypatch.setitem(sys.modules, "easydict", mod)
-    yield mod
 
 
 def _save_dgr_like(path, easydict_module):
@@ -122,6 +97,18 @@ class TestLoadCheckpoint:
         with pytest.warns(UserWarning, match=r"odd\.pth.*_Opaque"):
             out = load_checkpoint(f, trusted=True)
         assert out["extra"].value == 5
+
+    def test_configs_only_trust_loads_easydict_configs_but_never_runs_other_code(self, tmp_path, easydict_module):
+        f = tmp_path / "dgr.pth"
+        _save_dgr_like(f, easydict_module)
+        out = load_checkpoint(f, trusted="configs")
+        assert type(out["config"]) is dict and out["config"]["model_n_out"] == 32
+        odd = tmp_path / "odd.pth"
+        torch.save({"state_dict": _state_dict(), "extra": _Opaque(5)}, odd)
+        with pytest.raises(CheckpointError, match=r"odd\.pth.*_Opaque.*trusted='configs'"):
+            load_checkpoint(odd, trusted="configs")
+        with pytest.raises(ValueError, match="trusted must be"):
+            load_checkpoint(f, trusted="yes")
 
     def test_non_dict_top_level_rejected(self, tmp_path):
         f = tmp_path / "t.pth"

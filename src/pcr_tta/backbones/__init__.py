@@ -12,6 +12,8 @@ _LOCATIONS = {
     "SparseTensor": ".sparse",
     "SparseConv3d": ".sparse",
     "SparseConvTranspose3d": ".sparse",
+    "SparseConvolution": ".sparse",
+    "SparseConvolutionTranspose": ".sparse",
     "FCGFConfig": ".fcgf",
     "FCGFEncoder": ".fcgf",
     "ResUNetBN2C": ".fcgf",
@@ -24,11 +26,14 @@ _LOCATIONS = {
     "pointdsc_loss": ".pointdsc",
     "DGRConfig": ".dgr",
     "DGRInlierNet": ".dgr",
+    "DGRSparseInlierNet": ".dgr",
+    "KNNGraphInlierNet": ".dgr",
     "DGRModel": ".dgr",
     "FPFHEncoder": ".dgr",
     "DHVRConfig": ".dhvr",
     "DHVRModel": ".dhvr",
     "HoughRefiner": ".dhvr",
+    "DHVRSparseRefiner": ".dhvr",
 }
 
 __all__ = sorted(_LOCATIONS)
