@@ -297,3 +297,103 @@ class TestValidateTransform:
     def test_reflection(self):
         with pytest.raises(PointCloudFormatError, match="reflection"):
             validate_transform(np.diag([1.0, 1.0, -1.0, 1.0]))
+
+
+def _pcd_header(n: int, data: str = "binary", fields: str = "x y z", sizes: str = "4 4 4", types: str = "F F F") -> str:
+    k = len(fields.split())
+    return (f"# .PCD v0.7\nVERSION 0.7\nFIELDS {fields}\nSIZE {sizes}\nTYPE {types}\nCOUNT {' '.join(['1'] * k)}\n"
+            f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {data}\n")
+
+
+class TestHostileFiles:
+    """Files that Open3D or a naive reader turn into silent garbage must fail with the file and the problem."""
+
+    def test_ply_negative_vertex_count(self, tmp_path):
+        _binary_ply(tmp_path / "neg.ply", _cloud(10), count=-1)
+        with pytest.raises(PointCloudFormatError, match=r"neg\.ply.*negative count"):
+            read_points(tmp_path / "neg.ply")
+
+    def test_ascii_ply_cut_mid_number(self, tmp_path):
+        text = ("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+                "end_header\n0 0 0\n1 1 0.25\n")
+        (tmp_path / "ok.ply").write_text(text)
+        assert read_points(tmp_path / "ok.ply")[1, 2] == 0.25
+        (tmp_path / "cut.ply").write_text(text[:-2])  # "0.25\n" -> "0.2": still three numbers
+        with pytest.raises(PointCloudFormatError, match=r"cut\.ply.*truncated ASCII PLY.*last vertex line"):
+            read_points(tmp_path / "cut.ply")
+
+    @pytest.mark.parametrize("data", ["binary", "ascii"])
+    def test_header_only_pcd_does_not_return_stale_points(self, tmp_path, data):
+        write_points(tmp_path / "full.pcd", _cloud(30))
+        read_points(tmp_path / "full.pcd")  # leaves Open3D's buffers holding 30 points
+        (tmp_path / "header.pcd").write_text(_pcd_header(30, data))
+        with pytest.raises(PointCloudFormatError, match=r"header\.pcd.*truncated .*30 points"):
+            read_points(tmp_path / "header.pcd")
+
+    def test_truncated_binary_pcd(self, tmp_path):
+        pts = _cloud(30)
+        (tmp_path / "cut.pcd").write_bytes(_pcd_header(30).encode() + pts.astype("<f4").tobytes()[:-7])
+        with pytest.raises(PointCloudFormatError, match=r"cut\.pcd.*truncated binary PCD.*29 complete"):
+            read_points(tmp_path / "cut.pcd")
+
+    def test_pcd_without_data_line(self, tmp_path):
+        (tmp_path / "nodata.pcd").write_text(_pcd_header(3).replace("DATA binary\n", ""))
+        with pytest.raises(PointCloudFormatError, match=r"nodata\.pcd.*no DATA line"):
+            read_points(tmp_path / "nodata.pcd")
+
+    def test_truncated_ascii_pcd(self, tmp_path):
+        (tmp_path / "cut.pcd").write_text(_pcd_header(3, "ascii") + "0 0 0\n1 1 1\n2 2 2.5")
+        with pytest.raises(PointCloudFormatError, match=r"cut\.pcd.*middle of its last point"):
+            read_points(tmp_path / "cut.pcd")
+        (tmp_path / "short.pcd").write_text(_pcd_header(3, "ascii") + "0 0 0\n1 1 1\n")
+        with pytest.raises(PointCloudFormatError, match=r"short\.pcd.*3 points but only 2 lines"):
+            read_points(tmp_path / "short.pcd")
+
+    def test_pcl_style_ascii_pcd_with_colour_and_padding(self, tmp_path):
+        header = _pcd_header(2, "ascii", fields="x y z rgb _", sizes="4 4 4 4 1", types="F F F U U")
+        (tmp_path / "rgb.pcd").write_text(header + "0.5 1 2 4808000 0\n3 4 5.25 4808000 0\n")
+        np.testing.assert_array_equal(read_points(tmp_path / "rgb.pcd").numpy(), [[0.5, 1, 2], [3, 4, 5.25]])
+
+    def test_binary_pcd_with_extra_field_matches_open3d(self, tmp_path):
+        import open3d as o3d
+
+        pts = _cloud(20).astype(np.float64)
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        cloud.colors = o3d.utility.Vector3dVector(np.abs(pts) / np.abs(pts).max())
+        for compressed in (False, True):
+            path = tmp_path / f"c{int(compressed)}.pcd"
+            assert o3d.io.write_point_cloud(str(path), cloud, write_ascii=False, compressed=compressed)
+            np.testing.assert_allclose(read_points(path).numpy(), pts, rtol=1e-6)
+
+    def test_compressed_pcd_with_wrong_sizes(self, tmp_path):
+        import open3d as o3d
+
+        path = tmp_path / "c.pcd"
+        assert o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+            _cloud(20).astype(np.float64))), compressed=True)
+        raw = path.read_bytes()
+        (tmp_path / "cut.pcd").write_bytes(raw[:-10])
+        with pytest.raises(PointCloudFormatError, match=r"cut\.pcd.*truncated binary_compressed"):
+            read_points(tmp_path / "cut.pcd")
+
+    def test_pcd_negative_points(self, tmp_path):
+        (tmp_path / "neg.pcd").write_text(_pcd_header(3).replace("POINTS 3", "POINTS -3"))
+        with pytest.raises(PointCloudFormatError, match=r"neg\.pcd.*POINTS is negative"):
+            read_points(tmp_path / "neg.pcd")
+
+    def test_a_failed_write_keeps_the_previous_file(self, tmp_path, monkeypatch):
+        import pcr_tta.io as io_mod
+
+        path = tmp_path / "c.npy"
+        write_points(path, _cloud(5))
+        before = path.read_bytes()
+
+        def half_then_fail(fh, arr):
+            fh.write(b"\x93NUMPY half")
+            raise OSError("disk full")
+
+        monkeypatch.setattr(io_mod.np, "save", half_then_fail)
+        with pytest.raises(OSError, match="disk full"):
+            write_points(path, _cloud(7, seed=1))
+        assert path.read_bytes() == before
+        assert [p.name for p in tmp_path.iterdir()] == ["c.npy"]

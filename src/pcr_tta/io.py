@@ -8,15 +8,17 @@ Bad files fail loudly: a missing file raises :class:`FileNotFoundError`; everyth
 truncated or corrupt file, non-finite rows, empty cloud, malformed transform) raises :class:`PointCloudFormatError`,
 a :class:`ValueError` whose message names the file and the problem. This matters because Open3D, on a truncated
 binary PLY, prints a warning and returns a cloud of the *header's* size padded with zeros; binary and ASCII PLY
-vertex data are therefore parsed here with numpy, where the byte count can be checked, and Open3D is used only for
-PCD files and for PLY layouts numpy cannot slice (list properties before the vertices).
+vertex data are therefore parsed here with numpy, where the byte count can be checked, and so are ASCII and binary
+PCD files (given a header-only PCD, Open3D returned the previous file's points from stale memory). Open3D is used
+only for compressed PCD data and for PLY layouts numpy cannot slice (list properties before the vertices).
 
 Supported point formats (by extension, case-insensitive):
 
 - ``.npy``: an ``(N, 3)`` or ``(N, >3)`` numeric array (the first three columns are ``x y z``).
 - ``.npz``: key ``"points"``, else ``"pcd"`` (FCGF's 3DMatch files), else the only array in the archive.
 - ``.ply``: ASCII, binary little-endian and binary big-endian; the ``x y z`` properties of element ``vertex``.
-- ``.pcd``: via Open3D, with the header's ``POINTS`` count checked against what was read.
+- ``.pcd``: ASCII and binary parsed here with numpy (header, sizes and counts checked); ``binary_compressed``
+  is decompressed by Open3D after its sizes are checked.
 - ``.bin``: KITTI velodyne scans, float32 ``x y z reflectance`` rows (file size a multiple of 16 bytes).
 - ``.pth``: legacy ``torch.save`` of a numpy array or tensor (OverlapPredator's 3DMatch fragments). Loading it
   unpickles arbitrary objects, so it needs ``trusted=True``.
@@ -33,6 +35,8 @@ from typing import Union
 import numpy as np
 import torch
 from torch import Tensor
+
+from ._atomic import atomic_write
 
 __all__ = [
     "PointCloudFormatError",
@@ -240,6 +244,9 @@ def _parse_ply_header(path: Path, raw: bytes) -> tuple[str, list[_PlyElement], i
                 elements.append(_PlyElement(tokens[1], int(tokens[2])))
             except (IndexError, ValueError):
                 raise _fail(path, f"malformed PLY element line {line.strip()!r}") from None
+            if elements[-1].count < 0:
+                # numpy reads "count=-1" as "everything", so a negative count must never reach frombuffer.
+                raise _fail(path, f"PLY element {tokens[1]!r} declares a negative count ({elements[-1].count})")
         elif tokens[0] == "property":
             if not elements:
                 raise _fail(path, "PLY property declared before any element")
@@ -295,6 +302,10 @@ def _read_ply_ascii(path: Path, body: bytes, before: list[_PlyElement], vertex: 
         raise _fail(
             path, f"truncated ASCII PLY: header declares {vertex.count} vertices but only {len(rows)} lines follow"
         )
+    if start + vertex.count == len(lines) and not body.rstrip(b" \t").endswith((b"\n", b"\r")):
+        # "0.25" cut to "0.2" still parses: a last vertex line without its newline is the only trace of the cut.
+        raise _fail(path, "truncated ASCII PLY: the file ends in the middle of its last vertex line "
+                          "(no final newline)")
     try:
         data = np.loadtxt(_io.StringIO("\n".join(rows)), dtype=np.float64, ndmin=2)
     except ValueError as exc:
@@ -315,32 +326,128 @@ def _read_ply_open3d(path: Path, declared: int) -> np.ndarray:
     return pts
 
 
-def _read_pcd(path: Path) -> np.ndarray:
-    import open3d as o3d
+_PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",
+              ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
 
-    declared = None
-    with open(path, "rb") as fh:
-        for _ in range(64):  # PCD headers are 10-11 lines; bound the scan for binary garbage
-            line = fh.readline()
-            if not line:
-                break
-            tokens = line.split()
-            if tokens[:1] == [b"POINTS"] and len(tokens) > 1:
-                try:
-                    declared = int(tokens[1])
-                except ValueError:
-                    raise _fail(path, f"malformed PCD POINTS line {line!r}") from None
-            if tokens[:1] == [b"DATA"]:
-                break
-    if declared is None:
-        raise _fail(path, "not a PCD file (no POINTS line in the header)")
+
+def _parse_pcd_header(path: Path, raw: bytes) -> tuple[dict[str, list[str]], int]:
+    """The PCD header's keyword lines (``FIELDS`` .. ``DATA``) and the byte offset where the data starts.
+
+    Open3D is not trusted with the header: given a header-only file it returned rows from stale memory (the
+    previous file's points), so every size and count is checked here before any data is read.
+    """
+    header: dict[str, list[str]] = {}
+    offset = 0
+    for _ in range(64):  # PCD headers are 10-11 lines; bound the scan for binary garbage
+        newline = raw.find(b"\n", offset)
+        if newline < 0:
+            break
+        line = raw[offset:newline].decode("ascii", errors="replace").strip()
+        offset = newline + 1
+        if not line or line.startswith("#"):
+            continue
+        key, *values = line.split()
+        header[key.upper()] = values
+        if key.upper() == "DATA":
+            return header, offset
+    if "DATA" not in header and any(k in header for k in ("FIELDS", "POINTS", "WIDTH")):
+        raise _fail(path, "PCD header has no DATA line (truncated header?)")
+    raise _fail(path, "not a PCD file (no FIELDS/POINTS/DATA header)")
+
+
+def _pcd_layout(path: Path, header: dict[str, list[str]]) -> tuple[np.dtype, int, str]:
+    for key in ("FIELDS", "SIZE", "TYPE"):
+        if not header.get(key):
+            raise _fail(path, f"PCD header lacks a {key} line")
+    fields, sizes, types = header["FIELDS"], header["SIZE"], header["TYPE"]
+    counts = header.get("COUNT") or ["1"] * len(fields)
+    if not len(fields) == len(sizes) == len(types) == len(counts):
+        raise _fail(path, f"PCD header FIELDS/SIZE/TYPE/COUNT have different lengths "
+                          f"({len(fields)}/{len(sizes)}/{len(types)}/{len(counts)})")
+    missing = [c for c in "xyz" if c not in fields]
+    if missing:
+        raise _fail(path, f"PCD FIELDS lack {missing} (has {fields})")
+
+    def integer(key: str, text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise _fail(path, f"malformed PCD {key} value {text!r}") from None
+        if value < 0:
+            raise _fail(path, f"PCD {key} is negative ({value})")
+        return value
+
+    columns = []
+    for name, size, kind, count in zip(fields, sizes, types, counts):
+        code = _PCD_TYPES.get((kind.upper(), integer("SIZE", size)))
+        if code is None:
+            raise _fail(path, f"unsupported PCD field type {kind}{size} for field {name!r}")
+        n = integer("COUNT", count)
+        columns.append((name, "<" + code, (n,)) if n != 1 else (name, "<" + code))
+    # Padding fields are all called "_"; structured dtypes need unique names.
+    columns = [(f"_pad{i}", *c[1:]) if c[0] == "_" else c for i, c in enumerate(columns)]
+    if len({c[0] for c in columns}) != len(columns):
+        raise _fail(path, f"PCD FIELDS repeat a name ({fields})")
+    if "POINTS" in header:
+        points = integer("POINTS", (header["POINTS"] or ["?"])[0])
+    elif "WIDTH" in header and "HEIGHT" in header:
+        points = integer("WIDTH", (header["WIDTH"] or ["?"])[0]) * integer("HEIGHT", (header["HEIGHT"] or ["?"])[0])
+    else:
+        raise _fail(path, "PCD header has neither POINTS nor WIDTH/HEIGHT")
+    data = (header["DATA"] or ["?"])[0].lower()
+    if data not in ("ascii", "binary", "binary_compressed"):
+        raise _fail(path, f"unsupported PCD DATA type {data!r} (expected ascii, binary or binary_compressed)")
+    return np.dtype(columns), points, data
+
+
+def _read_pcd(path: Path) -> np.ndarray:
+    raw = path.read_bytes()
+    header, offset = _parse_pcd_header(path, raw)
+    dtype, declared, data = _pcd_layout(path, header)
     if declared == 0:
         raise _fail(path, "contains no points (PCD header declares 0 points)")
+    if data == "binary":
+        need = declared * dtype.itemsize
+        have = len(raw) - offset
+        if have < need:
+            raise _fail(path, f"truncated binary PCD: header declares {declared} points ({need} bytes) but only "
+                              f"{have} bytes of data follow ({have // dtype.itemsize} complete points)")
+        rows = np.frombuffer(raw, dtype=dtype, count=declared, offset=offset)
+        return np.stack([rows["x"], rows["y"], rows["z"]], axis=1).astype(np.float64)
+    if data == "ascii":
+        lines = [ln for ln in raw[offset:].decode("ascii", errors="replace").splitlines() if ln.strip()]
+        if len(lines) < declared:
+            raise _fail(path, f"truncated ASCII PCD: header declares {declared} points but only {len(lines)} "
+                              "lines follow")
+        if len(lines) == declared and not raw.endswith(b"\n"):
+            raise _fail(path, "truncated ASCII PCD: the file ends in the middle of its last point line")
+        width = sum(int(np.prod(dtype[n].shape)) if dtype[n].shape else 1 for n in dtype.names)
+        try:
+            values = np.loadtxt(_io.StringIO("\n".join(lines[:declared])), dtype=np.float64, ndmin=2)
+        except ValueError as exc:
+            raise _fail(path, f"corrupt ASCII PCD point data ({exc})") from exc
+        if values.shape[1] != width:
+            raise _fail(path, f"ASCII PCD rows have {values.shape[1]} values, the header declares {width}")
+        starts = np.cumsum([0] + [int(np.prod(dtype[n].shape)) if dtype[n].shape else 1 for n in dtype.names])
+        cols = [int(starts[list(dtype.names).index(c)]) for c in "xyz"]
+        return values[:, cols]
+    # binary_compressed: LZF-compressed columns; sizes are checked here, decompression is left to Open3D.
+    if len(raw) - offset < 8:
+        raise _fail(path, "truncated binary_compressed PCD: no compressed-size record after the header")
+    compressed, uncompressed = np.frombuffer(raw, dtype="<u4", count=2, offset=offset)
+    if uncompressed != declared * dtype.itemsize:
+        raise _fail(path, f"binary_compressed PCD: uncompressed size {int(uncompressed)} bytes does not match "
+                          f"{declared} points of {dtype.itemsize} bytes")
+    if len(raw) - offset - 8 < int(compressed):
+        raise _fail(path, f"truncated binary_compressed PCD: {int(compressed)} compressed bytes declared, "
+                          f"{len(raw) - offset - 8} present")
+    import open3d as o3d
+
     # Open3D drops NaN rows only when asked; keep them so the caller's drop_nonfinite policy applies.
     cloud = o3d.io.read_point_cloud(str(path), format="pcd", remove_nan_points=False, remove_infinite_points=False)
     pts = np.asarray(cloud.points)
     if pts.shape[0] != declared:
-        raise _fail(path, f"PCD header declares {declared} points but {pts.shape[0]} were read (truncated or corrupt?)")
+        raise _fail(path, f"PCD header declares {declared} points but {pts.shape[0]} were read (corrupt data?)")
     return pts
 
 
@@ -357,6 +464,9 @@ def write_points(path: PathLike, points: Tensor | np.ndarray) -> None:
 
     Raises:
         PointCloudFormatError: unsupported extension, wrong shape or no points.
+        FileNotFoundError: the parent folder does not exist.
+
+    The file is written atomically (:func:`pcr_tta._atomic.atomic_write`): a crash leaves the previous file.
     """
     p = Path(path)
     ext = p.suffix.lower()
@@ -369,13 +479,14 @@ def write_points(path: PathLike, points: Tensor | np.ndarray) -> None:
         raise _fail(p, "refusing to write an empty cloud (0 points)")
     arr = np.ascontiguousarray(arr, dtype=np.float32)
     if ext == ".npy":
-        np.save(p, arr)
+        with atomic_write(p) as fh:
+            np.save(fh, arr)
     elif ext == ".ply":
         header = (
             "ply\nformat binary_little_endian 1.0\ncomment written by pcr_tta\n"
             f"element vertex {arr.shape[0]}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
         )
-        with open(p, "wb") as fh:
+        with atomic_write(p) as fh:
             fh.write(header.encode("ascii"))
             fh.write(arr.astype("<f4").tobytes())
     else:
@@ -383,8 +494,15 @@ def write_points(path: PathLike, points: Tensor | np.ndarray) -> None:
 
         cloud = o3d.geometry.PointCloud()
         cloud.points = o3d.utility.Vector3dVector(arr.astype(np.float64))
-        if not o3d.io.write_point_cloud(str(p), cloud, write_ascii=False):
-            raise _fail(p, "Open3D failed to write the PCD file")
+        # Open3D writes to a path, not a file object: let it write a temporary sibling that is then renamed.
+        with atomic_write(p) as fh:
+            tmp = p.with_name(f".{p.name}.{os.getpid()}.open3d.pcd")
+            try:
+                if not o3d.io.write_point_cloud(str(tmp), cloud, write_ascii=False):
+                    raise _fail(p, "Open3D failed to write the PCD file")
+                fh.write(tmp.read_bytes())
+            finally:
+                tmp.unlink(missing_ok=True)
 
 
 # --- transforms -----------------------------------------------------------------------------------------------

@@ -98,6 +98,10 @@ class TestLoadPairNpz:
             ("T_target_source", np.zeros((4, 4)), "last row"),
             ("meta", np.array("{not json"), "'meta' is not valid JSON"),
             ("meta", np.array("[1, 2]"), "JSON object"),
+            ("meta", np.array([1.0, 2.0]), "'meta' must be a JSON string"),
+            ("T_target_source", np.diag([2.0, 2.0, 2.0, 1.0]), "not orthonormal"),
+            ("T_target_source", np.diag([1.0, 1.0, -1.0, 1.0]), "reflection"),
+            ("T_target_source", np.array([["1"] * 4] * 4), "must be numeric"),
         ],
     )
     def test_bad_arrays_name_the_file(self, tmp_path, key, value, match):

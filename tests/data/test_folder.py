@@ -93,6 +93,20 @@ class TestFolderPairs:
         with pytest.raises(PointCloudFormatError, match=r"meta\.json"):
             FolderPairs(tmp_path / "p")[0]
 
+    def test_meta_json_that_is_not_utf8_names_the_file(self, tmp_path):
+        make_pair(tmp_path / "d" / "p")
+        (tmp_path / "d" / "p" / "meta.json").write_bytes(b'{"scene": "caf\xe9"}')
+        with pytest.raises(PointCloudFormatError, match=r"meta\.json: not UTF-8 text \(byte 14"):
+            FolderPairs(tmp_path)[0]
+
+    @pytest.mark.parametrize("diag, problem", [([2.0, 2.0, 2.0, 1.0], "not orthonormal"),
+                                               ([1.0, 1.0, -1.0, 1.0], "reflection")])
+    def test_non_rigid_ground_truth_names_the_file(self, tmp_path, diag, problem):
+        make_pair(tmp_path / "d" / "p")
+        np.save(tmp_path / "d" / "p" / "T_gt.npy", np.diag(diag))
+        with pytest.raises(PointCloudFormatError, match=rf"T_gt\.npy.*{problem}"):
+            FolderPairs(tmp_path)[0]
+
     def test_bad_ground_truth_names_file(self, tmp_path):
         make_pair(tmp_path / "p", gt=None)
         np.savetxt(tmp_path / "p" / "T_gt.txt", np.eye(3))

@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from .._atomic import atomic_write
+from ..io import PointCloudFormatError, validate_transform
 from ..types import RegistrationPair
 
 __all__ = ["collate_pairs", "save_pair_npz", "load_pair_npz", "PairFileError"]
@@ -75,10 +77,8 @@ def save_pair_npz(pair: RegistrationPair, path: str | os.PathLike[str]) -> Path:
     }
     if pair.T_target_source is not None:
         arrays["T_target_source"] = pair.T_target_source.detach().cpu().to(torch.float64).numpy()
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
+    with atomic_write(path) as fh:
         np.savez(fh, **arrays)
-    os.replace(tmp, path)
     return path
 
 
@@ -127,13 +127,22 @@ def load_pair_npz(path: str | os.PathLike[str]) -> RegistrationPair:
                 a = data["T_target_source"]
                 if a.shape != (4, 4):
                     raise PairFileError(f"{path}: 'T_target_source' must have shape (4, 4), got {a.shape}")
+                if a.dtype.kind not in "fiu":
+                    raise PairFileError(f"{path}: 'T_target_source' must be numeric, got dtype {a.dtype}")
                 if not np.isfinite(a).all():
                     raise PairFileError(f"{path}: 'T_target_source' contains NaN or infinite values")
                 if not np.allclose(a[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
                     raise PairFileError(f"{path}: 'T_target_source' last row is {a[3].tolist()}, expected [0, 0, 0, 1]")
-                T = torch.from_numpy(np.array(a, dtype=np.float64))
+                try:
+                    # Rigid only: a scaled or reflected "ground truth" would make every RE/TE meaningless.
+                    T = torch.from_numpy(validate_transform(a, f"{path}: 'T_target_source'").copy())
+                except PointCloudFormatError as exc:
+                    raise PairFileError(str(exc)) from None
             meta: dict[str, Any] = {}
             if "meta" in data.files:
+                if data["meta"].dtype.kind != "U" or data["meta"].shape != ():
+                    raise PairFileError(f"{path}: 'meta' must be a JSON string, got a {data['meta'].dtype} array "
+                                        f"of shape {data['meta'].shape}")
                 try:
                     meta = json.loads(str(data["meta"]))
                 except json.JSONDecodeError as exc:

@@ -173,7 +173,12 @@ class FolderPairs(_PairReader):
         meta_file = folder / "meta.json"
         if meta_file.is_file():
             try:
-                extra = json.loads(meta_file.read_text())
+                extra = json.loads(meta_file.read_bytes().decode("utf-8"))
+            except UnicodeDecodeError as exc:
+                raise PointCloudFormatError(
+                    f"{meta_file}: not UTF-8 text (byte {exc.start}: {exc.object[exc.start:exc.start + 1]!r}); "
+                    "JSON files must be UTF-8"
+                ) from None
             except json.JSONDecodeError as exc:
                 raise PointCloudFormatError(f"{meta_file}: not valid JSON ({exc})") from exc
             if not isinstance(extra, dict):
