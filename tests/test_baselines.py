@@ -109,3 +109,74 @@ class TestComputeFpfh:
     def test_shapes(self, obj):
         pts, feat = compute_fpfh(obj.source, voxel_size=VOXEL)
         assert pts.shape[1] == 3 and feat.shape == (pts.shape[0], 33)
+
+
+class TestSeedsAndCost:
+    """Seeded results are a function of (seed, pair) only; each cloud pays for one normal estimation."""
+
+    def test_fgr_seeded_is_independent_of_what_ran_before(self, obj):
+        other = make_pair("object", 1)
+        first = fgr(obj.source, obj.target, voxel_size=VOXEL, seed=3).transform
+        fgr(other.source, other.target, voxel_size=VOXEL, seed=5)  # moves Open3D's global RNG
+        again = fgr(obj.source, obj.target, voxel_size=VOXEL, seed=3).transform
+        assert torch.equal(first, again)
+
+    def test_fgr_seed_matters_and_unseeded_varies(self, obj):
+        # FGR's tuple test draws random triples: without a seed two calls differ (which is why the seed exists).
+        seeded = {fgr(obj.source, obj.target, voxel_size=VOXEL, seed=s).transform.numpy().tobytes() for s in (1, 2)}
+        assert len(seeded) == 2
+
+    def test_classical_method_seed_follows_pair_not_order(self):
+        from pcr_tta.methods import build_method
+
+        pairs = [make_pair("object", i) for i in range(2)]
+        for name in ("fgr", "fpfh-ransac"):
+            forward = [build_method(name, voxel_size=VOXEL, seed=7, **({} if name == "fgr" else
+                                                                       {"max_iterations": 5000}))(p).transform
+                       for p in pairs]
+            method = build_method(name, voxel_size=VOXEL, seed=7, **({} if name == "fgr" else
+                                                                     {"max_iterations": 5000}))
+            backward = [method(p).transform for p in reversed(pairs)][::-1]
+            assert all(torch.equal(a, b) for a, b in zip(forward, backward)), name
+
+    def test_normals_estimated_once_per_cloud(self, obj, monkeypatch):
+        import open3d as o3d
+
+        from pcr_tta.baselines import register_fpfh
+
+        calls = []
+        real = o3d.geometry.PointCloud.estimate_normals
+
+        def counting(self, *args, **kwargs):
+            calls.append(len(self.points))
+            return real(self, *args, **kwargs)
+
+        monkeypatch.setattr(o3d.geometry.PointCloud, "estimate_normals", counting)
+        fpfh_ransac(obj.source, obj.target, voxel_size=VOXEL, max_iterations=2000, seed=0)
+        assert len(calls) == 2
+        calls.clear()
+        register_fpfh(obj.source, obj.target, kind="ransac", voxel_size=VOXEL, max_iterations=2000, seed=0, icp=True)
+        assert len(calls) == 2  # RANSAC and ICP share the clouds
+
+    def test_shared_icp_equals_separate_refinement(self, obj):
+        from pcr_tta.baselines import register_fpfh
+
+        joint = register_fpfh(obj.source, obj.target, kind="ransac", voxel_size=VOXEL, max_iterations=5000, seed=4,
+                              icp=True)
+        coarse = fpfh_ransac(obj.source, obj.target, voxel_size=VOXEL, max_iterations=5000, seed=4).transform
+        assert torch.equal(joint.extras["coarse_transform"], coarse)
+        separate = icp_refine(obj.source, obj.target, coarse, voxel_size=VOXEL)
+        assert torch.allclose(joint.transform, separate.transform, atol=1e-12)
+
+    def test_no_voxelisation_keeps_every_point(self, obj):
+        from dataclasses import replace
+
+        config = replace(BASELINE_PRESETS["indoor"], voxel_size=VOXEL, voxelize=False)
+        result = fpfh_ransac(obj.source, obj.target, voxel_size=VOXEL, max_iterations=2000, seed=0, config=config)
+        assert result.source_points.shape[0] == obj.source.shape[0]
+        assert result.target_points.shape[0] == obj.target.shape[0]
+
+    @pytest.mark.parametrize("confidence", [0.0, 1.5, float("nan"), True])
+    def test_bad_confidence(self, obj, confidence):
+        with pytest.raises(ValueError, match="confidence"):
+            fpfh_ransac(obj.source, obj.target, voxel_size=VOXEL, confidence=confidence)

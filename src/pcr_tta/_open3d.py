@@ -25,11 +25,21 @@ def point_cloud(points: np.ndarray) -> Any:
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
 
 
-def fpfh(pcd: Any, *, normal_radius: float, feature_radius: float) -> Any:
-    """Estimate normals (hybrid search, 30 neighbours) in place and return Open3D's 33-D FPFH ``Feature`` of
-    ``pcd``; radii in metres (the usual choice is 2 and 5 voxels)."""
+def fpfh(pcd: Any, *, normal_radius: float | None, feature_radius: float) -> Any:
+    """Return Open3D's 33-D FPFH ``Feature`` of ``pcd``; radii in metres (the usual choice is 2 and 5 voxels).
+
+    With ``normal_radius`` the normals are first estimated in place (hybrid search, 30 neighbours); with
+    ``None`` the cloud's existing normals are used (callers that already estimated them, with the same radius,
+    must not pay for a second k-NN pass).
+
+    Raises:
+        ValueError: ``normal_radius`` is ``None`` and ``pcd`` has no normals.
+    """
     o3d = open3d()
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=30))
+    if normal_radius is not None:
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=30))
+    elif not pcd.has_normals():
+        raise ValueError("fpfh(normal_radius=None) needs a cloud with normals")
     return o3d.pipelines.registration.compute_fpfh_feature(
         pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=feature_radius, max_nn=100)
     )

@@ -9,9 +9,10 @@ voxel 5 cm indoor / 30 cm outdoor, normal radius ``2 * voxel`` (30 neighbours ma
 (100 neighbours max), RANSAC inlier distance ``1.5 * voxel`` indoor (FCGF's 3DMatch setting) and ``1.0 * voxel``
 outdoor (so 30 cm on KITTI, well inside the 60 cm success threshold), mutual filter off.
 
-Open3D's RANSAC draws from Open3D's *global* RNG; ``seed=...`` calls ``o3d.utility.random.seed`` (which changes
-that global state for the whole process) right before the call, so a seeded call is repeatable. With
-``seed=None`` the global RNG is left alone.
+Open3D's RANSAC and FGR (its tuple test samples correspondence triples) draw from Open3D's *global* RNG;
+``seed=...`` calls ``o3d.utility.random.seed`` (which changes that global state for the whole process) right before
+the call, so a seeded call is repeatable and independent of what ran before it in the process. With ``seed=None``
+the global RNG is left alone and results vary from call to call.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from ._checks import check_points
 from ._open3d import fpfh, open3d, point_cloud
 from .types import RegistrationResult
 
-__all__ = ["BaselineConfig", "BASELINE_PRESETS", "fpfh_ransac", "fgr", "icp_refine", "compute_fpfh"]
+__all__ = ["BaselineConfig", "BASELINE_PRESETS", "fpfh_ransac", "fgr", "icp_refine", "compute_fpfh", "register_fpfh"]
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,8 @@ class BaselineConfig:
         feature_radius_mult: FPFH radius / voxel.
         ransac_distance_mult: RANSAC (and FGR) inlier distance / voxel.
         icp_distance_mult: ICP max correspondence distance / voxel.
+        voxelize: downsample to the voxel grid first (``False``: use the clouds as given; ``voxel_size`` then only
+            sets the length scale of the radii and distances).
     """
 
     voxel_size: float
@@ -47,6 +50,7 @@ class BaselineConfig:
     feature_radius_mult: float = 5.0
     ransac_distance_mult: float = 1.5
     icp_distance_mult: float = 1.5
+    voxelize: bool = True
 
 
 BASELINE_PRESETS: dict[str, BaselineConfig] = {
@@ -72,8 +76,11 @@ def _check_voxel(voxel_size: float) -> float:
 
 
 def _cloud(points: np.ndarray, voxel_size: float, config: BaselineConfig) -> Any:
+    """Voxelised (unless ``config.voxelize`` is off) cloud with normals; the only place normals are estimated."""
     o3d = open3d()
-    pcd = point_cloud(points).voxel_down_sample(voxel_size)
+    pcd = point_cloud(points)
+    if config.voxelize:
+        pcd = pcd.voxel_down_sample(voxel_size)
     pcd.estimate_normals(
         o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius_mult * voxel_size, max_nn=30)
     )
@@ -100,11 +107,16 @@ def compute_fpfh(points: Tensor | np.ndarray, *, voxel_size: float,
 
 
 def _fpfh(pcd: Any, voxel_size: float, config: BaselineConfig) -> Any:
-    return fpfh(pcd, normal_radius=config.normal_radius_mult * voxel_size,
-                feature_radius=config.feature_radius_mult * voxel_size)
+    # The normals come from _cloud (same radius): estimating them again would only repeat the k-NN pass.
+    return fpfh(pcd, normal_radius=None, feature_radius=config.feature_radius_mult * voxel_size)
 
 
 def _prepare(source: Any, target: Any, voxel_size: float, config: BaselineConfig | None) -> tuple[Any, ...]:
+    voxel_size, config, src, tgt = _clouds(source, target, voxel_size, config)
+    return voxel_size, config, src, tgt, _fpfh(src, voxel_size, config), _fpfh(tgt, voxel_size, config)
+
+
+def _clouds(source: Any, target: Any, voxel_size: float, config: BaselineConfig | None) -> tuple[Any, ...]:
     voxel_size = _check_voxel(voxel_size)
     config = config or BaselineConfig(voxel_size=voxel_size)
     src = _cloud(_as_numpy(source, "source"), voxel_size, config)
@@ -115,7 +127,7 @@ def _prepare(source: Any, target: Any, voxel_size: float, config: BaselineConfig
                 f"{name} has {len(pcd.points)} points after {voxel_size:g} m voxelisation; need at least 3 "
                 "(is voxel_size in metres?)"
             )
-    return voxel_size, config, src, tgt, _fpfh(src, voxel_size, config), _fpfh(tgt, voxel_size, config)
+    return voxel_size, config, src, tgt
 
 
 def _result(o3d_result: Any, src: Any, tgt: Any, *, mark_inliers: bool, extras: dict[str, Any]) -> RegistrationResult:
@@ -165,16 +177,33 @@ def fpfh_ransac(
     Raises:
         ValueError: bad shapes/NaN, non-positive voxel size, too few points after voxelisation, bad iterations.
     """
+    _check_ransac(max_iterations, confidence)
+    prepared = _prepare(source, target, voxel_size, config)
+    return _ransac(prepared, max_iterations=max_iterations, confidence=confidence, seed=seed,
+                   mutual_filter=mutual_filter)
+
+
+def _check_ransac(max_iterations: Any, confidence: Any) -> None:
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) or max_iterations < 1:
         raise ValueError(f"max_iterations must be a positive integer, got {max_iterations!r}")
-    if not 0.0 < confidence <= 1.0:
+    if isinstance(confidence, bool) or not isinstance(confidence, (int, float)) or not 0.0 < confidence <= 1.0:
         raise ValueError(f"confidence must be in (0, 1], got {confidence!r}")
+
+
+def _seed_open3d(seed: int | None) -> None:
+    if seed is not None:
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**31:
+            raise ValueError(f"seed must be an integer in [0, 2**31) or None, got {seed!r}")
+        open3d().utility.random.seed(int(seed))
+
+
+def _ransac(prepared: tuple[Any, ...], *, max_iterations: int, confidence: float, seed: int | None,
+            mutual_filter: bool = False) -> RegistrationResult:
     o3d = open3d()
     reg = o3d.pipelines.registration
-    voxel_size, config, src, tgt, fs, ft = _prepare(source, target, voxel_size, config)
+    voxel_size, config, src, tgt, fs, ft = prepared
     distance = config.ransac_distance_mult * voxel_size
-    if seed is not None:
-        o3d.utility.random.seed(int(seed))
+    _seed_open3d(seed)
     out = reg.registration_ransac_based_on_feature_matching(
         src, tgt, fs, ft, mutual_filter, distance,
         reg.TransformationEstimationPointToPoint(False), 3,
@@ -182,7 +211,8 @@ def fpfh_ransac(
         reg.RANSACConvergenceCriteria(max_iterations, confidence),
     )
     return _result(out, src, tgt, mark_inliers=True,
-                   extras={"method": "fpfh-ransac", "voxel_size": voxel_size, "max_iterations": max_iterations})
+                   extras={"method": "fpfh-ransac", "voxel_size": voxel_size, "max_iterations": max_iterations,
+                           "confidence": confidence})
 
 
 def fgr(
@@ -190,6 +220,7 @@ def fgr(
     target: Tensor | np.ndarray,
     *,
     voxel_size: float,
+    seed: int | None = None,
     config: BaselineConfig | None = None,
 ) -> RegistrationResult:
     """Fast Global Registration (Zhou et al. 2016) on FPFH matches.
@@ -199,16 +230,24 @@ def fgr(
         target: ``(M, 3)`` target cloud, metres.
         voxel_size: voxel edge in metres; the FGR maximum correspondence distance is
             ``config.ransac_distance_mult * voxel_size``.
+        seed: FGR's tuple test samples random correspondence triples from Open3D's global RNG; if given,
+            ``o3d.utility.random.seed(seed)`` is called first, so the result no longer depends on what ran
+            earlier in the process. ``None`` leaves the global RNG alone (results vary between calls).
         config: radius/distance multipliers.
 
     Returns:
         :class:`RegistrationResult` with float64 ``T_target_source`` and FGR's final correspondence set (logits 0:
         FGR does not label inliers).
     """
+    return _fgr(_prepare(source, target, voxel_size, config), seed=seed)
+
+
+def _fgr(prepared: tuple[Any, ...], *, seed: int | None) -> RegistrationResult:
     o3d = open3d()
     reg = o3d.pipelines.registration
-    voxel_size, config, src, tgt, fs, ft = _prepare(source, target, voxel_size, config)
+    voxel_size, config, src, tgt, fs, ft = prepared
     option = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=config.ransac_distance_mult * voxel_size)
+    _seed_open3d(seed)
     out = reg.registration_fgr_based_on_feature_matching(src, tgt, fs, ft, option)
     return _result(out, src, tgt, mark_inliers=False, extras={"method": "fgr", "voxel_size": voxel_size})
 
@@ -243,12 +282,57 @@ def icp_refine(
         raise ValueError(f"init must be a finite (4, 4) transform, got shape {init_np.shape}")
     voxel_size = _check_voxel(voxel_size)
     config = config or BaselineConfig(voxel_size=voxel_size)
-    o3d = open3d()
-    reg = o3d.pipelines.registration
     src = _cloud(_as_numpy(source, "source"), voxel_size, config)
     tgt = _cloud(_as_numpy(target, "target"), voxel_size, config)
+    return _icp(src, tgt, init_np, voxel_size, config, point_to_plane=point_to_plane, max_iterations=max_iterations)
+
+
+def _icp(src: Any, tgt: Any, init_np: np.ndarray, voxel_size: float, config: BaselineConfig, *,
+         point_to_plane: bool = True, max_iterations: int = 50) -> RegistrationResult:
+    o3d = open3d()
+    reg = o3d.pipelines.registration
     estimation = (reg.TransformationEstimationPointToPlane() if point_to_plane
                   else reg.TransformationEstimationPointToPoint(False))
     out = reg.registration_icp(src, tgt, config.icp_distance_mult * voxel_size, init_np, estimation,
                                reg.ICPConvergenceCriteria(max_iteration=max_iterations))
     return _result(out, src, tgt, mark_inliers=True, extras={"method": "icp", "voxel_size": voxel_size})
+
+
+def register_fpfh(
+    source: Tensor | np.ndarray,
+    target: Tensor | np.ndarray,
+    *,
+    kind: str,
+    voxel_size: float,
+    config: BaselineConfig | None = None,
+    seed: int | None = None,
+    max_iterations: int = 1_000_000,
+    confidence: float = 0.999,
+    icp: bool = False,
+) -> RegistrationResult:
+    """FPFH + RANSAC (``kind="ransac"``) or FGR (``kind="fgr"``), optionally refined by point-to-plane ICP, with
+    each cloud voxelised and its normals estimated **once** for all stages (what the CLI's classical methods run).
+
+    Same arguments and results as :func:`fpfh_ransac` / :func:`fgr` / :func:`icp_refine`; with ``icp=True`` the
+    coarse transform is kept in ``extras["coarse_transform"]``. ICP runs on the same voxelised clouds, so the
+    result equals ``icp_refine(source, target, coarse, ...)`` without recomputing them.
+
+    Raises:
+        ValueError: unknown ``kind`` or any error of the functions above.
+    """
+    if kind not in ("ransac", "fgr"):
+        raise ValueError(f"kind must be 'ransac' or 'fgr', got {kind!r}")
+    if kind == "ransac":
+        _check_ransac(max_iterations, confidence)
+    prepared = _prepare(source, target, voxel_size, config)
+    if kind == "fgr":
+        result = _fgr(prepared, seed=seed)
+    else:
+        result = _ransac(prepared, max_iterations=max_iterations, confidence=confidence, seed=seed)
+    if not icp:
+        return result
+    voxel_size, config, src, tgt = prepared[:4]
+    coarse = result.transform
+    refined = _icp(src, tgt, coarse.numpy(), voxel_size, config)
+    refined.extras["coarse_transform"] = coarse
+    return refined

@@ -14,6 +14,7 @@ Note:
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from typing import Any, Callable
@@ -90,8 +91,13 @@ def build_method(
         checkpoint: weights for learned methods (a :class:`~pcr_tta.MetaAuxTrainer` checkpoint); classical
             methods reject it.
         tta: adapt per pair (learned methods only; classical ones reject ``tta=True``).
-        **options: method-specific keywords, e.g. ``voxel_size=``, ``seed=``, ``max_iterations=`` for classical
-            methods, ``steps=``, ``lr=`` for ``reference``.
+        **options: method-specific keywords. Classical methods: ``voxel_size=`` (metres; default the preset's),
+            ``seed=`` (per-pair Open3D seeds for RANSAC and FGR are derived from it and the pair name),
+            ``max_iterations=``, ``confidence=`` (RANSAC), ``ransac_distance_mult=`` (RANSAC/FGR inlier distance in
+            voxels; default the preset's), ``voxelize=False`` (no voxel grid; ``voxel_size`` still scales the
+            radii). ``reference``: ``voxel_size=`` overrides the model's own preprocessing voxel (the one it was
+            trained with, from the checkpoint), ``seed=``, and :class:`~pcr_tta.TTAWrapper` keywords (``steps=``,
+            ``lr=``...).
 
     Returns:
         A callable ``RegistrationPair -> RegistrationResult``.
@@ -112,38 +118,44 @@ class _Classical:
     """Picklable callable (so ``multiprocessing`` workers can receive it)."""
 
     def __init__(self, kind: str, preset: str, voxel_size: float | None, seed: int | None,
-                 max_iterations: int, icp: bool) -> None:
+                 max_iterations: int, icp: bool, *, confidence: float = 0.999,
+                 ransac_distance_mult: float | None = None, voxelize: bool = True) -> None:
         from .baselines import BASELINE_PRESETS, BaselineConfig
 
         base = BASELINE_PRESETS[preset]
         self.voxel_size = method_voxel_size(preset, voxel_size)
+        if ransac_distance_mult is not None and not (isinstance(ransac_distance_mult, (int, float))
+                                                     and math.isfinite(ransac_distance_mult)
+                                                     and ransac_distance_mult > 0):
+            raise ValueError(f"ransac_distance_mult must be a positive number of voxels, got {ransac_distance_mult!r}")
+        if isinstance(confidence, bool) or not isinstance(confidence, (int, float)) or not 0.0 < confidence <= 1.0:
+            raise ValueError(f"confidence must be in (0, 1], got {confidence!r}")
         self.config = BaselineConfig(
             voxel_size=self.voxel_size,
             normal_radius_mult=base.normal_radius_mult,
             feature_radius_mult=base.feature_radius_mult,
-            ransac_distance_mult=base.ransac_distance_mult,
+            ransac_distance_mult=base.ransac_distance_mult if ransac_distance_mult is None else ransac_distance_mult,
             icp_distance_mult=base.icp_distance_mult,
+            voxelize=bool(voxelize),
         )
         self.kind, self.seed, self.max_iterations, self.icp = kind, seed, max_iterations, icp
+        self.confidence = float(confidence)
+
+    def pair_seed(self, name: str) -> int | None:
+        """The Open3D seed used for pair ``name``: a function of (``seed``, ``name``) only, so results do not
+        depend on pair order, on what ran earlier in the process, or on how pairs are split over workers."""
+        if self.seed is None:
+            return None
+        return (int(self.seed) * 1_000_003 + _stable_hash(name)) % (2**31 - 1)
 
     def __call__(self, pair: RegistrationPair) -> RegistrationResult:
         from . import baselines
 
-        if self.kind == "fgr":
-            result = baselines.fgr(pair.source, pair.target, voxel_size=self.voxel_size, config=self.config)
-        else:
-            seed = self.seed
-            if seed is not None:
-                # A per-pair seed keeps results independent of pair order and of how pairs are split over workers.
-                seed = (int(seed) * 1_000_003 + _stable_hash(pair.name)) % (2**31 - 1)
-            result = baselines.fpfh_ransac(pair.source, pair.target, voxel_size=self.voxel_size,
-                                           max_iterations=self.max_iterations, seed=seed, config=self.config)
-        if self.icp:
-            coarse = result.transform
-            result = baselines.icp_refine(pair.source, pair.target, coarse, voxel_size=self.voxel_size,
-                                          config=self.config)
-            result.extras["coarse_transform"] = coarse
-        return result
+        return baselines.register_fpfh(
+            pair.source, pair.target, kind=self.kind, voxel_size=self.voxel_size, config=self.config,
+            seed=self.pair_seed(pair.name), max_iterations=self.max_iterations, confidence=self.confidence,
+            icp=self.icp,
+        )
 
 
 def _stable_hash(text: str) -> int:
@@ -154,12 +166,14 @@ def _stable_hash(text: str) -> int:
 
 def _classical_builder(kind: str, iterations: int, icp: bool) -> _Builder:
     def build(*, preset: str, checkpoint: Any, tta: bool, voxel_size: float | None = None, seed: int | None = 0,
-              max_iterations: int | None = None) -> Method:
+              max_iterations: int | None = None, confidence: float = 0.999,
+              ransac_distance_mult: float | None = None, voxelize: bool = True) -> Method:
         if checkpoint is not None:
             raise ValueError("classical methods take no checkpoint")
         if tta:
             raise ValueError("classical methods have no parameters to adapt; use tta=False")
-        return _Classical(kind, preset, voxel_size, seed, max_iterations or iterations, icp)
+        return _Classical(kind, preset, voxel_size, seed, max_iterations or iterations, icp, confidence=confidence,
+                          ransac_distance_mult=ransac_distance_mult, voxelize=voxelize)
 
     return build
 
