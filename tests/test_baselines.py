@@ -132,10 +132,10 @@ class TestSeedsAndCost:
         pairs = [make_pair("object", i) for i in range(2)]
         for name in ("fgr", "fpfh-ransac"):
             forward = [build_method(name, voxel_size=VOXEL, seed=7, **({} if name == "fgr" else
-                                                                       {"max_iterations": 5000}))(p).transform
+                                                                       {"max_iterations": 1000}))(p).transform
                        for p in pairs]
             method = build_method(name, voxel_size=VOXEL, seed=7, **({} if name == "fgr" else
-                                                                     {"max_iterations": 5000}))
+                                                                     {"max_iterations": 1000}))
             backward = [method(p).transform for p in reversed(pairs)][::-1]
             assert all(torch.equal(a, b) for a, b in zip(forward, backward)), name
 

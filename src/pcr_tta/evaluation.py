@@ -20,7 +20,11 @@ Method = Callable[[RegistrationPair], RegistrationResult]
 
 @dataclass
 class PairScore:
-    """One pair's outcome. ``rotation_error`` in degrees, ``translation_error`` in metres, ``seconds`` wall time."""
+    """One pair's outcome. ``rotation_error`` in degrees, ``translation_error`` in metres, ``seconds`` wall time.
+
+    ``error`` is empty for a scored pair; for a pair that could not be read or registered it holds the reason
+    (one line), RE/TE are NaN and ``success`` is ``False`` (a failure counts against recall).
+    """
 
     method: str
     pair: str
@@ -30,6 +34,15 @@ class PairScore:
     success: bool
     seconds: float
     extras: dict[str, Any] = field(default_factory=dict)
+    error: str = ""
+
+    @classmethod
+    def failure(cls, method: str, pair: str, reason: str, *, scene: str = "", seconds: float = math.nan,
+                extras: dict[str, Any] | None = None) -> "PairScore":
+        """The row of a pair that could not be scored: NaN errors, ``success=False``, ``error=reason``."""
+        reason = " ".join(str(reason).split()) or "unknown error"  # one line, whatever the exception said
+        return cls(method=method, pair=pair, scene=scene, rotation_error=math.nan, translation_error=math.nan,
+                   success=False, seconds=seconds, extras=dict(extras or {}), error=reason)
 
     def as_row(self) -> dict[str, Any]:
         row = asdict(self)
@@ -39,8 +52,11 @@ class PairScore:
 
 @dataclass(frozen=True)
 class Summary:
-    """Aggregate over pairs: recall over pairs and averaged over scenes; RE/TE means over *successful* pairs
-    (as DGR and PointDSC report); median seconds per pair."""
+    """Aggregate over pairs: recall over pairs and averaged over scenes; RE/TE means and medians over
+    *successful* pairs (as DGR and PointDSC report; RE in degrees, TE in metres); median seconds per pair.
+
+    ``failed`` counts pairs that could not be read or registered (included in ``pairs``, never successful).
+    """
 
     method: str
     pairs: int
@@ -49,6 +65,9 @@ class Summary:
     mean_re: float
     mean_te: float
     seconds_per_pair: float
+    median_re: float = math.nan
+    median_te: float = math.nan
+    failed: int = 0
 
 
 def score_method(
@@ -101,6 +120,7 @@ def summarize(scores: Sequence[PairScore]) -> Summary:
     if not scores:
         raise ValueError("no scores to summarise")
     ok = [s for s in scores if s.success]
+    timed = [s.seconds for s in scores if math.isfinite(s.seconds)]
     scenes: dict[str, list[bool]] = {}
     for s in scores:
         scenes.setdefault(s.scene, []).append(s.success)
@@ -111,17 +131,23 @@ def summarize(scores: Sequence[PairScore]) -> Summary:
         scene_recall=statistics.fmean(sum(v) / len(v) for v in scenes.values()),
         mean_re=statistics.fmean(s.rotation_error for s in ok) if ok else math.nan,
         mean_te=statistics.fmean(s.translation_error for s in ok) if ok else math.nan,
-        seconds_per_pair=statistics.median(s.seconds for s in scores),
+        seconds_per_pair=statistics.median(timed) if timed else math.nan,
+        median_re=statistics.median(s.rotation_error for s in ok) if ok else math.nan,
+        median_te=statistics.median(s.translation_error for s in ok) if ok else math.nan,
+        failed=sum(1 for s in scores if s.error),
     )
 
 
 def format_table(summaries: Sequence[Summary]) -> str:
-    """A fixed-width text table: method, pairs, RR (%), scene RR (%), RE (deg), TE (cm), seconds per pair."""
-    header = f"{'method':<28} {'pairs':>5} {'RR %':>6} {'sceneRR %':>9} {'RE deg':>7} {'TE cm':>7} {'s/pair':>7}"
+    """A fixed-width text table: method, pairs, failed, RR (%), scene RR (%), mean and median RE (deg) and TE (cm)
+    over successful pairs, median seconds per pair."""
+    header = (f"{'method':<28} {'pairs':>5} {'failed':>6} {'RR %':>6} {'sceneRR %':>9} {'RE deg':>7} {'RE med':>7} "
+              f"{'TE cm':>7} {'TE med':>7} {'s/pair':>7}")
     lines = [header, "-" * len(header)]
     for s in summaries:
         lines.append(
-            f"{s.method:<28} {s.pairs:>5d} {100 * s.recall:>6.1f} {100 * s.scene_recall:>9.1f} "
-            f"{s.mean_re:>7.2f} {100 * s.mean_te:>7.2f} {s.seconds_per_pair:>7.3f}"
+            f"{s.method:<28} {s.pairs:>5d} {s.failed:>6d} {100 * s.recall:>6.1f} {100 * s.scene_recall:>9.1f} "
+            f"{s.mean_re:>7.2f} {s.median_re:>7.2f} {100 * s.mean_te:>7.2f} {100 * s.median_te:>7.2f} "
+            f"{s.seconds_per_pair:>7.3f}"
         )
     return "\n".join(lines)

@@ -162,6 +162,11 @@ class FolderPairs(_PairReader):
     def __len__(self) -> int:
         return len(self.folders)
 
+    def pair_name(self, index: int) -> str:
+        """``meta["name"]`` of item ``index`` (``"<parent>/<folder>"``), known without reading any file."""
+        folder = self.folders[self._check_index(index)]
+        return f"{folder.parent.name}/{folder.name}"
+
     def __getitem__(self, index: int) -> RegistrationPair:
         folder = self.folders[self._check_index(index)]
         src_file = _find_cloud(folder, "source")
@@ -186,7 +191,7 @@ class FolderPairs(_PairReader):
         parent = folder.parent.name
         meta: dict[str, Any] = {k: v for k, v in extra.items() if k not in ("source_file", "target_file", "gt_file")}
         meta.update(
-            name=f"{parent}/{folder.name}",
+            name=self.pair_name(index),
             scene=str(extra.get("scene", parent)),
             dataset=str(extra.get("dataset", parent)),
             source_file=str(src_file),

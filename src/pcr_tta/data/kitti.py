@@ -258,6 +258,11 @@ class KITTIPairs(_PairReader):
     def __len__(self) -> int:
         return len(self.pairs)
 
+    def pair_name(self, index: int) -> str:
+        """``meta["name"]`` of item ``index`` (``"<NN>/<source>_to_<target>"``), known without reading a scan."""
+        seq, a, b = self.pairs[self._check_index(index)]
+        return f"{seq:02d}/{a:06d}_to_{b:06d}"
+
     def ground_truth(self, index: int) -> np.ndarray:
         """``(4, 4)`` float64 ``T_target_source`` of pair ``index`` from the poses (not ICP-refined)."""
         seq, a, b = self.pairs[self._check_index(index)]
@@ -293,7 +298,7 @@ class KITTIPairs(_PairReader):
             T = self._refine((seq, a, b), source, target, T)
         distance = float(np.linalg.norm(self._pose(seq, a)[:3, 3] - self._pose(seq, b)[:3, 3]))
         meta: dict[str, Any] = {
-            "name": f"{seq:02d}/{a:06d}_to_{b:06d}",
+            "name": self.pair_name(index),
             "scene": f"{seq:02d}",
             "sequence": f"{seq:02d}",
             "dataset": self.dataset_name,

@@ -290,12 +290,17 @@ class _GtLogPairs(_PairReader):
     def __len__(self) -> int:
         return len(self.pairs)
 
+    def pair_name(self, index: int) -> str:
+        """``meta["name"]`` of item ``index`` (``"<scene>/<j>_to_<i>"``), known without reading any scan."""
+        p = self.pairs[self._check_index(index)]
+        return f"{p.scene}/{p.source_index}_to_{p.target_index}"
+
     def __getitem__(self, index: int) -> RegistrationPair:
         p = self.pairs[self._check_index(index)]
         source = read_points(p.source_file, drop_nonfinite=self.drop_nonfinite, trusted=self.trusted)
         target = read_points(p.target_file, drop_nonfinite=self.drop_nonfinite, trusted=self.trusted)
         meta: dict[str, Any] = {
-            "name": f"{p.scene}/{p.source_index}_to_{p.target_index}",
+            "name": self.pair_name(index),
             "scene": p.scene,
             "dataset": self.dataset_name,
             "source_file": str(p.source_file),
