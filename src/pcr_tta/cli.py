@@ -663,9 +663,11 @@ def _cmd_eval(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     record = _load_record(out / RUN_NAME)
     _reconcile(settings, table, record, args.recompute)
     record.update({s.label: s.record for s in settings})
-    _write_record(out / RUN_NAME, record)
+    # CSV first, record second: a crash in between leaves rows without a record (refused on resume), never
+    # rows of the old options under the new record.
     if table.rows or csv_path.exists():
-        _write_csv(csv_path, table.rows.values())  # the torn lines are gone before anything new is appended
+        _write_csv(csv_path, table.rows.values())  # torn lines and --recompute'd rows are gone from here on
+    _write_record(out / RUN_NAME, record)
     if any(not is_classical(s.method) for s in settings):
         _set_threads(args.threads)
     scores: dict[str, list[PairScore]] = {}
