@@ -397,3 +397,45 @@ class TestHostileFiles:
             write_points(path, _cloud(7, seed=1))
         assert path.read_bytes() == before
         assert [p.name for p in tmp_path.iterdir()] == ["c.npy"]
+
+
+class TestPlyWithLists:
+    """List properties (faces before the vertices, per-vertex lists) are walked here, with every byte counted."""
+
+    @staticmethod
+    def _ply(pts: np.ndarray, *, faces_first: bool, vertex_list: bool) -> bytes:
+        header = "ply\nformat binary_little_endian 1.0\n"
+        face = "element face 2\nproperty list uchar int vertex_indices\n"
+        vertex = (f"element vertex {len(pts)}\nproperty float x\n"
+                  + ("property list uchar float extra\n" if vertex_list else "")
+                  + "property float y\nproperty float z\n")
+        header += (face + vertex if faces_first else vertex + face) + "end_header\n"
+        faces = struct.pack("<B3i", 3, 0, 1, 2) + struct.pack("<B4i", 4, 0, 1, 2, 0)
+        body = b""
+        for k, (x, y, z) in enumerate(pts):
+            body += struct.pack("<f", x)
+            if vertex_list:
+                body += struct.pack("<B", k % 3) + struct.pack(f"<{k % 3}f", *([9.0] * (k % 3)))
+            body += struct.pack("<2f", y, z)
+        return header.encode() + (faces + body if faces_first else body + faces)
+
+    @pytest.mark.parametrize("faces_first, vertex_list", [(True, False), (False, True), (True, True)])
+    def test_reads_exact_points(self, tmp_path, faces_first, vertex_list):
+        pts = _cloud(7)
+        (tmp_path / "m.ply").write_bytes(self._ply(pts, faces_first=faces_first, vertex_list=vertex_list))
+        np.testing.assert_array_equal(read_points(tmp_path / "m.ply").numpy(), pts)
+
+    def test_truncated_file_is_not_padded_with_zeros(self, tmp_path):
+        raw = self._ply(_cloud(7), faces_first=True, vertex_list=True)
+        (tmp_path / "cut.ply").write_bytes(raw[:-5])
+        with pytest.raises(PointCloudFormatError, match=r"cut\.ply.*truncated binary PLY.*vertex 6"):
+            read_points(tmp_path / "cut.ply")
+
+    def test_ascii_vertex_with_list(self, tmp_path):
+        text = ("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty list uchar float w\n"
+                "property float y\nproperty float z\nend_header\n1 2 7 7 2 3\n4 0 5 6\n")
+        (tmp_path / "a.ply").write_text(text)
+        np.testing.assert_array_equal(read_points(tmp_path / "a.ply").numpy(), [[1, 2, 3], [4, 5, 6]])
+        (tmp_path / "b.ply").write_text(text.replace("4 0 5 6", "4 1 5 6"))
+        with pytest.raises(PointCloudFormatError, match=r"b\.ply: corrupt ASCII PLY vertex 1"):
+            read_points(tmp_path / "b.ply")

@@ -213,6 +213,7 @@ class _PlyElement:
         self.name = name
         self.count = count
         self.props: list[tuple[str, str | None]] = []  # (name, numpy type) — None type for list properties
+        self.lists: dict[str, tuple[str, str]] = {}  # list property name -> (count type, item type)
 
     @property
     def has_lists(self) -> bool:
@@ -251,7 +252,10 @@ def _parse_ply_header(path: Path, raw: bytes) -> tuple[str, list[_PlyElement], i
             if not elements:
                 raise _fail(path, "PLY property declared before any element")
             if len(tokens) >= 5 and tokens[1] == "list":
+                if tokens[2] not in _PLY_TYPES or tokens[3] not in _PLY_TYPES:
+                    raise _fail(path, f"unsupported PLY property line {line.strip()!r}")
                 elements[-1].props.append((tokens[4], None))
+                elements[-1].lists[tokens[4]] = (_PLY_TYPES[tokens[2]], _PLY_TYPES[tokens[3]])
             elif len(tokens) >= 3 and tokens[1] in _PLY_TYPES:
                 elements[-1].props.append((tokens[2], _PLY_TYPES[tokens[1]]))
             else:
@@ -275,11 +279,12 @@ def _read_ply(path: Path) -> np.ndarray:
         raise _fail(path, f"PLY vertex element lacks properties {missing} (has {prop_names})")
     if vertex.count == 0:
         raise _fail(path, "contains no points (PLY header declares 0 vertices)")
-    if vertex.has_lists or any(e.has_lists for e in elements[:k]):
-        return _read_ply_open3d(path, vertex.count)
     if fmt == "ascii":
         return _read_ply_ascii(path, raw[offset:], elements[:k], vertex)
     order = "<" if fmt == "binary_little_endian" else ">"
+    if vertex.has_lists or any(e.has_lists for e in elements[:k]):
+        # Open3D reads these, but on a truncated file it pads the header's count with zeros: walk them here.
+        return _read_ply_binary_lists(path, raw, offset, elements[: k + 1], order)
     skip = sum(e.count * np.dtype([(n, order + t) for n, t in e.props]).itemsize for e in elements[:k])
     dtype = np.dtype([(n, order + t) for n, t in vertex.props])
     need = vertex.count * dtype.itemsize
@@ -306,6 +311,8 @@ def _read_ply_ascii(path: Path, body: bytes, before: list[_PlyElement], vertex: 
         # "0.25" cut to "0.2" still parses: a last vertex line without its newline is the only trace of the cut.
         raise _fail(path, "truncated ASCII PLY: the file ends in the middle of its last vertex line "
                           "(no final newline)")
+    if vertex.has_lists:
+        return _ascii_rows_with_lists(path, rows, vertex)
     try:
         data = np.loadtxt(_io.StringIO("\n".join(rows)), dtype=np.float64, ndmin=2)
     except ValueError as exc:
@@ -316,14 +323,64 @@ def _read_ply_ascii(path: Path, body: bytes, before: list[_PlyElement], vertex: 
     return data[:, cols]
 
 
-def _read_ply_open3d(path: Path, declared: int) -> np.ndarray:
-    import open3d as o3d
+def _ascii_rows_with_lists(path: Path, rows: list[str], vertex: _PlyElement) -> np.ndarray:
+    out = np.empty((len(rows), 3), dtype=np.float64)
+    for r, line in enumerate(rows):
+        tokens, pos, xyz = line.split(), 0, {}
+        try:
+            for name, kind in vertex.props:
+                if kind is None:
+                    pos += 1 + int(tokens[pos])
+                else:
+                    xyz[name] = float(tokens[pos])
+                    pos += 1
+        except (IndexError, ValueError):
+            raise _fail(path, f"corrupt ASCII PLY vertex {r}: {line.strip()[:60]!r} does not match the header") from None
+        if pos != len(tokens):
+            raise _fail(path, f"corrupt ASCII PLY vertex {r}: {len(tokens)} values, the header implies {pos}")
+        out[r] = (xyz["x"], xyz["y"], xyz["z"])
+    return out
 
-    cloud = o3d.io.read_point_cloud(str(path), format="ply")
-    pts = np.asarray(cloud.points)
-    if pts.shape[0] != declared:
-        raise _fail(path, f"PLY header declares {declared} vertices but Open3D read {pts.shape[0]} (corrupt file?)")
-    return pts
+
+def _read_ply_binary_lists(path: Path, raw: bytes, offset: int, elements: list[_PlyElement], order: str) -> np.ndarray:
+    """Walk binary PLY rows with list properties up to and including the vertices, checking every byte count."""
+    pos = offset
+    vertex = elements[-1]
+
+    def take(code: str, what: str) -> float:
+        nonlocal pos
+        size = np.dtype(code).itemsize
+        if pos + size > len(raw):
+            raise _fail(path, f"truncated binary PLY: the file ends inside {what}")
+        value = np.frombuffer(raw, dtype=order + code, count=1, offset=pos)[0]
+        pos += size
+        return value
+
+    for e in elements:
+        if not e.has_lists and e is not vertex:
+            size = e.count * np.dtype([(n, order + t) for n, t in e.props]).itemsize
+            if pos + size > len(raw):
+                raise _fail(path, f"truncated binary PLY: the file ends inside element {e.name!r}")
+            pos += size
+            continue
+        out = np.empty((e.count, 3), dtype=np.float64) if e is vertex else None
+        for r in range(e.count):
+            for name, kind in e.props:
+                if kind is None:
+                    count_code, item_code = e.lists[name]
+                    n = int(take(count_code, f"{e.name} {r}"))
+                    if n < 0:
+                        raise _fail(path, f"PLY {e.name} {r}: negative list length {n}")
+                    pos += n * np.dtype(item_code).itemsize
+                    if pos > len(raw):
+                        raise _fail(path, f"truncated binary PLY: the file ends inside {e.name} {r}")
+                else:
+                    value = take(kind, f"{e.name} {r}")
+                    if out is not None and name in ("x", "y", "z"):
+                        out[r, "xyz".index(name)] = value
+        if out is not None:
+            return out
+    raise AssertionError("unreachable: the vertex element is the last one walked")
 
 
 _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",

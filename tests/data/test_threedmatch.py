@@ -106,6 +106,17 @@ class TestReadGtLog:
         with pytest.raises(PointCloudFormatError, match=r"gt\.log:3"):
             read_gt_log(tmp_path / "gt.log")
 
+    @pytest.mark.parametrize("text, match", [
+        ("", "empty file"),
+        ("-1 1 3\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n", r"gt\.log:1: fragment indices must be >= 0"),
+        ("0 1 0\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n", "n_fragments >= 1"),
+        ("0 1 3\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n\x00\x00\x00\n", "not a multiple of 5"),
+    ])
+    def test_malformed_logs_name_the_problem(self, tmp_path, text, match):
+        (tmp_path / "gt.log").write_text(text)
+        with pytest.raises(PointCloudFormatError, match=match):
+            read_gt_log(tmp_path / "gt.log")
+
     def test_non_rigid_matrix(self, tmp_path):
         _write_log(tmp_path / "gt.log", [(0, 1, np.diag([2.0, 1.0, 1.0, 1.0]))])
         with pytest.raises(PointCloudFormatError, match=r"gt\.log \(record '0 1'\).*orthonormal"):

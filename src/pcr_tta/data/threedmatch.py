@@ -82,6 +82,8 @@ def _read_records(path: PathLike, rows: int, cols: int) -> list[tuple[int, int, 
             f"{p}: {len(lines)} non-empty lines is not a multiple of {rows + 1} "
             f"(each record is an 'i j n' line and {rows} rows of {cols} numbers; truncated?)"
         )
+    if not lines:
+        raise PointCloudFormatError(f"{p}: empty file (no records)")
     out = []
     for r in range(0, len(lines), rows + 1):
         lineno, head = lines[r]
@@ -89,6 +91,9 @@ def _read_records(path: PathLike, rows: int, cols: int) -> list[tuple[int, int, 
             i, j, n = (int(v) for v in head)
         except ValueError:
             raise PointCloudFormatError(f"{p}:{lineno}: expected 'i j n_fragments', got {' '.join(head)!r}") from None
+        if min(i, j) < 0 or n < 1:
+            raise PointCloudFormatError(f"{p}:{lineno}: fragment indices must be >= 0 and n_fragments >= 1, "
+                                        f"got '{i} {j} {n}'")
         block = lines[r + 1 : r + 1 + rows]
         if any(len(tokens) != cols for _, tokens in block):
             bad = next(ln for ln, tokens in block if len(tokens) != cols)
