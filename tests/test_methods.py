@@ -96,3 +96,24 @@ class TestBuildMethod:
         torch.save({"something": 1}, path)
         with pytest.raises(ValueError, match="wrapper"):
             build_method("reference", checkpoint=path)
+
+
+class TestClassicalProtocolOptions:
+    def test_confidence_distance_and_voxelisation_reach_the_config(self):
+        fn = build_method("fpfh-ransac", voxel_size=0.01, confidence=0.9, ransac_distance_mult=2.5, voxelize=False)
+        assert fn.confidence == 0.9
+        assert fn.config.ransac_distance_mult == 2.5 and fn.config.voxelize is False
+        assert build_method("fpfh-ransac", preset="outdoor").config.ransac_distance_mult == 1.0
+
+    @pytest.mark.parametrize("kwargs, match", [({"confidence": 0.0}, "confidence"),
+                                               ({"ransac_distance_mult": -1.0}, "ransac_distance_mult"),
+                                               ({"ransac_distance_mult": float("nan")}, "ransac_distance_mult")])
+    def test_bad_options_are_named(self, kwargs, match):
+        with pytest.raises(ValueError, match=match):
+            build_method("fgr", **kwargs)
+
+    def test_per_pair_seed_depends_on_seed_and_name_only(self):
+        a, b = build_method("fgr", seed=3), build_method("fgr", seed=3)
+        assert a.pair_seed("x/1") == b.pair_seed("x/1") != a.pair_seed("x/2")
+        assert build_method("fgr", seed=4).pair_seed("x/1") != a.pair_seed("x/1")
+        assert build_method("fgr", seed=None).pair_seed("x/1") is None

@@ -156,3 +156,12 @@ class TestFolderPairs:
             assert aligned < ratio * median_nn(s, t, np.eye(4)), p.meta["name"]
             assert aligned < ratio * median_nn(s, t, np.linalg.inv(T)), p.meta["name"]
             assert p.meta["dataset"] == dataset and "gt_derivation" in p.meta
+
+
+def test_pair_name_is_known_without_reading(tmp_path):
+    make_pair(tmp_path / "d" / "p")
+    pairs = FolderPairs(tmp_path)
+    (tmp_path / "d" / "p" / "source.npy").write_bytes(b"garbage")  # unreadable, yet named
+    assert pairs.pair_name(0) == "d/p"
+    with pytest.raises(PointCloudFormatError, match="source.npy"):
+        pairs[0]
