@@ -361,6 +361,8 @@ def _method_options(method: str, tta: bool, args: argparse.Namespace) -> tuple[d
         if args.model_voxel_size is not None:
             options["voxel_size"] = args.model_voxel_size
         record["model_voxel_size"] = args.model_voxel_size
+        # torch's reductions are not bit-identical across thread counts: the count is part of the result.
+        record["threads"] = args.threads
         record["checkpoint"] = None if args.checkpoint is None else {
             "path": str(Path(args.checkpoint).resolve()), "sha256": _sha256(args.checkpoint)}
     return options, record
