@@ -114,6 +114,13 @@ class TestResumeThroughDamagedCsv:
             cli.read_scores(path)
         assert len(cli.read_scores(path, on_error="skip")) == 2
 
+    def test_multi_line_text_is_written_as_one_line(self, tmp_path):
+        path = tmp_path / "scores.csv"
+        row = PairScore("m", "p", "s", 1.0, 0.1, True, 0.5, extras={"tta_accepted": False, "tta_fallback": "a\nb, c"})
+        cli._write_csv(path, [row])
+        assert len(path.read_text().splitlines()) == 2
+        assert cli.read_scores(path)[0].extras["tta_fallback"] == "a b, c"
+
     def test_foreign_csv_is_never_overwritten(self, tmp_path, capsys):
         out = tmp_path / "o"
         out.mkdir()

@@ -271,7 +271,8 @@ def _write_csv(path: Path, scores: Iterable[PairScore]) -> None:
         writer = csv.DictWriter(fh, fieldnames=CSV_FIELDS, extrasaction="ignore")
         writer.writeheader()
         for score in scores:
-            writer.writerow(score.as_row())
+            # One physical line per row: resume treats every line on its own (a torn row must stay detectable).
+            writer.writerow({k: " ".join(v.split()) if isinstance(v, str) else v for k, v in score.as_row().items()})
 
 
 class _Table:
