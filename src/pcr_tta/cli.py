@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import csv
 import hashlib
-import io
 import json
 import math
 import multiprocessing
@@ -393,9 +392,11 @@ class _Runner:
         self.methods: dict[str, Any] = {}
 
     def method(self, preset: str) -> Any:
-        if preset not in self.methods:
-            self.methods[preset] = _build(self.setting, preset)
-        return self.methods[preset]
+        # The preset only sets classical voxel sizes; one learned model serves every preset.
+        key = preset if is_classical(self.setting.method) else "learned"
+        if key not in self.methods:
+            self.methods[key] = _build(self.setting, preset)
+        return self.methods[key]
 
     def score(self, index: int) -> tuple[PairScore, tuple[str, str | None, str] | None]:
         """The pair's row, and ``(source, preset the metadata asks for, why)`` when known."""
