@@ -174,7 +174,8 @@ class TestChangedOptions:
 
 
 class TestOneLineErrors:
-    @pytest.mark.parametrize("case", ["checkpoint", "out-under-file", "empty-method", "threads", "confidence"])
+    @pytest.mark.parametrize("case", ["checkpoint", "out-under-file", "empty-method", "threads", "confidence",
+                                      "seed", "checkpoint-dir"])
     def test_bad_arguments(self, tmp_path, capsys, case):
         (tmp_path / "file").write_text("x")
         (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint")
@@ -185,10 +186,14 @@ class TestOneLineErrors:
             "empty-method": ["eval", "--method", ",", "--data", "object", "--out", str(tmp_path / "o")],
             "threads": FGR + ["--threads", "0", "--out", str(tmp_path / "o")],
             "confidence": FGR + ["--ransac-confidence", "1.5", "--out", str(tmp_path / "o")],
+            "seed": FGR + ["--seed", "-1", "--out", str(tmp_path / "o")],
+            "checkpoint-dir": ["eval", "--method", "reference", "--checkpoint", str(tmp_path), "--data", "object",
+                               "--out", str(tmp_path / "o")],
         }[case]
         match = {"checkpoint": "cannot read checkpoint", "out-under-file": "cannot create --out",
                  "empty-method": "--method names no method", "threads": "--threads must be >= 1",
-                 "confidence": "--ransac-confidence must be at most 1"}[case]
+                 "confidence": "--ransac-confidence must be at most 1", "seed": "--seed must be >= 0",
+                 "checkpoint-dir": "is not a file"}[case]
         with pytest.raises(SystemExit) as info:
             cli.main(argv)
         assert info.value.code == 2

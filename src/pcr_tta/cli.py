@@ -96,7 +96,10 @@ def _load_data(args: argparse.Namespace) -> Any:
     if args.data in DOMAINS:
         from .data.synthetic import SyntheticPairs
 
-        return SyntheticPairs(args.data, args.pairs if args.pairs is not None else 10, seed=args.seed)
+        try:
+            return SyntheticPairs(args.data, args.pairs if args.pairs is not None else 10, seed=args.seed)
+        except ValueError as exc:
+            raise CLIError(f"synthetic --data {args.data!r}: {exc}") from None
     root = Path(args.data)
     if not root.exists():
         raise CLIError(f"--data {args.data!r} is neither a synthetic domain ({', '.join(sorted(DOMAINS))}) "
@@ -615,6 +618,15 @@ def _prepare_out(out: Path) -> None:
         raise CLIError(f"--out {str(out)!r} is not writable")
 
 
+def _check_checkpoint(path: str | None) -> None:
+    if path is None:
+        return
+    if not Path(path).exists():
+        raise CLIError(f"--checkpoint {path!r} does not exist")
+    if not Path(path).is_file():
+        raise CLIError(f"--checkpoint {path!r} is not a file")
+
+
 def _set_threads(threads: int) -> None:
     import torch
 
@@ -633,8 +645,9 @@ def _cmd_eval(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     for name in ("re_max", "te_max", "ransac_distance_mult", "model_voxel_size"):
         _positive(args, name)
     _positive(args, "ransac_confidence", upper=1.0)
-    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
-        raise CLIError(f"--checkpoint {args.checkpoint!r} does not exist")
+    if args.seed < 0:
+        raise CLIError(f"--seed must be >= 0, got {args.seed}")
+    _check_checkpoint(args.checkpoint)
     labels = _labels(_methods_arg(args.method), args.tta)
     if args.model_voxel_size is not None and all(is_classical(m) for _, m, _ in labels):
         raise CLIError("--model-voxel-size applies to learned methods only (classical ones use --voxel-size)")
@@ -748,8 +761,7 @@ def _cmd_register(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
     except (OSError, ValueError) as exc:
         raise CLIError(str(exc)) from None
     label, method, tta = _labels([args.method], "on" if args.tta else "off")[0]
-    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
-        raise CLIError(f"--checkpoint {args.checkpoint!r} does not exist")
+    _check_checkpoint(args.checkpoint)
     args.no_voxelize = False
     options, _ = _method_options(method, tta, args)
     if not is_classical(method):
