@@ -116,10 +116,12 @@ class TestResumeThroughDamagedCsv:
 
     def test_multi_line_text_is_written_as_one_line(self, tmp_path):
         path = tmp_path / "scores.csv"
-        row = PairScore("m", "p", "s", 1.0, 0.1, True, 0.5, extras={"tta_accepted": False, "tta_fallback": "a\nb, c"})
+        row = PairScore("m", "p  q", "s", 1.0, 0.1, True, 0.5,
+                        extras={"tta_accepted": False, "tta_fallback": "a\nb,\u2028c"})
         cli._write_csv(path, [row])
         assert len(path.read_text().splitlines()) == 2
-        assert cli.read_scores(path)[0].extras["tta_fallback"] == "a b, c"
+        (back,) = cli.read_scores(path)
+        assert back.extras["tta_fallback"] == "a b, c" and back.pair == "p  q"
 
     def test_foreign_csv_is_never_overwritten(self, tmp_path, capsys):
         out = tmp_path / "o"

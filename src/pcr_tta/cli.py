@@ -267,6 +267,10 @@ def read_scores(path: str | os.PathLike[str], thresholds: RecallThresholds | Non
     return scores
 
 
+#: Every character ``str.splitlines`` breaks on, mapped to a space.
+_LINE_BREAKS = {ord(c): " " for c in "\n\r\v\f\x1c\x1d\x1e\x85\u2028\u2029"}
+
+
 def _write_csv(path: Path, scores: Iterable[PairScore]) -> None:
     """Rewrite the whole CSV atomically: a kill mid-write leaves the previous complete file, never a torn row."""
     with atomic_write(path, "w", newline="") as fh:
@@ -274,7 +278,8 @@ def _write_csv(path: Path, scores: Iterable[PairScore]) -> None:
         writer.writeheader()
         for score in scores:
             # One physical line per row: resume treats every line on its own (a torn row must stay detectable).
-            writer.writerow({k: " ".join(v.split()) if isinstance(v, str) else v for k, v in score.as_row().items()})
+            writer.writerow({k: v.translate(_LINE_BREAKS) if isinstance(v, str) else v
+                             for k, v in score.as_row().items()})
 
 
 class _Table:
