@@ -9,8 +9,9 @@ truncated or corrupt file, non-finite rows, empty cloud, malformed transform) ra
 a :class:`ValueError` whose message names the file and the problem. This matters because Open3D, on a truncated
 binary PLY, prints a warning and returns a cloud of the *header's* size padded with zeros; binary and ASCII PLY
 vertex data are therefore parsed here with numpy, where the byte count can be checked, and so are ASCII and binary
-PCD files (given a header-only PCD, Open3D returned the previous file's points from stale memory). Open3D is used
-only for compressed PCD data and for PLY layouts numpy cannot slice (list properties before the vertices).
+PCD files (given a header-only PCD, Open3D returned the previous file's points from stale memory). PLY elements
+with list properties are walked row by row with the same byte accounting. Open3D is used only to decompress
+``binary_compressed`` PCD data, after its sizes are checked.
 
 Supported point formats (by extension, case-insensitive):
 
