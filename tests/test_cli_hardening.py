@@ -415,3 +415,18 @@ class TestProtocolSettings:
         assert built["confidence"] == 0.9 and built["ransac_distance_mult"] == 2.0 and built["voxelize"] is False
         record = json.loads((tmp_path / "o" / "run.json").read_text())["settings"]["fpfh-ransac"]
         assert record["ransac_confidence"] == 0.9 and record["no_voxelize"] is True
+
+
+def test_kitti_download_layout_with_some_test_sequences(tmp_path, capsys, monkeypatch):
+    """The official zip unpacks into dataset/{poses,sequences}; a partial download scores what is there."""
+    monkeypatch.syspath_prepend(str(Path(__file__).parent / "data"))
+    from test_kitti import make_sequence
+
+    make_sequence(tmp_path / "kitti" / "dataset", seq=8, n_frames=24, spacing=1.0)
+    out = tmp_path / "o"
+    assert cli.main(["eval", "--method", "fgr", "--data", str(tmp_path / "kitti"), "--no-progress",
+                     "--out", str(out)]) in (0, 1)
+    err = capsys.readouterr().err
+    assert "scoring test sequence(s) 08" in err and "error:" not in err
+    got = rows(out / "scores.csv")
+    assert got and all(r["pair"].startswith("08/") and r["preset"] == "outdoor" for r in got)

@@ -119,9 +119,18 @@ def _load_data(args: argparse.Namespace) -> Any:
             from .data.threedmatch import ThreeDMatchPairs
 
             return ThreeDMatchPairs(root, **voxel)
-        from .data.kitti import KITTIPairs
+        from .data.kitti import KITTI_TEST_SEQUENCES, KITTIPairs
 
-        return KITTIPairs(root, **voxel)
+        if not (root / "poses").is_dir() and (root / "dataset" / "poses").is_dir():
+            root = root / "dataset"  # the official download unpacks into dataset/{poses,sequences}
+        present = [q for q in KITTI_TEST_SEQUENCES if (root / "sequences" / f"{q:02d}").is_dir()]
+        if not present:
+            raise FileNotFoundError(f"{root / 'sequences'} holds none of the KITTI test sequences "
+                                    f"{', '.join(f'{q:02d}' for q in KITTI_TEST_SEQUENCES)}")
+        if len(present) < len(KITTI_TEST_SEQUENCES):
+            print(f"KITTI: scoring test sequence(s) {', '.join(f'{q:02d}' for q in present)} "
+                  "(the others are absent)", file=sys.stderr)
+        return KITTIPairs(root, sequences=present, **voxel)
     except (OSError, ValueError) as exc:
         raise CLIError(f"cannot read --data {args.data!r} as {fmt!r}: {exc}") from None
 
