@@ -180,3 +180,30 @@ class TestSeedsAndCost:
     def test_bad_confidence(self, obj, confidence):
         with pytest.raises(ValueError, match="confidence"):
             fpfh_ransac(obj.source, obj.target, voxel_size=VOXEL, confidence=confidence)
+
+    @pytest.mark.parametrize("kind", ["ransac", "fgr"])
+    def test_seeded_calls_run_on_one_open3d_thread(self, obj, monkeypatch, kind):
+        # Open3D's RANSAC threads share one RNG (TBB, OMP_NUM_THREADS has no effect): with two threads a seeded
+        # 3DMatch pair gave 2 different transforms in 10 calls. Seeded calls must therefore run single-threaded.
+        import open3d as o3d
+
+        reg = o3d.pipelines.registration
+        name = ("registration_ransac_based_on_feature_matching" if kind == "ransac"
+                else "registration_fgr_based_on_feature_matching")
+        real, seen = getattr(reg, name), []
+        monkeypatch.setattr(reg, name, lambda *a: seen.append(o3d.utility.get_max_threads()) or real(*a))
+        before = o3d.utility.get_max_threads()
+        call = (lambda seed: fpfh_ransac(obj.source, obj.target, voxel_size=VOXEL, max_iterations=500, seed=seed)) \
+            if kind == "ransac" else (lambda seed: fgr(obj.source, obj.target, voxel_size=VOXEL, seed=seed))
+        call(3)
+        call(None)
+        assert seen == [1, before] and o3d.utility.get_max_threads() == before
+
+    @pytest.mark.shared_data
+    def test_seeded_ransac_is_repeatable_on_a_real_scan(self, shared_data):
+        from pcr_tta.data.folder import FolderPairs
+
+        pair = FolderPairs(shared_data / "pairs" / "3dmatch_redkitchen")[0]
+        results = {fpfh_ransac(pair.source, pair.target, voxel_size=0.05, max_iterations=50_000,
+                               seed=174693168).transform.numpy().tobytes() for _ in range(4)}
+        assert len(results) == 1

@@ -3,7 +3,8 @@ only the classical methods, the DGR safeguard and the synthetic sensors need it)
 
 from __future__ import annotations
 
-from typing import Any
+import contextlib
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -43,3 +44,24 @@ def fpfh(pcd: Any, *, normal_radius: float | None, feature_radius: float) -> Any
     return o3d.pipelines.registration.compute_fpfh_feature(
         pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=feature_radius, max_nn=100)
     )
+
+
+@contextlib.contextmanager
+def single_threaded() -> Iterator[bool]:
+    """Run the block with Open3D limited to one thread; yields whether the limit could be applied.
+
+    Open3D parallelises with TBB (``OMP_NUM_THREADS`` has no effect), and its RANSAC threads draw from one shared
+    RNG in whatever order they are scheduled: with a fixed seed, a 3DMatch pair gave two different transforms in
+    10 calls with two threads and one transform with one. Open3D versions without ``set_max_threads`` yield
+    ``False`` and run with their default threads.
+    """
+    utility = open3d().utility
+    if not hasattr(utility, "set_max_threads"):
+        yield False
+        return
+    previous = utility.get_max_threads()
+    utility.set_max_threads(1)
+    try:
+        yield True
+    finally:
+        utility.set_max_threads(previous)

@@ -11,21 +11,25 @@ outdoor (so 30 cm on KITTI, well inside the 60 cm success threshold), mutual fil
 
 Open3D's RANSAC and FGR (its tuple test samples correspondence triples) draw from Open3D's *global* RNG;
 ``seed=...`` calls ``o3d.utility.random.seed`` (which changes that global state for the whole process) right before
-the call, so a seeded call is repeatable and independent of what ran before it in the process. With ``seed=None``
-the global RNG is left alone and results vary from call to call.
+the call **and runs the call on one Open3D thread** (``o3d.utility.set_max_threads(1)``, restored afterwards):
+Open3D's RANSAC threads share the RNG, so with several threads the draws depend on scheduling and a seeded call
+still varied (2 outcomes in 10 calls on a 3DMatch pair). A seeded call is therefore repeatable and independent
+of what ran before it in the process. With ``seed=None`` the global RNG is left alone, Open3D uses all its
+threads, and results vary from call to call. Parallelise seeded runs over pairs instead (``--workers``).
 """
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from ._checks import check_points
-from ._open3d import fpfh, open3d, point_cloud
+from ._open3d import fpfh, open3d, point_cloud, single_threaded
 from .types import RegistrationResult
 
 __all__ = ["BaselineConfig", "BASELINE_PRESETS", "fpfh_ransac", "fgr", "icp_refine", "compute_fpfh", "register_fpfh"]
@@ -164,8 +168,8 @@ def fpfh_ransac(
         voxel_size: voxel edge in metres (5 cm indoor, 30 cm outdoor); radii scale with it.
         max_iterations: RANSAC iterations (1M is the common setting; "4M" variants use 4_000_000).
         confidence: early-stop confidence of Open3D's RANSAC.
-        seed: if given, ``o3d.utility.random.seed(seed)`` is called first (Open3D's global RNG!) for
-            repeatability.
+        seed: if given, ``o3d.utility.random.seed(seed)`` is called first (Open3D's global RNG!) and RANSAC runs on
+            one Open3D thread, so the result is repeatable; ``None``: all threads, results vary.
         mutual_filter: keep only mutual nearest feature matches.
         config: radius/distance multipliers (default: :class:`BaselineConfig` defaults, i.e. indoor ones).
 
@@ -197,19 +201,31 @@ def _seed_open3d(seed: int | None) -> None:
         open3d().utility.random.seed(int(seed))
 
 
+@contextlib.contextmanager
+def _repeatable(seed: int | None) -> Iterator[None]:
+    """Seed Open3D's global RNG and, for a seeded call, run Open3D single-threaded: its threads share that RNG,
+    so with several of them the draws (and the result) depend on scheduling."""
+    if seed is None:
+        yield
+        return
+    _seed_open3d(seed)
+    with single_threaded():
+        yield
+
+
 def _ransac(prepared: tuple[Any, ...], *, max_iterations: int, confidence: float, seed: int | None,
             mutual_filter: bool = False) -> RegistrationResult:
     o3d = open3d()
     reg = o3d.pipelines.registration
     voxel_size, config, src, tgt, fs, ft = prepared
     distance = config.ransac_distance_mult * voxel_size
-    _seed_open3d(seed)
-    out = reg.registration_ransac_based_on_feature_matching(
-        src, tgt, fs, ft, mutual_filter, distance,
-        reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(distance)],
-        reg.RANSACConvergenceCriteria(max_iterations, confidence),
-    )
+    with _repeatable(seed):
+        out = reg.registration_ransac_based_on_feature_matching(
+            src, tgt, fs, ft, mutual_filter, distance,
+            reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(distance)],
+            reg.RANSACConvergenceCriteria(max_iterations, confidence),
+        )
     return _result(out, src, tgt, mark_inliers=True,
                    extras={"method": "fpfh-ransac", "voxel_size": voxel_size, "max_iterations": max_iterations,
                            "confidence": confidence})
@@ -232,7 +248,8 @@ def fgr(
             ``config.ransac_distance_mult * voxel_size``.
         seed: FGR's tuple test samples random correspondence triples from Open3D's global RNG; if given,
             ``o3d.utility.random.seed(seed)`` is called first, so the result no longer depends on what ran
-            earlier in the process. ``None`` leaves the global RNG alone (results vary between calls).
+            earlier in the process; the call then runs on one Open3D thread. ``None`` leaves the global RNG alone
+            (results vary between calls).
         config: radius/distance multipliers.
 
     Returns:
@@ -247,8 +264,8 @@ def _fgr(prepared: tuple[Any, ...], *, seed: int | None) -> RegistrationResult:
     reg = o3d.pipelines.registration
     voxel_size, config, src, tgt, fs, ft = prepared
     option = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=config.ransac_distance_mult * voxel_size)
-    _seed_open3d(seed)
-    out = reg.registration_fgr_based_on_feature_matching(src, tgt, fs, ft, option)
+    with _repeatable(seed):
+        out = reg.registration_fgr_based_on_feature_matching(src, tgt, fs, ft, option)
     return _result(out, src, tgt, mark_inliers=False, extras={"method": "fgr", "voxel_size": voxel_size})
 
 
