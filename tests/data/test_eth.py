@@ -87,3 +87,10 @@ class TestETHPairs:
         f.write_bytes(f.read_bytes()[:-100])
         with pytest.raises(PointCloudFormatError, match=r"Hokuyo_1\.ply.*truncated"):
             ETHPairs(tmp_path)[0]
+
+
+def test_pair_names_match_meta_without_reading_scans(tmp_path):
+    make_eth(tmp_path)
+    ds = ETHPairs(tmp_path)
+    names = [ds.pair_name(i) for i in range(len(ds))]
+    assert names == [ds[i].meta["name"] for i in range(len(ds))]

@@ -143,7 +143,7 @@ class TestKITTIPairs:
         make_sequence(tmp_path)
         ds = KITTIPairs(tmp_path, sequences=[3], min_distance=10.0, voxel_size=None)
         p = ds[1]
-        assert p.meta["name"] == "03/000011_to_000021" and p.meta["distance"] == pytest.approx(10.0)
+        assert p.meta["name"] == "03/000011_to_000021" == ds.pair_name(1) and p.meta["distance"] == pytest.approx(10.0)
         assert p.meta["source_frame"] == 11 and p.meta["target_frame"] == 21 and p.meta["dataset"] == "KITTI"
         s, t, T = p.source.double().numpy(), p.target.double().numpy(), p.T_target_source.numpy()
         np.testing.assert_allclose(s @ T[:3, :3].T + T[:3, 3], t, atol=1e-4)
