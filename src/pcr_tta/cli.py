@@ -671,7 +671,8 @@ def _cmd_eval(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         record["data"] = _data_identity(args)
         settings.append(_Setting(label, method, tta, options, record))
     out = Path(args.out)
-    _prepare_out(out)
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"--out {str(out)!r} is a file, not a directory")
     dataset = _load_data(args)
     n = len(dataset) if args.pairs is None else min(args.pairs, len(dataset))
     if n == 0:
@@ -680,6 +681,7 @@ def _cmd_eval(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if len(set(names)) != len(names):
         dup = next(x for x in names if names.count(x) > 1)
         raise CLIError(f"two pairs of --data share the name {dup!r}; results are keyed by pair name")
+    _prepare_out(out)
     thresholds = _thresholds(args)
     csv_path = out / CSV_NAME
     previous: list[PairScore] = []
@@ -705,7 +707,7 @@ def _cmd_eval(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     sources: dict[str, dict[str, Any]] = {}
     for s in settings:
         reused = len([p for p in table.done(s.label) if p in set(names)])
-        retried = sum(1 for (m, _), r in table.rows.items() if m == s.label and r.error)
+        retried = sum(1 for (m, p), r in table.rows.items() if m == s.label and r.error and p in set(names))
         if reused or retried:
             print(f"{s.label}: {reused} pair(s) already in {csv_path}, reusing them"
                   + (f"; retrying {retried} failed pair(s)" if retried else ""), file=sys.stderr)
