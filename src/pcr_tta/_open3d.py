@@ -3,7 +3,8 @@ only the classical methods, the DGR safeguard and the synthetic sensors need it)
 
 from __future__ import annotations
 
-from typing import Any
+import contextlib
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -25,11 +26,42 @@ def point_cloud(points: np.ndarray) -> Any:
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
 
 
-def fpfh(pcd: Any, *, normal_radius: float, feature_radius: float) -> Any:
-    """Estimate normals (hybrid search, 30 neighbours) in place and return Open3D's 33-D FPFH ``Feature`` of
-    ``pcd``; radii in metres (the usual choice is 2 and 5 voxels)."""
+def fpfh(pcd: Any, *, normal_radius: float | None, feature_radius: float) -> Any:
+    """Return Open3D's 33-D FPFH ``Feature`` of ``pcd``; radii in metres (the usual choice is 2 and 5 voxels).
+
+    With ``normal_radius`` the normals are first estimated in place (hybrid search, 30 neighbours); with
+    ``None`` the cloud's existing normals are used (callers that already estimated them, with the same radius,
+    must not pay for a second k-NN pass).
+
+    Raises:
+        ValueError: ``normal_radius`` is ``None`` and ``pcd`` has no normals.
+    """
     o3d = open3d()
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=30))
+    if normal_radius is not None:
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=30))
+    elif not pcd.has_normals():
+        raise ValueError("fpfh(normal_radius=None) needs a cloud with normals")
     return o3d.pipelines.registration.compute_fpfh_feature(
         pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=feature_radius, max_nn=100)
     )
+
+
+@contextlib.contextmanager
+def single_threaded() -> Iterator[bool]:
+    """Run the block with Open3D limited to one thread; yields whether the limit could be applied.
+
+    Open3D parallelises with TBB (``OMP_NUM_THREADS`` has no effect), and its RANSAC threads draw from one shared
+    RNG in whatever order they are scheduled: with a fixed seed, a 3DMatch pair gave two different transforms in
+    10 calls with two threads and one transform with one. Open3D versions without ``set_max_threads`` yield
+    ``False`` and run with their default threads.
+    """
+    utility = open3d().utility
+    if not hasattr(utility, "set_max_threads"):
+        yield False
+        return
+    previous = utility.get_max_threads()
+    utility.set_max_threads(1)
+    try:
+        yield True
+    finally:
+        utility.set_max_threads(previous)
