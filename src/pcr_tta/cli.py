@@ -375,6 +375,12 @@ def _method_options(method: str, tta: bool, args: argparse.Namespace) -> tuple[d
             record["ransac_confidence"] = getattr(args, "ransac_confidence", None)
     else:
         options["checkpoint"] = args.checkpoint
+        fcgf = getattr(args, "fcgf_checkpoint", None)
+        if fcgf is not None:
+            if method != "dhvr":
+                raise CLIError(f"--fcgf-checkpoint is for method 'dhvr' only, not {method!r}")
+            options["fcgf_checkpoint"] = fcgf
+            record["fcgf_checkpoint"] = {"path": str(Path(fcgf).resolve()), "sha256": _sha256(fcgf)}
         if args.model_voxel_size is not None:
             options["voxel_size"] = args.model_voxel_size
         record["model_voxel_size"] = args.model_voxel_size
@@ -632,13 +638,13 @@ def _prepare_out(out: Path) -> None:
         raise CLIError(f"--out {str(out)!r} is not writable")
 
 
-def _check_checkpoint(path: str | None) -> None:
+def _check_checkpoint(path: str | None, flag: str = "--checkpoint") -> None:
     if path is None:
         return
     if not Path(path).exists():
-        raise CLIError(f"--checkpoint {path!r} does not exist")
+        raise CLIError(f"{flag} {path!r} does not exist")
     if not Path(path).is_file():
-        raise CLIError(f"--checkpoint {path!r} is not a file")
+        raise CLIError(f"{flag} {path!r} is not a file")
 
 
 def _set_threads(threads: int) -> None:
@@ -662,6 +668,7 @@ def _cmd_eval(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if args.seed < 0:
         raise CLIError(f"--seed must be >= 0, got {args.seed}")
     _check_checkpoint(args.checkpoint)
+    _check_checkpoint(getattr(args, "fcgf_checkpoint", None), "--fcgf-checkpoint")
     labels = _labels(_methods_arg(args.method), args.tta)
     if args.model_voxel_size is not None and all(is_classical(m) for _, m, _ in labels):
         raise CLIError("--model-voxel-size applies to learned methods only (classical ones use --voxel-size)")
@@ -778,6 +785,7 @@ def _cmd_register(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
         raise CLIError(str(exc)) from None
     label, method, tta = _labels([args.method], "on" if args.tta else "off")[0]
     _check_checkpoint(args.checkpoint)
+    _check_checkpoint(getattr(args, "fcgf_checkpoint", None), "--fcgf-checkpoint")
     args.no_voxelize = False
     options, _ = _method_options(method, tta, args)
     if not is_classical(method):
@@ -832,7 +840,10 @@ def _cmd_demo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
 
 
 def _add_method_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", help="MetaAuxTrainer checkpoint for learned methods")
+    p.add_argument("--checkpoint", help="weights of learned methods: a MetaAuxTrainer checkpoint (reference), an "
+                                        "official DGR checkpoint (dgr) or DHVR Lightning checkpoint (dhvr)")
+    p.add_argument("--fcgf-checkpoint", help="dhvr only: the official FCGF file DHVR runs with (its own checkpoint "
+                                             "holds only the refiner)")
     p.add_argument("--voxel-size", type=float,
                    help="CLASSICAL methods only: voxel edge in metres (default: the preset's, 5 cm indoor / 30 cm "
                         "outdoor); every radius and distance scales with it. Learned methods ignore it")

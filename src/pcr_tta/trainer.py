@@ -510,7 +510,8 @@ class MetaAuxTrainer:
         w = self.wrapper
         return {
             "steps": w.config.steps, "lr": w.config.lr, "optimizer": w.config.optimizer, "norm": w.norm,
-            "grad_clip": w.config.grad_clip, "adapt": list(w.adapt_names),
+            "grad_clip": w.config.grad_clip, "adapt": list(w.adapt_names), "resample": w.resample,
+            "aux_points": w.aux_points, "divergence_ratio": w.divergence_ratio,
         }
 
     def state_dict(self) -> dict[str, Any]:
@@ -518,7 +519,7 @@ class MetaAuxTrainer:
 
         Also records how to rebuild the wrapper for inference: ``model_config`` (the model's ``config`` dataclass,
         when it has one), ``aux_tasks`` and the ``tta`` settings (steps, lr, optimizer, norm policy, inner-loop
-        gradient clip, adapted parameter names).
+        gradient clip, adapted parameter names, resampling policy, ``aux_points``, divergence guard).
         """
         model_config = getattr(self.wrapper.model, "config", None)
         return {

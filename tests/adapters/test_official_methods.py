@@ -69,3 +69,18 @@ def test_cli_eval_with_an_official_dgr_checkpoint(tmp_path, official_dgr_file, c
                      "--out", str(out), "--no-progress"]) == 0
     summary = json.loads((out / "scores.json").read_text())["summaries"][0]
     assert summary["method"] == "dgr" and summary["pairs"] == 1  # tiny random weights: recall is not the point
+
+
+def test_cli_eval_dhvr_takes_the_fcgf_file_from_its_flag(tmp_path, official_dhvr_files, capsys):
+    ckpt, fcgf, _, _ = official_dhvr_files(tmp_path)
+    out = tmp_path / "out"
+    base = ["eval", "--checkpoint", str(ckpt), "--data", "object", "--pairs", "1", "--no-progress"]
+    assert cli.main([*base, "--method", "dhvr", "--fcgf-checkpoint", str(fcgf), "--out", str(out)]) == 0
+    summary = json.loads((out / "scores.json").read_text())["summaries"][0]
+    assert summary["method"] == "dhvr" and summary["pairs"] == 1
+    with pytest.raises(SystemExit) as exc:
+        cli.main([*base, "--method", "dgr", "--fcgf-checkpoint", str(fcgf), "--out", str(tmp_path / "o2")])
+    assert exc.value.code != 0 and "dhvr" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main([*base, "--method", "dhvr", "--fcgf-checkpoint", str(tmp_path / "missing.pth"),
+                  "--out", str(tmp_path / "o3")])

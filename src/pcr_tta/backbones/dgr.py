@@ -27,6 +27,7 @@ and ICP on, upstream's RANSAC budget).
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -36,7 +37,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .._checks import check_points, check_shape, check_transform
-from .._open3d import fpfh, open3d, point_cloud
+from .._open3d import fpfh, open3d, point_cloud, single_threaded
 from ..geometry import InsufficientPointsError, pairwise_distances, rotation_error_rad, weighted_procrustes
 from ..protocol import inlier_labels
 from ..types import RegistrationResult
@@ -161,18 +162,21 @@ def ransac_on_correspondences(
         raise InsufficientPointsError(f"RANSAC needs at least ransac_n={ransac_n} correspondences, got {corr.shape[0]}")
     o3d = open3d()
     reg = o3d.pipelines.registration
-    if seed is not None:
-        o3d.utility.random.seed(int(seed))
-    result = reg.registration_ransac_based_on_correspondence(
-        point_cloud(_as_numpy64(src_pts)),
-        point_cloud(_as_numpy64(tgt_pts)),
-        o3d.utility.Vector2iVector(np.ascontiguousarray(corr.detach().cpu().numpy().astype(np.int32))),
-        float(distance),
-        reg.TransformationEstimationPointToPoint(False),
-        int(ransac_n),
-        [],
-        reg.RANSACConvergenceCriteria(int(max_iteration), float(confidence)),
-    )
+    # Seeded: one Open3D thread, because its RANSAC threads share one RNG in scheduling order (a fixed seed gave
+    # different transforms from run to run with two threads).
+    with single_threaded() if seed is not None else contextlib.nullcontext():
+        if seed is not None:
+            o3d.utility.random.seed(int(seed))
+        result = reg.registration_ransac_based_on_correspondence(
+            point_cloud(_as_numpy64(src_pts)),
+            point_cloud(_as_numpy64(tgt_pts)),
+            o3d.utility.Vector2iVector(np.ascontiguousarray(corr.detach().cpu().numpy().astype(np.int32))),
+            float(distance),
+            reg.TransformationEstimationPointToPoint(False),
+            int(ransac_n),
+            [],
+            reg.RANSACConvergenceCriteria(int(max_iteration), float(confidence)),
+        )
     T = torch.as_tensor(np.array(result.transformation), dtype=src_pts.dtype, device=src_pts.device)
     return T, float(result.fitness)
 
