@@ -146,3 +146,12 @@ class TestHardestContrastiveLoss:
             hardest_contrastive_loss(f0, f1[:, :2], pairs)
         with pytest.raises(ValueError, match="dtype"):
             hardest_contrastive_loss(f0, f1.float(), pairs)
+
+
+def test_positive_pairs_refuses_coordinates_beyond_exact_cell_indices():
+    """Hashing 1e12 m coordinates into 5 cm cells would merge distinct cells: a named error instead."""
+    from pcr_tta.backbones.losses import positive_pairs
+
+    pts = torch.rand(10, 3) * 1e12  # finite distances, but 2e13 cells: beyond float32's exact 2^24
+    with pytest.raises(ValueError, match="voxels"):
+        positive_pairs(pts, pts, torch.eye(4, dtype=torch.float64), 0.05)

@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .._checks import check_shape, check_transform
+from .._checks import check_shape, check_transform, check_voxel_range
 from ..geometry import InsufficientPointsError, apply_transform, axis_angle_to_matrix, make_transform, weighted_procrustes
 from ..matching import match_features
 from ..types import RegistrationResult
@@ -230,6 +230,7 @@ def hough_vote(params: Tensor, r_binsize: float = 0.02, t_binsize: float = 0.02)
         raise ValueError("hough_vote needs at least one vote, got 0")
     if not bool(torch.isfinite(params).all()):
         raise ValueError("params contains NaN or infinite votes")
+    check_voxel_range(params[:, 3:].to(torch.float64), t_binsize, "translation votes")
     q = torch.floor(params.to(torch.float64) / _bin_scale(r_binsize, t_binsize, params).to(torch.float64)).long()
     lo = q.min(dim=0).values
     span = (q.max(dim=0).values - lo + 1).tolist()

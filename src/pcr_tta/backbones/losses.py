@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .._checks import check_points, check_same_device_dtype, check_shape, check_transform
+from .._checks import check_points, check_same_device_dtype, check_shape, check_transform, check_voxel_range
 from ..geometry import apply_transform
 from .sparse import kernel_offsets
 
@@ -162,6 +162,9 @@ def positive_pairs(
     src = apply_transform(T_target_source.to(device=source.device, dtype=dtype), source.to(dtype))
     tgt = target.to(device=source.device, dtype=dtype)
 
+    # Both clouds are hashed into radius-sized cells; indices beyond the dtype's exact range would merge cells.
+    check_voxel_range(tgt, radius, "target")
+    check_voxel_range(src, radius, "transformed source")
     cells = torch.floor(tgt / radius).to(torch.int64)
     lo = cells.min(dim=0).values
     hi = cells.max(dim=0).values
