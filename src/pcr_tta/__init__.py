@@ -36,7 +36,7 @@ from .trainer import MetaAuxTrainer, TrainerConfig
 from .types import GroundTruthAccessError, RegistrationPair, RegistrationResult
 from .wrapper import DEFAULT_AUX_TASKS, Adaptation, TTADiagnostics, TTAWrapper
 
-__version__ = "0.1.0.dev0"
+__version__ = "0.2.0.dev0"
 
 __all__ = [
     "Adaptation",
