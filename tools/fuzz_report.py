@@ -7,7 +7,8 @@ For each entry point (``ENTRY_POINTS`` of every ``tests/fuzz/test_fuzz_*.py``) t
 runners as the tests are used (derandomized: the counts are reproducible), but nothing fails: every outcome is
 counted as ``ok`` (sane result), ``clear`` (an expected error raised by pcr-tta with a message naming the
 problem) or ``leak`` (anything else). With ``--leaks`` the distinct leaks are listed, each with the smallest input
-that produced it (the shortest ``repr``), as a reproducer.
+that produced it (the shortest ``repr``) as a reproducer; ``--shrink`` lets hypothesis shrink each one to a minimal
+input first (slower: a few hundred extra calls per distinct leak).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from hypothesis import strategies as st  # noqa: E402
 
 from fuzz._oracle import FUZZ  # noqa: E402
 
-MODULES = ("wrapper", "trainer", "readers", "checkpoints", "cli")
+MODULES = ("wrapper", "preprocessing", "trainer", "readers", "checkpoints", "cli")
 
 
 def signature(detail: str) -> str:
@@ -61,14 +62,35 @@ def run_entry(name: str, strategies, runner, examples: int):
     return counts, leaks, time.perf_counter() - t0
 
 
+def shrink(strategies, runner, sig: str, examples: int) -> str | None:
+    """A minimal input (hypothesis-shrunk) whose leak has signature ``sig``, or ``None`` if none is found."""
+    from hypothesis import Phase, find
+    from hypothesis.errors import NoSuchExample
+
+    def same_leak(args) -> bool:
+        outcome = runner(*args)
+        return outcome.kind == "leak" and signature(outcome.detail) == sig
+
+    try:
+        args = find(st.tuples(*strategies), same_leak,
+                    settings=settings(FUZZ, max_examples=examples, phases=(Phase.generate, Phase.shrink)))
+    except NoSuchExample:
+        return None
+    return ", ".join(repr(a) for a in args)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scale", type=float, default=10.0, help="examples = scale x the CI test's max_examples")
     parser.add_argument("--only", action="append", choices=MODULES, help="fuzz only these areas (repeatable)")
     parser.add_argument("--leaks", action="store_true", help="list each distinct leak with a reproducer")
+    parser.add_argument("--shrink", action="store_true", help="shrink each reproducer to a minimal input")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     warnings.simplefilter("ignore")
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # corrupt files make Open3D chatty
     rows = []
     all_leaks = []
     for mod_name in args.only or MODULES:
@@ -77,7 +99,10 @@ def main(argv=None) -> int:
             counts, leaks, seconds = run_entry(name, strategies, runner, max(1, int(base * args.scale)))
             total = sum(counts.values())
             rows.append((name, total, counts["ok"], counts["clear"], counts["leak"], len(leaks), seconds))
-            all_leaks.extend((name, sig, text, detail) for sig, (text, detail) in leaks.items())
+            for sig, (text, detail) in leaks.items():
+                if args.shrink:
+                    text = shrink(strategies, runner, sig, max(1, int(base * args.scale))) or text
+                all_leaks.append((name, sig, text, detail))
             print(f"  {name}: {total} tried, {counts['leak']} leaks ({seconds:.0f} s)", file=sys.stderr, flush=True)
     width = max(len(r[0]) for r in rows)
     print(f"{'entry point':<{width}}  {'tried':>6}  {'ok':>6}  {'clear':>6}  {'leaks':>6}  {'kinds':>5}  {'s':>5}")

@@ -24,7 +24,7 @@ import signal
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -243,7 +243,7 @@ _LAYOUTS = ("good", "good", "good", "good", "transposed", "two_cols", "four_cols
 _DTYPES = ("float32", "float32", "float32", "float64", "float16", "bfloat16", "int64", "int32", "bool", "complex64",
            "uint8")
 _CONTAINERS = ("tensor", "tensor", "tensor", "numpy", "list", "none", "string", "meta", "sparse", "requires_grad")
-_SCALES = (1.0, 1.0, 1.0, 1e-30, 1e-9, 1e-3, 1e3, 1e6, 1e12, 1e20, 1e30, 1e38)
+_SCALES = (1.0, 1.0, 1.0, 1e3, 1e-3, 1e6, 1e-9, 1e12, 1e20, 1e-30, 1e30, 1e38)  # milder first: shrinks there
 
 
 _GOOD_CLOUD = {"n": 60, "seed": 0, "scale": 1.0, "offset": 0.0, "nan": 0, "inf": 0, "dup": False, "layout": "good",
@@ -386,11 +386,3 @@ def make_transform_value(spec: dict[str, Any]) -> Any:
     elif kind == "list":
         return T.tolist()
     return T
-
-
-def is_valid_transform_spec(spec: dict[str, Any]) -> bool:
-    return spec["kind"] in ("rigid", "identity", "float32")
-
-
-def as_list(values: Iterable[Any]) -> list[Any]:
-    return list(values)

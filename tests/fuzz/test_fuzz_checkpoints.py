@@ -9,7 +9,6 @@ raises a clear error and leaves the object it loads into untouched; see ``_oracl
 
 from __future__ import annotations
 
-import copy
 import io
 import math
 import tempfile

@@ -40,6 +40,7 @@ FORMATS = ("ply_ascii", "ply_le", "ply_be", "ply_face_first", "pcd_ascii", "pcd_
 EXT = {"ply_ascii": ".ply", "ply_le": ".ply", "ply_be": ".ply", "ply_face_first": ".ply", "pcd_ascii": ".pcd",
        "pcd_binary": ".pcd", "npy": ".npy", "npz": ".npz", "bin": ".bin"}
 SENTINEL = 777.0  # every coordinate of the decoy cloud read just before the file under test
+REFUSE = "refuse"  # expected outcome of a file that no reader may accept
 
 
 # ------------------------------------------------------------------------------------------------ writers
@@ -111,15 +112,16 @@ def _declared(spec: dict[str, Any]) -> Any:
         spec["count"], spec["count"])
 
 
-def build_file(spec: dict[str, Any]) -> tuple[bytes, str, np.ndarray | None]:
-    """``(bytes, extension, expected)``: what a successful read must return exactly, or ``None`` when any sane
-    cloud is acceptable (bytes flipped, wrong extension)."""
+def build_file(spec: dict[str, Any]) -> tuple[bytes, str, Any]:
+    """``(bytes, extension, expected)``. ``expected``: the ``(N, 3)`` array a successful read must return exactly;
+    :data:`REFUSE` (no read may succeed); ``("prefix", array)`` (the result must start with these rows); or
+    ``None`` when any sane cloud is acceptable (bytes flipped, wrong extension, unreadable garbage)."""
     fmt, n = spec["format"], spec["n"]
     pts = (good_cloud(n, spec["seed"]).numpy().astype(np.float64) - 0.2).round(6)
     ext = EXT[fmt]
     header, body = encode(fmt, pts)
     data = header + body
-    expected: np.ndarray | None = pts
+    expected: Any = pts
     c = spec["corruption"]
     if c == "truncate":
         # A truncated file may be read only if nothing but trailing whitespace (or digits that do not change a
@@ -138,32 +140,32 @@ def build_file(spec: dict[str, Any]) -> tuple[bytes, str, np.ndarray | None]:
         declared = _declared(spec)
         header, _ = encode(fmt, pts, count=declared)
         data = header + body
-        expected = pts[:declared] if isinstance(declared, int) and 0 < declared <= n else "raise"  # type: ignore
+        expected = pts[:declared] if isinstance(declared, int) and 0 < declared <= n else REFUSE
     elif c == "no_data_line" and fmt.startswith("pcd"):
         header, _ = encode(fmt, pts, data_line=False)
         data = header + body
-        expected = "raise"  # type: ignore[assignment]
+        expected = REFUSE
     elif c == "header_only" and header:
         data = header
-        expected = "raise"  # type: ignore[assignment]
+        expected = REFUSE
     elif c == "no_end_header" and fmt.startswith("ply"):
         data = data.replace(b"end_header\n", b"")
-        expected = "raise"  # type: ignore[assignment]
+        expected = REFUSE
     elif c == "append":
         data = data + spec["garbage"]
         if fmt == "bin":
-            expected = ("prefix", pts)  # type: ignore[assignment]  # a .bin has no header to check against
+            expected = ("prefix", pts)  # a .bin has no header to check appended rows against
         elif fmt in ("npy", "npz"):
             expected = None
     elif c == "garbage":
         data, expected = spec["garbage"], None
     elif c == "empty":
-        data, expected = b"", "raise"  # type: ignore[assignment]
+        data, expected = b"", REFUSE
     elif c == "nan_row":
         bad = pts.copy()
         bad[0, 1] = math.nan
         header, body = encode(fmt, bad)
-        data, expected = header + body, "raise"  # type: ignore[assignment]
+        data, expected = header + body, REFUSE
     elif c == "wrong_ext":
         ext, expected = spec["ext"], None
     return data, ext, expected
@@ -180,7 +182,7 @@ def _points_problem(result: Any, expected: Any) -> str | None:
         return "returned NaN/inf points"
     if bool((result == SENTINEL).all(dim=1).any()):
         return "returned points of the previously read file (stale memory)"
-    if isinstance(expected, str) and expected == "raise":
+    if isinstance(expected, str) and expected == REFUSE:
         return f"read {result.shape[0]} points from a file that should have been refused"
     if isinstance(expected, tuple):
         want = expected[1]

@@ -57,7 +57,7 @@ wrapper_kwargs = st.fixed_dictionaries(
     {},
     optional={
         "aux_tasks": st.sampled_from(TASK_CHOICES),
-        "steps": st.one_of(st.integers(-2, 3), st.sampled_from([2.5, "5", None, True, NAN, 1.0, 10**20])),
+        "steps": st.one_of(st.integers(-2, 3), st.sampled_from([2.5, "5", None, True, NAN, 1.0, -0.0])),
         "lr": st.sampled_from([1e-3, 0.0, -1e-3, NAN, math.inf, None, "0.1", 1e6, True, 2.5e-5]),
         "optimizer": st.sampled_from(["sgd", "adam", "SGD", "rmsprop", None, 1]),
         "adapt": st.sampled_from(["shared", "primary", "auxiliary", "all", ("shared", "primary"), "model.encoder.*",
@@ -200,10 +200,12 @@ def test_construction_validates_arguments(model_choice, kwargs):
 
 
 # ------------------------------------------------------------------------------------------------ calls
-@lru_cache(maxsize=1)
-def _shared_wrapper() -> tuple[TTAWrapper, dict[str, torch.Tensor]]:
-    w = seeded(lambda: TTAWrapper(tiny_model(max_points=60), aux_tasks=["reconstruction", "correspondence"],
-                                  steps=1, lr=1e-3))
+@lru_cache(maxsize=2)
+def _shared_wrapper(voxel: bool = False) -> tuple[TTAWrapper, dict[str, torch.Tensor]]:
+    """One wrapper per process (calls never modify it: checked after every call); ``voxel``: the model voxelises
+    clouds at 5 cm in ``preprocess``, so a cloud can drop below 3 points *after* the input checks."""
+    model = tiny_model(max_points=60, voxel_size=0.05 if voxel else None)
+    w = seeded(lambda: TTAWrapper(model, aux_tasks=["reconstruction", "correspondence"], steps=1, lr=1e-3))
     return w, snapshot(w)
 
 
@@ -239,8 +241,8 @@ def _after_call(w: TTAWrapper, snap: dict[str, torch.Tensor]) -> str | None:
     return f"gradients left on {leaked[:3]}" if leaked else None
 
 
-def run_forward(src_spec: dict[str, Any], tgt_spec: Any, gen: str) -> Outcome:
-    w, snap = _shared_wrapper()
+def run_forward(src_spec: dict[str, Any], tgt_spec: Any, gen: str, voxel: bool = False) -> Outcome:
+    w, snap = _shared_wrapper(voxel)
     src, tgt = _inputs(src_spec, tgt_spec)
     generator = _generator(gen)
 
@@ -270,8 +272,8 @@ def _adaptation_problem(w: TTAWrapper, adaptation: Any) -> str | None:
     return None
 
 
-def run_adapt(src_spec: dict[str, Any], tgt_spec: Any, gen: str) -> Outcome:
-    w, snap = _shared_wrapper()
+def run_adapt(src_spec: dict[str, Any], tgt_spec: Any, gen: str, voxel: bool = False) -> Outcome:
+    w, snap = _shared_wrapper(voxel)
     src, tgt = _inputs(src_spec, tgt_spec)
     generator = _generator(gen)
 
@@ -303,8 +305,8 @@ def _params(choice: str, w: TTAWrapper) -> Any:
     }[choice]
 
 
-def run_register(src_spec: dict[str, Any], tgt_spec: Any, params_choice: str) -> Outcome:
-    w, snap = _shared_wrapper()
+def run_register(src_spec: dict[str, Any], tgt_spec: Any, params_choice: str, voxel: bool = False) -> Outcome:
+    w, snap = _shared_wrapper(voxel)
     src, tgt = _inputs(src_spec, tgt_spec)
     params = _params(params_choice, w)
     names = set(n for n, _ in w.named_parameters()) | set(n for n, _ in w.named_buffers())
@@ -320,27 +322,28 @@ def run_register(src_spec: dict[str, Any], tgt_spec: Any, params_choice: str) ->
 
 
 @settings(FUZZ, max_examples=80)
-@given(cloud_specs(), target_specs, generators)
-def test_forward_any_clouds(src_spec, tgt_spec, gen):
-    check(run_forward(src_spec, tgt_spec, gen))
+@given(cloud_specs(), target_specs, generators, st.booleans())
+def test_forward_any_clouds(src_spec, tgt_spec, gen, voxel):
+    check(run_forward(src_spec, tgt_spec, gen, voxel))
 
 
 @settings(FUZZ, max_examples=50)
-@given(cloud_specs(), target_specs, generators)
-def test_adapt_any_clouds(src_spec, tgt_spec, gen):
-    check(run_adapt(src_spec, tgt_spec, gen))
+@given(cloud_specs(), target_specs, generators, st.booleans())
+def test_adapt_any_clouds(src_spec, tgt_spec, gen, voxel):
+    check(run_adapt(src_spec, tgt_spec, gen, voxel))
 
 
 @settings(FUZZ, max_examples=60)
-@given(cloud_specs(), target_specs, st.sampled_from(PARAM_CHOICES))
-def test_register_any_clouds_and_params(src_spec, tgt_spec, params_choice):
-    check(run_register(src_spec, tgt_spec, params_choice))
+@given(cloud_specs(), target_specs, st.sampled_from(PARAM_CHOICES), st.booleans())
+def test_register_any_clouds_and_params(src_spec, tgt_spec, params_choice, voxel):
+    check(run_register(src_spec, tgt_spec, params_choice, voxel))
 
 
 #: Entry points for ``tools/fuzz_report.py``: name -> (strategies of the positional arguments, runner).
 ENTRY_POINTS = {
     "TTAWrapper(...) construction": ((model_choices, wrapper_kwargs), run_construction, 60),
-    "wrapper(src, tgt)": ((cloud_specs(), target_specs, generators), run_forward, 80),
-    "wrapper.adapt": ((cloud_specs(), target_specs, generators), run_adapt, 50),
-    "wrapper.register": ((cloud_specs(), target_specs, st.sampled_from(PARAM_CHOICES)), run_register, 60),
+    "wrapper(src, tgt)": ((cloud_specs(), target_specs, generators, st.booleans()), run_forward, 80),
+    "wrapper.adapt": ((cloud_specs(), target_specs, generators, st.booleans()), run_adapt, 50),
+    "wrapper.register": ((cloud_specs(), target_specs, st.sampled_from(PARAM_CHOICES), st.booleans()), run_register,
+                         60),
 }
