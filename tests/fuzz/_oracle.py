@@ -4,12 +4,15 @@ The contract every public entry point must keep (issue 10, "Bad input"): for any
 
 * succeeds with a sane result (a finite 4x4 rigid transform, the documented shapes and dtypes, no NaN), or
 * raises a *clear* error: an exception of an expected type (``ValueError``, ``TypeError``, ``FileNotFoundError``,
-  or one of the library's own error classes) raised *by the library* (the innermost traceback frame is pcr-tta
-  code, so the library detected the problem itself), with a non-empty message that names the problem;
+  or one of the library's own error classes) raised *by the library*: the innermost traceback frame is pcr-tta
+  code and its statement is a ``raise`` (so the library detected the problem itself, rather than a torch/numpy
+  C function called from library code failing with its own wording), with a non-empty message that names the
+  problem (for a bare ``ValueError``/``TypeError``: the argument, the file, or the offending value);
 
 anything else is a **leak**: an ``IndexError`` / ``RuntimeError`` / ``KeyError`` / ``AttributeError`` (or even a
 ``ValueError``) thrown from deep inside torch, numpy, open3d or the standard library, a hang, or a result that looks
-fine but is not (NaN entries, a non-rigid transform, points that were never in the file...).
+fine but is not (NaN entries, a non-rigid transform, points that were never in the file, an invalid argument
+accepted silently...). Where the input is known to be valid (an intact file), any error is a leak too.
 
 The same strategies and runners drive ``tests/fuzz/test_fuzz_*.py`` (few examples, CI) and ``tools/fuzz_report.py``
 (many examples, counts per entry point).
@@ -18,8 +21,10 @@ The same strategies and runners drive ``tests/fuzz/test_fuzz_*.py`` (few example
 from __future__ import annotations
 
 import contextlib
+import linecache
 import math
 import os
+import re
 import signal
 import traceback
 from dataclasses import dataclass
@@ -95,6 +100,22 @@ def _innermost_frame(exc: BaseException) -> traceback.FrameSummary | None:
     return frames[-1] if frames else None
 
 
+#: Python's own argument-binding errors name the argument: ``f() got an unexpected keyword argument 'x'``.
+_BINDING_ERROR = re.compile(r"unexpected keyword argument|missing \d+ required|takes \d+ positional|"
+                            r"got multiple values for argument|positional argument")
+
+
+def _raised_deliberately(exc: BaseException, frame: traceback.FrameSummary | None) -> bool:
+    """Whether the innermost frame's statement is a ``raise`` (or the error is an argument-binding one)."""
+    if frame is None:
+        return False
+    if isinstance(exc, TypeError) and _BINDING_ERROR.search(str(exc)):
+        return True
+    last = getattr(frame, "end_lineno", None) or frame.lineno
+    text = " ".join(linecache.getline(frame.filename, n) for n in range(frame.lineno, last + 1))
+    return re.search(r"\braise\b", text) is not None
+
+
 def _is_library_type(exc: BaseException) -> bool:
     return any(getattr(t, "__module__", "").startswith("pcr_tta") for t in type(exc).__mro__)
 
@@ -117,6 +138,12 @@ def clear_error_problem(exc: BaseException, mention: Sequence[str] = ()) -> str 
     if not (where.startswith(LIBRARY_DIRS) or where.startswith(SUITE_DIR)):
         origin = frame.filename if frame is not None else "?"
         return f"{name} raised inside {_shorten_path(origin)}:{frame.lineno if frame else '?'}, not by pcr-tta: {_short(exc)}"
+    if where.startswith(SUITE_DIR) and not (isinstance(exc, TypeError) and _BINDING_ERROR.search(str(exc))):
+        return f"{name} raised by the fuzz suite itself (a bug in the test, not a verdict): {_short(exc)}"
+    if where.startswith(LIBRARY_DIRS) and not _raised_deliberately(exc, frame):
+        # The innermost Python frame is library code, but the statement there is no ``raise``: a C function
+        # (torch.randn, int(), len()...) failed on the bad value, with its own wording.
+        return f"{name} from a torch/Python builtin called at {Path(frame.filename).name}:{frame.lineno}: {_short(exc)}"
     message = str(exc).strip()
     if not message:
         return f"{name} with an empty message"

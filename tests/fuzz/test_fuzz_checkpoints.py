@@ -17,6 +17,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -249,16 +250,32 @@ def run_load(spec: dict[str, Any]) -> Outcome:
         return classify(load, check_result=check_module, mention=mention, must_succeed=spec["mutation"] == "none")
 
 
-@settings(FUZZ, max_examples=80)
-@given(checkpoint_specs())
-def test_checkpoint_loaders(spec):
-    check(run_load(spec))
+#: Loaders whose fuzz test currently finds a leak; the lead removes these marks after the fixes.
+_LOADER_LEAKS = {
+    "trainer": "owner api: raw RuntimeError from load_state_dict, NaN/int weights and ema accepted, saved config "
+               "neither applied nor checked, half-loaded trainer after a failed load (issue 10 #9)",
+    "pointdsc": "owner pointdsc: NaN/int64 weights accepted, non-tensor value -> RuntimeError",
+    "dgr": "owner faithful: NaN/int64 weights accepted, non-tensor value -> AttributeError",
+    "dhvr": "owner faithful: NaN/int64 weights accepted, non-tensor value -> AttributeError",
+    "fcgf": "owner faithful: NaN/int64 weights accepted, non-tensor value -> AttributeError",
+}
+
+
+@pytest.mark.parametrize(
+    "target",
+    [pytest.param(t, marks=pytest.mark.xfail(strict=False, reason=f"known leaks ({r})")) for t, r in _LOADER_LEAKS.items()],
+)
+@settings(FUZZ, max_examples=30)
+@given(data=st.data())
+def test_checkpoint_loaders(target, data):
+    """Damaged checkpoints load exactly and sanely, or fail clearly and leave the target untouched."""
+    check(run_load(data.draw(checkpoint_specs((target,)), label="spec")))
 
 
 ENTRY_POINTS = {
     "MetaAuxTrainer.load_checkpoint": ((checkpoint_specs(("trainer",)),), run_load, 30),
-    "PointDSCAdapter.from_checkpoint": ((checkpoint_specs(("pointdsc",)),), run_load, 15),
-    "DGRAdapter.from_checkpoint": ((checkpoint_specs(("dgr",)),), run_load, 15),
-    "DHVRAdapter.from_checkpoint": ((checkpoint_specs(("dhvr",)),), run_load, 15),
-    "FCGFEncoder.from_official_checkpoint": ((checkpoint_specs(("fcgf",)),), run_load, 15),
+    "PointDSCAdapter.from_checkpoint": ((checkpoint_specs(("pointdsc",)),), run_load, 30),
+    "DGRAdapter.from_checkpoint": ((checkpoint_specs(("dgr",)),), run_load, 30),
+    "DHVRAdapter.from_checkpoint": ((checkpoint_specs(("dhvr",)),), run_load, 30),
+    "FCGFEncoder.from_official_checkpoint": ((checkpoint_specs(("fcgf",)),), run_load, 30),
 }

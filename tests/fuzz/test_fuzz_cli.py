@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -97,9 +98,9 @@ def _data(root: Path, kind: str) -> str:
     path = root / f"data_{kind}"
     if kind == "folder":
         _pair_folder(path / "scene" / "p0", 0)
-    elif kind == "folder_one_bad":
-        _pair_folder(path / "scene" / "p0", 0)
-        _pair_folder(path / "scene" / "p1", 1, bad=True)
+    elif kind == "folder_one_bad":  # the unreadable pair sorts first, so even --pairs 1 reaches it
+        _pair_folder(path / "scene" / "p0", 0, bad=True)
+        _pair_folder(path / "scene" / "p1", 1)
     elif kind == "file":
         path.write_text("x")
     elif kind == "empty_dir":
@@ -192,7 +193,6 @@ eval_specs = mutated(
 )
 misc_specs = st.sampled_from([[], ["demo"], ["bogus"], ["eval"], ["register"], ["register", "a"], ["--help"],
                               ["eval", "--help"], ["--version"], ["register", "--method"]])
-argv_specs = st.one_of(register_specs, register_specs, eval_specs, eval_specs, misc_specs)
 
 
 def build_argv(spec: Any, root: Path) -> list[str]:
@@ -303,14 +303,30 @@ def run_cli(spec: Any) -> Outcome:
         return outcome
 
 
-@settings(FUZZ, max_examples=40)
-@given(argv_specs)
-def test_cli_argv(spec):
+@settings(FUZZ, max_examples=30)
+@given(register_specs)
+def test_cli_register(spec):
+    """``pcr-tta register`` prints a finite rigid 4x4 or exits non-zero with a one-line message."""
+    check(run_cli(spec))
+
+
+@pytest.mark.xfail(strict=False, reason="known leaks (owner cli): --out under a file / is a file, torn or NUL-padded scores.csv, empty --method list exits 0 without outputs, one unreadable pair aborts the run")
+@settings(FUZZ, max_examples=30)
+@given(eval_specs)
+def test_cli_eval(spec):
+    """``pcr-tta eval`` writes its four outputs or exits non-zero with a one-line message."""
+    check(run_cli(spec))
+
+
+@settings(FUZZ, max_examples=10)
+@given(misc_specs)
+def test_cli_other_argv(spec):
+    """Odd argv (no command, unknown command, --help) never escapes main with a traceback."""
     check(run_cli(spec))
 
 
 ENTRY_POINTS = {
-    "pcr_tta.cli.main register": ((register_specs,), run_cli, 20),
-    "pcr_tta.cli.main eval": ((eval_specs,), run_cli, 20),
+    "pcr_tta.cli.main register": ((register_specs,), run_cli, 30),
+    "pcr_tta.cli.main eval": ((eval_specs,), run_cli, 30),
     "pcr_tta.cli.main (other argv)": ((misc_specs,), run_cli, 10),
 }

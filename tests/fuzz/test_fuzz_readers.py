@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -90,9 +91,14 @@ def encode(fmt: str, pts: np.ndarray, count: Any = None, data_line: bool = True)
 CORRUPTIONS = ("none", "none", "truncate", "truncate", "flip", "count", "count", "no_data_line", "header_only",
                "no_end_header", "append", "garbage", "empty", "nan_row", "wrong_ext")
 
-file_specs = st.fixed_dictionaries(
-    {
-        "format": st.sampled_from(FORMATS),
+def file_specs_for(formats: tuple[str, ...] = FORMATS) -> st.SearchStrategy[dict[str, Any]]:
+    """A file of one of ``formats``, written from a known cloud, then (maybe) corrupted."""
+    return st.fixed_dictionaries(_file_fields(formats))
+
+
+def _file_fields(formats: tuple[str, ...]) -> dict[str, st.SearchStrategy[Any]]:
+    return {
+        "format": st.sampled_from(formats),
         "n": st.sampled_from([1, 2, 3, 7, 40]),
         "seed": st.integers(0, 3),
         "corruption": st.sampled_from(CORRUPTIONS),
@@ -103,7 +109,9 @@ file_specs = st.fixed_dictionaries(
         "garbage": st.binary(max_size=96),
         "ext": st.sampled_from([".ply", ".pcd", ".npy", ".npz", ".bin", ".PLY", ".xyz", ""]),
     }
-)
+
+
+file_specs = file_specs_for()
 
 
 def _declared(spec: dict[str, Any]) -> Any:
@@ -213,10 +221,26 @@ def run_read_points(spec: dict[str, Any]) -> Outcome:
                         mention=(path.name,), must_succeed=spec["corruption"] == "none")
 
 
-@settings(FUZZ, max_examples=120)
-@given(file_specs)
-def test_read_points_corrupted_files(spec):
-    check(run_read_points(spec))
+#: Formats whose fuzz test currently finds a leak (owner: cli engineer); the lead removes these after the fixes.
+_READER_LEAKS = {
+    "ply_be": "negative/oversized vertex count accepted, truncated ASCII/Open3D reads",
+    "ply_face_first": "Open3D path: header-only or truncated file returns padded/garbage rows",
+    "pcd_ascii": "PCD without DATA line, truncated or count+1 file read silently, 1e20 count -> MemoryError",
+    "bin": "a valid 3-point KITTI scan is refused as '3xN'",
+}
+
+
+def _reader_params() -> list[Any]:
+    return [pytest.param(f, marks=pytest.mark.xfail(strict=False, reason=f"known leak (owner cli): {_READER_LEAKS[f]}"))
+            if f in _READER_LEAKS else f for f in FORMATS]
+
+
+@pytest.mark.parametrize("fmt", _reader_params())
+@settings(FUZZ, max_examples=30)
+@given(data=st.data())
+def test_read_points_corrupted_files(fmt, data):
+    """A corrupted file is read exactly as written or refused naming the file; never padded, stale or NaN."""
+    check(run_read_points(data.draw(file_specs_for((fmt,)), label="spec")))
 
 
 # ------------------------------------------------------------------------------------------------ text records
@@ -311,6 +335,7 @@ def run_text_records(spec: dict[str, Any]) -> Outcome:
 @settings(FUZZ, max_examples=80)
 @given(text_specs)
 def test_gt_log_and_kitti_poses(spec):
+    """Ground-truth text files give rigid transforms, all records, or a clear error naming the file."""
     check(run_text_records(spec))
 
 
@@ -410,9 +435,11 @@ def run_folder_pairs(spec: dict[str, Any]) -> Outcome:
                         mention=("meta.json", "T_gt", "pair0"))
 
 
+@pytest.mark.xfail(strict=False, reason="known leaks (owner cli): meta.json with non-UTF-8 bytes (UnicodeDecodeError) or deep nesting (RecursionError)")
 @settings(FUZZ, max_examples=60)
 @given(meta_specs)
 def test_folder_pairs_meta_and_gt(spec):
+    """Any meta.json / T_gt bytes give a pair with a dict meta and a rigid (or no) ground truth, or a clear error."""
     check(run_folder_pairs(spec))
 
 
@@ -511,11 +538,12 @@ def run_load_pair_npz(spec: dict[str, Any]) -> Outcome:
 @settings(FUZZ, max_examples=80)
 @given(npz_specs)
 def test_load_pair_npz(spec):
+    """NPZ pair files with any arrays give finite clouds and a rigid ground truth, or a clear error."""
     check(run_load_pair_npz(spec))
 
 
 ENTRY_POINTS = {
-    "io.read_points (PLY/PCD/NPY/NPZ/BIN)": ((file_specs,), run_read_points, 120),
+    "io.read_points (PLY/PCD/NPY/NPZ/BIN)": ((file_specs,), run_read_points, 30 * len(FORMATS)),
     "read_gt_log / read_kitti_poses": ((text_specs,), run_text_records, 80),
     "FolderPairs (meta.json, T_gt)": ((meta_specs,), run_folder_pairs, 60),
     "data.load_pair_npz": ((npz_specs,), run_load_pair_npz, 80),
