@@ -9,6 +9,10 @@ counted as ``ok`` (sane result), ``clear`` (an expected error raised by pcr-tta 
 problem) or ``leak`` (anything else). With ``--leaks`` the distinct leaks are listed, each with the smallest input
 that produced it (the shortest ``repr``) as a reproducer; ``--shrink`` lets hypothesis shrink each one to a minimal
 input first (slower: a few hundred extra calls per distinct leak).
+
+Columns: ``tried`` inputs run, ``ok`` / ``clear`` / ``leaks`` outcomes, ``kinds`` distinct leak messages (numbers,
+paths and quoted values blanked), ``s`` wall seconds. ``--scale 1`` runs exactly the CI example counts, so its total
+time estimates the CI cost of the suite once every leak is fixed (today failing tests stop at their first leak).
 """
 
 from __future__ import annotations
