@@ -33,7 +33,7 @@ import torch  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from fuzz._oracle import FUZZ  # noqa: E402
+from fuzz._oracle import FUZZ, stable_generation  # noqa: E402
 
 MODULES = ("wrapper", "preprocessing", "trainer", "readers", "checkpoints", "cli")
 
@@ -97,28 +97,38 @@ def main(argv=None) -> int:
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # corrupt files make Open3D chatty
     rows = []
     all_leaks = []
-    for mod_name in args.only or MODULES:
-        module = importlib.import_module(f"fuzz.test_fuzz_{mod_name}")
-        for name, (strategies, runner, base) in module.ENTRY_POINTS.items():
-            counts, leaks, seconds = run_entry(name, strategies, runner, max(1, int(base * args.scale)))
-            total = sum(counts.values())
-            rows.append((name, total, counts["ok"], counts["clear"], counts["leak"], len(leaks), seconds))
-            for sig, (text, detail) in leaks.items():
-                if args.shrink:
-                    text = shrink(strategies, runner, sig, max(1, int(base * args.scale))) or text
-                all_leaks.append((name, sig, text, detail))
-            print(f"  {name}: {total} tried, {counts['leak']} leaks ({seconds:.0f} s)", file=sys.stderr, flush=True)
+    with stable_generation():
+        for mod_name in args.only or MODULES:
+            _run_module(mod_name, args, rows, all_leaks)
+    _print(rows, all_leaks, args.leaks)
+    return 0
+
+
+def _run_module(mod_name: str, args: argparse.Namespace, rows: list, all_leaks: list) -> None:
+    module = importlib.import_module(f"fuzz.test_fuzz_{mod_name}")
+    for name, (strategies, runner, base) in module.ENTRY_POINTS.items():
+        examples = max(1, int(base * args.scale))
+        counts, leaks, seconds = run_entry(name, strategies, runner, examples)
+        total = sum(counts.values())
+        rows.append((name, total, counts["ok"], counts["clear"], counts["leak"], len(leaks), seconds))
+        for sig, (text, detail) in leaks.items():
+            if args.shrink:
+                text = shrink(strategies, runner, sig, examples) or text
+            all_leaks.append((name, sig, text, detail))
+        print(f"  {name}: {total} tried, {counts['leak']} leaks ({seconds:.0f} s)", file=sys.stderr, flush=True)
+
+
+def _print(rows: list, all_leaks: list, list_leaks: bool) -> None:
     width = max(len(r[0]) for r in rows)
     print(f"{'entry point':<{width}}  {'tried':>6}  {'ok':>6}  {'clear':>6}  {'leaks':>6}  {'kinds':>5}  {'s':>5}")
     for name, total, ok, clear, leak, kinds, seconds in rows:
         print(f"{name:<{width}}  {total:>6}  {ok:>6}  {clear:>6}  {leak:>6}  {kinds:>5}  {seconds:>5.0f}")
     tot = [sum(r[i] for r in rows) for i in range(1, 6)]
     print(f"{'TOTAL':<{width}}  {tot[0]:>6}  {tot[1]:>6}  {tot[2]:>6}  {tot[3]:>6}  {tot[4]:>5}")
-    if args.leaks:
+    if list_leaks:
         print("\nDistinct leaks (entry point | smallest input | what happened):")
         for name, _sig, text, detail in all_leaks:
             print(f"- {name} | {text} |\n    {detail}")
-    return 0
 
 
 if __name__ == "__main__":

@@ -52,6 +52,7 @@ __all__ = [
     "transform_specs",
     "make_transform_value",
     "mutated",
+    "stable_generation",
 ]
 
 #: Shared settings: deterministic (``derandomize``), no example database, no per-example deadline, and no
@@ -65,6 +66,33 @@ FUZZ = settings(
     print_blob=False,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much],
 )
+
+@contextlib.contextmanager
+def stable_generation():
+    """Make derandomized examples independent of which modules happen to be imported.
+
+    Hypothesis (>= 6.131) mixes constants harvested from every *local* module in ``sys.modules`` into generated
+    values (and caches the pools process-wide), so a ``derandomize=True`` test draws different examples when run
+    alone than after other test files: a leak found in isolation could pass in the full suite and vice versa.
+    This turns that source off for the duration of the block (the fuzz conftest wraps every fuzz test in it; the
+    report tool uses it for its whole run). The strategies already sample the interesting edge values explicitly.
+    If a future Hypothesis renames the hook, this does nothing: examples are still deterministic per process.
+    """
+    try:
+        from hypothesis.internal.conjecture.providers import HypothesisProvider
+    except ImportError:  # pragma: no cover - older/newer Hypothesis
+        yield
+        return
+    original = HypothesisProvider.__dict__.get("_maybe_draw_constant")
+    if original is None:  # pragma: no cover
+        yield
+        return
+    HypothesisProvider._maybe_draw_constant = lambda self, *args, **kwargs: None  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        HypothesisProvider._maybe_draw_constant = original  # type: ignore[method-assign]
+
 
 #: Directories whose code counts as "the library" when deciding who raised an exception.
 LIBRARY_DIRS = tuple(str(Path(m.__file__).resolve().parent) for m in (pcr_tta, pcr_tta.adapters))

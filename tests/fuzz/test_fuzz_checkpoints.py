@@ -254,7 +254,6 @@ def run_load(spec: dict[str, Any]) -> Outcome:
 _LOADER_LEAKS = {
     "trainer": "owner api: raw RuntimeError from load_state_dict, NaN/int weights and ema accepted, saved config "
                "neither applied nor checked, half-loaded trainer after a failed load (issue 10 #9)",
-    "pointdsc": "owner pointdsc: NaN/int64 weights accepted, non-tensor value -> RuntimeError",
     "dgr": "owner faithful: NaN/int64 weights accepted, non-tensor value -> AttributeError",
     "dhvr": "owner faithful: NaN/int64 weights accepted, non-tensor value -> AttributeError",
     "fcgf": "owner faithful: NaN/int64 weights accepted, non-tensor value -> AttributeError",
@@ -263,7 +262,8 @@ _LOADER_LEAKS = {
 
 @pytest.mark.parametrize(
     "target",
-    [pytest.param(t, marks=pytest.mark.xfail(strict=False, reason=f"known leaks ({r})")) for t, r in _LOADER_LEAKS.items()],
+    [pytest.param(t, marks=pytest.mark.xfail(strict=False, reason=f"known leaks ({_LOADER_LEAKS[t]})"))
+     if t in _LOADER_LEAKS else t for t in ("trainer", "pointdsc", "dgr", "dhvr", "fcgf")],
 )
 @settings(FUZZ, max_examples=30)
 @given(data=st.data())

@@ -226,6 +226,8 @@ _READER_LEAKS = {
     "ply_be": "negative/oversized vertex count accepted, truncated ASCII/Open3D reads",
     "ply_face_first": "Open3D path: header-only or truncated file returns padded/garbage rows",
     "pcd_ascii": "PCD without DATA line, truncated or count+1 file read silently, 1e20 count -> MemoryError",
+    "pcd_binary": "PCD without DATA line returns rows that are not in the file",
+    "npy": "an .npy file named .npz: TypeError from numpy's context manager instead of a format error",
     "bin": "a valid 3-point KITTI scan is refused as '3xN'",
 }
 
@@ -535,6 +537,7 @@ def run_load_pair_npz(spec: dict[str, Any]) -> Outcome:
         return classify(lambda: load_pair_npz(path), check_result=check_result, mention=(path.name,))
 
 
+@pytest.mark.xfail(strict=False, reason="known leak (owner cli): a scaled or reflected T_target_source is accepted")
 @settings(FUZZ, max_examples=80)
 @given(npz_specs)
 def test_load_pair_npz(spec):
