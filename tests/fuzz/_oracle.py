@@ -164,8 +164,8 @@ def clear_error_problem(exc: BaseException, mention: Sequence[str] = ()) -> str 
     frame = _innermost_frame(exc)
     where = "" if frame is None else str(Path(frame.filename).resolve()) if not frame.filename.startswith("<") else ""
     if not (where.startswith(LIBRARY_DIRS) or where.startswith(SUITE_DIR)):
-        origin = frame.filename if frame is not None else "?"
-        return f"{name} raised inside {_shorten_path(origin)}:{frame.lineno if frame else '?'}, not by pcr-tta: {_short(exc)}"
+        origin = f"{_shorten_path(frame.filename)}:{frame.lineno}" if frame is not None else "?"
+        return f"{name} raised inside {origin}, not by pcr-tta: {_short(exc)}"
     if where.startswith(SUITE_DIR) and not (isinstance(exc, TypeError) and _BINDING_ERROR.search(str(exc))):
         return f"{name} raised by the fuzz suite itself (a bug in the test, not a verdict): {_short(exc)}"
     if where.startswith(LIBRARY_DIRS) and not _raised_deliberately(exc, frame):

@@ -126,7 +126,8 @@ def _out(root: Path, kind: str) -> str:
         return str(path)
     if kind in ("torn_csv", "nul_csv", "garbage_csv"):
         path.mkdir()
-        tail = {"torn_csv": "fgr,object-1,,0.5,0.0", "nul_csv": "\x00" * 64, "garbage_csv": "\xff\xfe,,\n\"unterminated"}
+        tail = {"torn_csv": "fgr,object-1,,0.5,0.0", "nul_csv": "\x00" * 64,
+                "garbage_csv": "\xff\xfe,,\n\"unterminated"}
         (path / "scores.csv").write_text(header + tail[kind], errors="surrogateescape")
     return str(path)
 
@@ -312,7 +313,13 @@ def test_cli_register(spec):
     check(run_cli(spec))
 
 
-@pytest.mark.xfail(strict=False, reason="known leaks (owner cli): --out under a file / is a file, torn or NUL-padded scores.csv, empty --method list exits 0 without outputs, one unreadable pair aborts the run")
+@pytest.mark.xfail(
+    strict=False,
+    reason=(
+        "known leaks (owner cli): --out under a file / is a file, torn or NUL-padded scores.csv, empty "
+        "--method list exits 0 without outputs, one unreadable pair aborts the run"
+    ),
+)
 @settings(FUZZ, max_examples=30)
 @given(eval_specs)
 def test_cli_eval(spec):

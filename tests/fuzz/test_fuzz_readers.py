@@ -437,7 +437,13 @@ def run_folder_pairs(spec: dict[str, Any]) -> Outcome:
                         mention=("meta.json", "T_gt", "pair0"))
 
 
-@pytest.mark.xfail(strict=False, reason="known leaks (owner cli): meta.json with non-UTF-8 bytes (UnicodeDecodeError) or deep nesting (RecursionError)")
+@pytest.mark.xfail(
+    strict=False,
+    reason=(
+        "known leaks (owner cli): meta.json with non-UTF-8 bytes (UnicodeDecodeError) or deep nesting "
+        "(RecursionError)"
+    ),
+)
 @settings(FUZZ, max_examples=60)
 @given(meta_specs)
 def test_folder_pairs_meta_and_gt(spec):

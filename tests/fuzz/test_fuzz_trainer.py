@@ -205,7 +205,13 @@ def run_step(batch_spec: Any, phase: str, inner_steps: int) -> Outcome:
 phases = st.sampled_from(["joint", "meta"])
 
 
-@pytest.mark.xfail(strict=False, reason="known leaks (owner api): TrainerConfig values not validated (inner_steps=2.5, NaN/negative lrs, outer_optimizer='rmsprop', config=dict, seed=2**70)")
+@pytest.mark.xfail(
+    strict=False,
+    reason=(
+        "known leaks (owner api): TrainerConfig values not validated (inner_steps=2.5, NaN/negative lrs, "
+        "outer_optimizer='rmsprop', config=dict, seed=2**70)"
+    ),
+)
 @settings(FUZZ, max_examples=40)
 @given(config_choices, trainer_kwargs, phases)
 def test_trainer_construction_validates_settings(config_choice, kwargs, phase):
@@ -213,7 +219,13 @@ def test_trainer_construction_validates_settings(config_choice, kwargs, phase):
     check(run_trainer_construction(config_choice, kwargs, phase))
 
 
-@pytest.mark.xfail(strict=False, reason="known leaks (owner api): batch/pair not validated (None, str, float64, transposed, non-rigid GT), gradients and BN stats left after a failed step (issue 10 #10)")
+@pytest.mark.xfail(
+    strict=False,
+    reason=(
+        "known leaks (owner api): batch/pair not validated (None, str, float64, transposed, non-rigid GT), "
+        "gradients and BN stats left after a failed step (issue 10 #10)"
+    ),
+)
 @settings(FUZZ, max_examples=50)
 @given(batch_specs, phases, st.sampled_from([0, 1]))
 def test_steps_on_fuzzed_batches(batch_spec, phase, inner_steps):
