@@ -80,6 +80,8 @@ def shrink(strategies, runner, sig: str, examples: int) -> str | None:
                     settings=settings(FUZZ, max_examples=examples, phases=(Phase.generate, Phase.shrink)))
     except NoSuchExample:
         return None
+    except Exception:  # noqa: BLE001 - e.g. Flaky: Open3D's uninitialised rows differ between two reads of a file
+        return None
     return ", ".join(repr(a) for a in args)
 
 
