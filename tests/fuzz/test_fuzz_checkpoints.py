@@ -124,6 +124,8 @@ def _mutate(spec: dict[str, Any]) -> tuple[bytes, str | None]:
         bad = None
     elif m == "drop_key":
         del weights[key]
+        if key.endswith("num_batches_tracked"):
+            bad = None  # torch itself accepts checkpoints without BatchNorm counters (they predate them)
     elif m == "rename_key":
         weights[key[:-1] + ("x" if key[-1] != "x" else "y")] = weights.pop(key)
     elif m == "extra_key":

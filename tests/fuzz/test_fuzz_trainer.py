@@ -83,7 +83,8 @@ def _config_problem(trainer: MetaAuxTrainer, kwargs: dict[str, Any]) -> str | No
         v = getattr(c, name)
         if not (real(v) and v >= 0):
             return f"accepted {name}={v!r}"
-    if c.grad_clip is not None and not (real(c.grad_clip) and c.grad_clip > 0):
+    if c.grad_clip is not None and not (isinstance(c.grad_clip, (int, float)) and not isinstance(c.grad_clip, bool)
+                                        and c.grad_clip > 0):  # inf means "no clipping" and is valid; NaN is not
         return f"accepted grad_clip={c.grad_clip!r}"
     if c.outer_optimizer not in ("adam", "sgd"):
         return f"accepted outer_optimizer={c.outer_optimizer!r}"

@@ -139,7 +139,7 @@ def _construction_problem(wrapper: TTAWrapper, kwargs: dict[str, Any]) -> str | 
         return f"accepted lr={kwargs.get('lr')!r}"
     if cfg.optimizer not in ("sgd", "adam"):
         return f"accepted optimizer={kwargs.get('optimizer')!r}"
-    if cfg.grad_clip is not None and not (real(cfg.grad_clip) and math.isfinite(cfg.grad_clip) and cfg.grad_clip > 0):
+    if cfg.grad_clip is not None and not (real(cfg.grad_clip) and cfg.grad_clip > 0):  # inf: "no clipping", valid
         return f"accepted grad_clip={kwargs.get('grad_clip')!r}"
     if not (isinstance(wrapper.seed, int) and not isinstance(wrapper.seed, bool)):
         return f"accepted seed={kwargs.get('seed')!r}"
