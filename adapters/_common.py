@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from pcr_tta._checks import check_state_dict
 from pcr_tta.protocol import RegistrationModel
 from pcr_tta.types import RegistrationResult
 
@@ -60,8 +61,13 @@ def load_graph_net(
         official: how errors name the official layout it is not (e.g. ``"an official DGR state_dict"``).
 
     Raises:
-        CheckpointError: no ``stem.weight`` (not this architecture), or the weights do not fit.
+        CheckpointError: no ``stem.weight`` (not this architecture), or the weights do not fit, are not tensors,
+            are integer or are not finite.
     """
+    try:
+        check_state_dict(state_dict, f"{path}: {what}")
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(str(exc)) from None
     if "stem.weight" not in state_dict:
         raise CheckpointError(f"{path}: {what} is neither a {net_cls.__name__} nor {official}")
     channels = int(state_dict["stem.weight"].shape[0])

@@ -301,7 +301,7 @@ def _load_inlier(state_dict: Mapping[str, Any], cfg: Any, path: Any) -> nn.Modul
                 dict(_strip_module(state_dict)), feature_type=feature_type,
                 bn_momentum=float(_cfg_get(cfg, "bn_momentum", 0.05)),
             )
-        except ValueError as exc:
+        except (TypeError, ValueError) as exc:
             raise CheckpointError(f"{path}: 'state_dict_inlier' is not DGR's 6-D ResUNetBN2C: {exc}") from exc
     return load_graph_net(
         state_dict,
@@ -336,7 +336,7 @@ def _load_fcgf(state_dict: Mapping[str, Any], cfg: Any, path: Any) -> nn.Module:
         net = fcgf.from_official_state_dict(
             dict(state_dict), normalize_feature=None if normalize is None else bool(normalize)
         )
-    except ValueError as exc:
+    except (TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: 'state_dict' is not an FCGF ResUNetBN2C: {exc}") from exc
     for keys, actual in ((("feat_conv1_kernel_size", "conv1_kernel_size"), net.conv1_kernel_size),
                          (("feat_model_n_out", "model_n_out"), net.out_channels)):

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from pcr_tta._checks import check_state_dict
 from pcr_tta.backbones.dhvr import DHVRConfig, DHVRModel, DHVRSparseRefiner, HoughRefiner, official_refiner_state_dict_shapes
 from pcr_tta.matching import nearest_neighbors
 from pcr_tta.types import RegistrationResult
@@ -243,6 +244,10 @@ class DHVRAdapter(DelegatingAdapter):
 
 def _load_sparse_refiner(sd: Mapping[str, Any], path: Any) -> DHVRSparseRefiner:
     """DHVR's ``SimpleNetBN`` weights, sized from their shapes and loaded strictly."""
+    try:
+        check_state_dict(sd, f"{path}: DHVR refiner state_dict")
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(str(exc)) from None
     try:
         k1, in_channels, c1 = sd["conv1.kernel"].shape
         c2, c3 = int(sd["conv2.kernel"].shape[2]), int(sd["conv3.kernel"].shape[2])

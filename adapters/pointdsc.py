@@ -28,6 +28,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from pcr_tta._checks import check_state_dict
 from pcr_tta.backbones.pointdsc import PointDSC, PointDSCModel, make_corr_pos, pointdsc_loss
 from pcr_tta.matching import MatchMode
 from pcr_tta.protocol import inlier_labels
@@ -215,6 +216,10 @@ class PointDSCAdapter(PointDSCModel):
         state = load_checkpoint(path, sha256=sha256, map_location=map_location)
         if "state_dict" in state and isinstance(state["state_dict"], dict):
             state = state["state_dict"]
+        try:
+            check_state_dict(state, f"{path}: PointDSC state_dict")
+        except (TypeError, ValueError) as exc:
+            raise CheckpointError(str(exc)) from None
         kwargs = _read_config(config)
         kwargs.update(_architecture_from_state(state))
         kwargs.update(pointdsc_kwargs)

@@ -77,7 +77,11 @@ def _setup(model_name: str, points: int):
 def _wrapper(model, options: dict | None, steps: int):
     from pcr_tta import TTAWrapper
 
-    return TTAWrapper(model, steps=steps, lr=2.5e-5, **(options or {}))
+    # The task heads are initialised from torch's global RNG: seed it for every build, so rows compared for
+    # exactness start from the same heads.
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        return TTAWrapper(model, steps=steps, lr=2.5e-5, **(options or {}))
 
 
 def measure(model_name: str, row: str, points: int, steps: int, repeats: int, warmup: int, threads: int) -> dict:

@@ -303,7 +303,7 @@ class TestNamesAreChecked:
     def test_misspelt_param_name_in_register(self, model, pair):
         w = TTAWrapper(model, steps=0)
         name = next(n for n, _ in w.named_parameters())
-        with pytest.raises(KeyError, match="did you mean"):
+        with pytest.raises(ValueError, match="did you mean"):
             w.register(pair, params={name[:-1] + "x": torch.zeros(1)})
         with pytest.raises(ValueError, match="is \\(1,\\)"):
             w.register(pair, params={name: torch.zeros(1)})

@@ -6,9 +6,11 @@ argument, the expected shape by dimension name, and what was received, instead o
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import math
 import numbers
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -26,6 +28,7 @@ __all__ = [
     "check_rigid_transform",
     "check_finite",
     "check_same_device_dtype",
+    "check_state_dict",
     "as_points_tensor",
     "MAX_VOXEL_INDEX",
     "max_voxel_index",
@@ -254,3 +257,26 @@ def as_points_tensor(points: Tensor | np.ndarray, name: str = "points", dtype: t
         points = points.to(dtype)
     check_points(points, name)
     return points.contiguous()
+
+
+def check_state_dict(state: Any, where: str, *, integer_keys: tuple[str, ...] = ("num_batches_tracked",)) -> None:
+    """Check a loaded ``state_dict`` before it reaches ``load_state_dict`` (which casts and copies silently).
+
+    Every value must be a tensor; every value except the ``integer_keys`` counters must be floating point and
+    finite (integer or NaN "weights" mean a corrupt or foreign file).
+
+    Raises:
+        TypeError: ``state`` is not a mapping, or an entry is not a tensor.
+        ValueError: an entry has an integer dtype or NaN/infinite values.
+    """
+    if not isinstance(state, Mapping):
+        raise TypeError(f"{where}: expected a state_dict (a mapping of names to tensors), got {type(state).__name__}")
+    for key, value in state.items():
+        if not isinstance(value, Tensor):
+            raise TypeError(f"{where}: entry {key!r} is a {type(value).__name__}, not a tensor")
+        if str(key).endswith(integer_keys):
+            continue
+        if not value.is_floating_point():
+            raise ValueError(f"{where}: entry {key!r} has dtype {value.dtype}; weights must be floating point")
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{where}: entry {key!r} contains NaN or infinite values")

@@ -112,7 +112,8 @@ def read_points(path: PathLike, *, drop_nonfinite: bool = False, trusted: bool =
     elif ext == ".pcd":
         arr = _read_pcd(p)
     elif ext == ".bin":
-        arr = _read_kitti_bin(p)
+        # The layout is fixed (x y z reflectance rows): no 3xN guess, a 3-point scan is (3, 4) legitimately.
+        arr = _read_kitti_bin(p)[:, :3]
     elif ext == ".pth":
         arr = _read_pth(p, trusted)
     else:
@@ -158,7 +159,10 @@ def _load_npy(path: Path) -> np.ndarray:
 
 def _load_npz(path: Path) -> np.ndarray:
     try:
-        with np.load(path, allow_pickle=False) as archive:
+        loaded = np.load(path, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):  # np.load sniffs the content: .npy bytes named .npz
+            raise _fail(path, "holds a single .npy array, not an .npz archive; rename it to .npy")
+        with loaded as archive:
             keys = list(archive.keys())
             for key in ("points", "pcd"):
                 if key in archive:

@@ -620,6 +620,13 @@ class MetaAuxTrainer:
         if not isinstance(saved_cfg, dict):
             raise ValueError(f"trainer checkpoint {where}: 'config' must be a dict, got {type(saved_cfg).__name__}")
         known = {f.name for f in fields(TrainerConfig)}
+        foreign = sorted(set(saved_cfg) - known)
+        if foreign and policy != "keep_current":
+            # Settings this version does not know (a newer release, or a foreign file) cannot be resumed as saved.
+            raise ValueError(
+                f"trainer checkpoint {where}: unknown trainer setting(s) {foreign}; it was written by another version "
+                f"(load with on_config_mismatch='keep_current' to ignore them)"
+            )
         try:
             saved_config = TrainerConfig(**{k: v for k, v in saved_cfg.items() if k in known})
         except (TypeError, ValueError) as exc:
@@ -721,5 +728,8 @@ def _check_tensor_entry(value: Any, ref: Tensor, what: str) -> None:
         raise ValueError(f"{what} must be a tensor, got {type(value).__name__}")
     if value.shape != ref.shape:
         raise ValueError(f"{what} has shape {tuple(value.shape)}, expected {tuple(ref.shape)}")
+    if value.is_floating_point() != ref.is_floating_point():
+        # load_state_dict would cast silently: integer "weights" mean a corrupt or foreign file.
+        raise ValueError(f"{what} has dtype {value.dtype}, expected {ref.dtype}")
     if value.is_floating_point() and not bool(torch.isfinite(value).all()):
         raise ValueError(f"{what} contains NaN or infinite values")

@@ -398,7 +398,7 @@ class TTAWrapper(nn.Module):
         if unknown:
             hints = {n: difflib.get_close_matches(n, own, n=1) for n in unknown}
             said = ", ".join(f"{n!r}" + (f" (did you mean {h[0]!r}?)" if h else "") for n, h in hints.items())
-            raise KeyError(f"params has names that are not parameters of this wrapper: {said}")
+            raise ValueError(f"params has names that are not parameters of this wrapper: {said}")
         for n, t in params.items():
             if not isinstance(t, Tensor):
                 raise TypeError(f"params[{n!r}] must be a tensor, got {type(t).__name__}")
@@ -485,8 +485,8 @@ class TTAWrapper(nn.Module):
         :class:`~pcr_tta.RegistrationResult`. Runs under the wrapper's norm policy and without gradients.
 
         Raises:
-            KeyError: ``params`` names something that is not a parameter of this wrapper (a misspelt name would
-                otherwise silently register with the model's own tensor).
+            ValueError: ``params`` names something that is not a parameter of this wrapper (a misspelt name would
+                otherwise silently register with the model's own tensor), or an entry's shape/dtype/device differs.
         """
         if params:
             self._check_params(params)

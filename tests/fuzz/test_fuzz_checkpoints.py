@@ -253,13 +253,7 @@ def run_load(spec: dict[str, Any]) -> Outcome:
 
 
 #: Loaders whose fuzz test currently finds a leak; the lead removes these marks after the fixes.
-_LOADER_LEAKS = {
-    "trainer": "owner api: raw RuntimeError from load_state_dict, NaN/int weights and ema accepted, saved config "
-               "neither applied nor checked, half-loaded trainer after a failed load (issue 10 #9)",
-    "dgr": "owner faithful: NaN/int64 weights accepted, non-tensor value -> AttributeError",
-    "dhvr": "owner faithful: NaN/int64 weights accepted, non-tensor value -> AttributeError",
-    "fcgf": "owner faithful: NaN/int64 weights accepted, non-tensor value -> AttributeError",
-}
+_LOADER_LEAKS: dict[str, str] = {}  # entry points with known leaks (none since 0.2): xfail(strict=False) marks
 
 
 @pytest.mark.parametrize(

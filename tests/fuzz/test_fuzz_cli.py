@@ -304,8 +304,6 @@ def run_cli(spec: Any) -> Outcome:
         return outcome
 
 
-@pytest.mark.xfail(strict=False, reason="known leaks (owner cli): --png into a missing folder or under a file: "
-                                        "FileNotFoundError/NotADirectoryError traceback")
 @settings(FUZZ, max_examples=30)
 @given(register_specs)
 def test_cli_register(spec):
@@ -313,13 +311,6 @@ def test_cli_register(spec):
     check(run_cli(spec))
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "known leaks (owner cli): --out under a file / is a file, torn or NUL-padded scores.csv, empty "
-        "--method list exits 0 without outputs, one unreadable pair aborts the run"
-    ),
-)
 @settings(FUZZ, max_examples=30)
 @given(eval_specs)
 def test_cli_eval(spec):

@@ -8,7 +8,6 @@ import time
 import torch
 
 from fuzz._oracle import classify, transform_problem
-from pcr_tta.geometry import random_transform
 from pcr_tta.io import read_points
 
 
@@ -32,8 +31,14 @@ def test_runtime_error_from_torch_is_a_leak():
 
 
 def test_builtin_type_error_surfacing_in_library_code_is_a_leak():
-    # random_transform passes a non-Generator straight to torch.randn: a TypeError in torch's wording.
-    outcome = classify(lambda: random_transform(5), mention=("generator",))
+    # A library function that hands a non-Generator straight to torch.randn (as random_transform once did): a
+    # TypeError in torch's wording. Compiled under a library file name so the frame counts as library code.
+    import pcr_tta.geometry
+
+    namespace = {"torch": torch}
+    exec(compile("def draw(g):\n    return torch.randn(3, generator=g)\n", pcr_tta.geometry.__file__, "exec"),
+         namespace)
+    outcome = classify(lambda: namespace["draw"](5), mention=("generator",))
     assert outcome.kind == "leak" and "builtin" in outcome.detail
 
 

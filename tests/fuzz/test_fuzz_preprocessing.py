@@ -50,12 +50,6 @@ def run_voxel_downsample(rows: list[tuple[float, float, float]], voxel_size: flo
                     mention=("points", "voxel", "coordinates"))
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "known leak (owner api): int64 overflow of voxel indices / packed keys merges distinct voxels"
-    ),
-)
 @settings(FUZZ, max_examples=80)
 @given(cloud_rows, voxel_sizes, dtypes)
 def test_voxel_downsample_one_point_per_voxel(rows, voxel_size, dtype):

@@ -222,14 +222,7 @@ def run_read_points(spec: dict[str, Any]) -> Outcome:
 
 
 #: Formats whose fuzz test currently finds a leak (owner: cli engineer); the lead removes these after the fixes.
-_READER_LEAKS = {
-    "ply_be": "negative/oversized vertex count accepted, truncated ASCII/Open3D reads",
-    "ply_face_first": "Open3D path: header-only or truncated file returns padded/garbage rows",
-    "pcd_ascii": "PCD without DATA line, truncated or count+1 file read silently, 1e20 count -> MemoryError",
-    "pcd_binary": "PCD without DATA line returns rows that are not in the file",
-    "npy": "an .npy file named .npz: TypeError from numpy's context manager instead of a format error",
-    "bin": "a valid 3-point KITTI scan is refused as '3xN'",
-}
+_READER_LEAKS: dict[str, str] = {}  # entry points with known leaks (none since 0.2): xfail(strict=False) marks
 
 
 def _reader_params() -> list[Any]:
@@ -437,13 +430,6 @@ def run_folder_pairs(spec: dict[str, Any]) -> Outcome:
                         mention=("meta.json", "T_gt", "pair0"))
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "known leaks (owner cli): meta.json with non-UTF-8 bytes (UnicodeDecodeError) or deep nesting "
-        "(RecursionError)"
-    ),
-)
 @settings(FUZZ, max_examples=60)
 @given(meta_specs)
 def test_folder_pairs_meta_and_gt(spec):
@@ -543,7 +529,6 @@ def run_load_pair_npz(spec: dict[str, Any]) -> Outcome:
         return classify(lambda: load_pair_npz(path), check_result=check_result, mention=(path.name,))
 
 
-@pytest.mark.xfail(strict=False, reason="known leak (owner cli): a scaled or reflected T_target_source is accepted")
 @settings(FUZZ, max_examples=80)
 @given(npz_specs)
 def test_load_pair_npz(spec):

@@ -195,6 +195,10 @@ NON_RIGID = ("scaled", "reflected", "sheared", "last_row")
 
 def run_step(batch_spec: Any, phase: str, inner_steps: int) -> Outcome:
     trainer = MetaAuxTrainer(_wrapper(), inner_steps=inner_steps, inner_lr=1e-3, outer_lr=1e-3)
+    # Building the pair is an entry point too: RegistrationPair refuses bad clouds and non-rigid ground truth.
+    made = classify(lambda: _make_batch(batch_spec))
+    if made.kind != "ok":
+        return made
     outcome = _step(trainer, _make_batch(batch_spec), phase)
     if outcome.kind == "ok" and isinstance(batch_spec, list):
         bad = [p["gt"]["kind"] for p in batch_spec if p["kind"] == "pair" and p["gt"]["kind"] in NON_RIGID]
@@ -206,13 +210,6 @@ def run_step(batch_spec: Any, phase: str, inner_steps: int) -> Outcome:
 phases = st.sampled_from(["joint", "meta"])
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "known leaks (owner api): TrainerConfig values not validated (inner_steps=2.5, NaN/negative lrs, "
-        "outer_optimizer='rmsprop', config=dict, seed=2**70)"
-    ),
-)
 @settings(FUZZ, max_examples=40)
 @given(config_choices, trainer_kwargs, phases)
 def test_trainer_construction_validates_settings(config_choice, kwargs, phase):
@@ -220,13 +217,6 @@ def test_trainer_construction_validates_settings(config_choice, kwargs, phase):
     check(run_trainer_construction(config_choice, kwargs, phase))
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "known leaks (owner api): batch/pair not validated (None, str, float64, transposed, non-rigid GT), "
-        "gradients and BN stats left after a failed step (issue 10 #10)"
-    ),
-)
 @settings(FUZZ, max_examples=50)
 @given(batch_specs, phases, st.sampled_from([0, 1]))
 def test_steps_on_fuzzed_batches(batch_spec, phase, inner_steps):

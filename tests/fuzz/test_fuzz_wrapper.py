@@ -193,13 +193,6 @@ def run_construction(model_choice: str, kwargs: dict[str, Any]) -> Outcome:
     return out
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "known leaks (owner lead): steps/lr/seed/adapt/task_weights/task_options not validated at "
-        "construction; float64 model fails on first call (issue 10 #5, #8, 'Arguments')"
-    ),
-)
 @settings(FUZZ, max_examples=60)
 @given(model_choices, wrapper_kwargs)
 def test_construction_validates_arguments(model_choice, kwargs):
@@ -329,13 +322,6 @@ def run_register(src_spec: dict[str, Any], tgt_spec: Any, params_choice: str, vo
                     after_error=lambda: _after_call(w, snap))
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "known leaks (owner lead; reference model): non-Generator generator=, sparse/meta tensors, "
-        "LinAlgError on clouds at 1e30 m or voxelising to < 3 points"
-    ),
-)
 @settings(FUZZ, max_examples=80)
 @given(cloud_specs(), target_specs, generators, st.booleans())
 def test_forward_any_clouds(src_spec, tgt_spec, gen, voxel):
@@ -343,13 +329,6 @@ def test_forward_any_clouds(src_spec, tgt_spec, gen, voxel):
     check(run_forward(src_spec, tgt_spec, gen, voxel))
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "known leaks (owner lead; reference model): non-Generator generator=, sparse/meta tensors, "
-        "LinAlgError on clouds voxelising to < 3 points"
-    ),
-)
 @settings(FUZZ, max_examples=50)
 @given(cloud_specs(), target_specs, generators, st.booleans())
 def test_adapt_any_clouds(src_spec, tgt_spec, gen, voxel):
@@ -357,13 +336,6 @@ def test_adapt_any_clouds(src_spec, tgt_spec, gen, voxel):
     check(run_adapt(src_spec, tgt_spec, gen, voxel))
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "known leaks (owner lead): register(params=) misspelt/ill-shaped/int/non-tensor entries (issue 10 "
-        "#8), meta tensors, LinAlgError at 1e30 m"
-    ),
-)
 @settings(FUZZ, max_examples=60)
 @given(cloud_specs(), target_specs, st.sampled_from(PARAM_CHOICES), st.booleans())
 def test_register_any_clouds_and_params(src_spec, tgt_spec, params_choice, voxel):

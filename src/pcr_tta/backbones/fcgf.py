@@ -17,7 +17,7 @@ from typing import Any
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .._checks import check_points
+from .._checks import check_points, check_state_dict
 from .sparse import (
     SparseBatchNorm,
     SparseConvolution,
@@ -308,6 +308,7 @@ def from_official_state_dict(
         ValueError: a key is missing or unexpected, or a shape disagrees with the official layout.
     """
     sd, config = _unwrap(sd_or_checkpoint)
+    check_state_dict(sd, "official FCGF/ResUNetBN2C state_dict")
     try:
         w1 = sd["conv1.kernel"]
         if w1.dim() == 3:

@@ -186,6 +186,8 @@ class FolderPairs(_PairReader):
                 ) from None
             except json.JSONDecodeError as exc:
                 raise PointCloudFormatError(f"{meta_file}: not valid JSON ({exc})") from exc
+            except RecursionError:
+                raise PointCloudFormatError(f"{meta_file}: JSON nested too deeply to be a metadata record") from None
             if not isinstance(extra, dict):
                 raise PointCloudFormatError(f"{meta_file}: expected a JSON object, got {type(extra).__name__}")
         parent = folder.parent.name
