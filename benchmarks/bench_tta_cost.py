@@ -24,7 +24,9 @@ Every (model, size, row) runs in a fresh subprocess with ``--threads`` threads. 
 size during the first call over the size just before it, sampled every millisecond by a thread
 (``benchmarks/_memory.py``; later calls reuse memory the allocator kept resident, which would hide their peak).
 Seconds: median of ``--repeats`` calls after ``--warmup`` calls (``before`` rows: a single call, they are slow).
-The last columns give the profile of the measured call (``diagnostics.phases``).
+``x plain`` divides by the ``plain`` row (another subprocess, seconds or minutes earlier); ``x own reg`` divides by
+the call's own ``register`` phase, one plain inference inside the same call, which is immune to the machine's load
+changing between subprocesses. The last columns give the profile of the measured call (``diagnostics.phases``).
 """
 
 from __future__ import annotations
@@ -151,8 +153,8 @@ def main() -> None:
         return
     print(f"{args.steps} TTA steps (SGD, lr 2.5e-5), reconstruction+byol+correspondence, {args.threads} thread(s), "
           f"median of {args.repeats} after {args.warmup} warm-up ('before' rows: one call); torch {torch.__version__}")
-    header = (f"{'model':>9} {'src':>6} {'tgt':>6} {'row':>13} {'seconds':>8} {'x plain':>8} {'MiB':>7} "
-              f"{'max|dT|':>8}  cache / profile (s)")
+    header = (f"{'model':>9} {'src':>6} {'tgt':>6} {'row':>13} {'seconds':>8} {'x plain':>8} {'x own reg':>9} "
+              f"{'MiB':>7} {'max|dT|':>8}  cache / profile (s)")
     print(header)
     print("-" * len(header), flush=True)
     common = ["--steps", str(args.steps), "--repeats", str(args.repeats), "--warmup", str(args.warmup),
@@ -171,12 +173,15 @@ def main() -> None:
                 plain = res["seconds"] if row == "plain" else plain
                 ratio = res["seconds"] / plain if plain else float("nan")
                 dT = f"{res['max_abs_dT']:.1e}" if "max_abs_dT" in res else ""
+                # The call's own registration phase is one plain inference made seconds earlier in the same
+                # process: a ratio to it is immune to load changing between the subprocesses.
+                own = res["seconds"] / res["phases"]["register"] if res.get("phases", {}).get("register") else 1.0
                 prof = ""
                 if "phases" in res:
                     prof = res["cache_level"] + " " + " ".join(f"{k}={v:.2f}" for k, v in res["phases"].items()
                                                                if v >= 0.005)
                 print(f"{model_name:>9} {res['n_src']:>6d} {res['n_tgt']:>6d} {row:>13} {res['seconds']:>8.2f} "
-                      f"{ratio:>8.1f} {res['peak_growth_mib']:>7.0f} {dT:>8}  {prof}", flush=True)
+                      f"{ratio:>8.1f} {own:>9.1f} {res['peak_growth_mib']:>7.0f} {dT:>8}  {prof}", flush=True)
     if args.calls:
         print(f"\nresident memory over {args.calls} consecutive TTA calls (reference model, 128 points, 1 step):")
         for i, mib in memory_over_calls(args.calls):
