@@ -325,6 +325,8 @@ class TestNamesAreChecked:
         ({"resample": "never"}, ValueError, "resample"),
         ({"divergence_ratio": 0.5}, ValueError, "divergence_ratio"),
         ({"seed": 1.5}, TypeError, "seed"),
+        ({"seed": 2**70}, ValueError, "seed"),
+        ({"task_options": {"correspondence": 5}}, TypeError, "task_options"),
         ({"reuse_encodings": "yes"}, TypeError, "reuse_encodings"),
     ])
     def test_bad_arguments_name_the_argument(self, model, kwargs, error, message):

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import io as _io
 import os
+import tokenize
 import zipfile
 from pathlib import Path
 from typing import Union
@@ -153,7 +154,7 @@ def _finish_points(path: Path, arr: np.ndarray, drop_nonfinite: bool) -> Tensor:
 def _load_npy(path: Path) -> np.ndarray:
     try:
         return np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
+    except (ValueError, OSError, EOFError, SyntaxError, tokenize.TokenError) as exc:  # numpy parses the header
         raise _fail(path, f"not a readable .npy array ({exc})") from exc
 
 
@@ -169,7 +170,7 @@ def _load_npz(path: Path) -> np.ndarray:
                     return archive[key]
             if len(keys) == 1:
                 return archive[keys[0]]
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+    except (ValueError, OSError, EOFError, SyntaxError, tokenize.TokenError, zipfile.BadZipFile) as exc:
         raise _fail(path, f"not a readable .npz archive ({exc})") from exc
     raise _fail(path, f"cannot tell which array holds the points: keys {keys}; name it 'points'")
 

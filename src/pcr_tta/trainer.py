@@ -297,6 +297,16 @@ class MetaAuxTrainer:
 
     def _local_items(self, batch: Batch) -> list[tuple[int, RegistrationPair]]:
         self._check_batch(batch)
+        ref = next(self.wrapper.model.parameters(), None)
+        if ref is not None:
+            for i, pair in enumerate(batch):
+                for name in ("source", "target"):
+                    cloud = getattr(pair, name)
+                    if cloud.dtype != ref.dtype or cloud.device != ref.device:
+                        raise TypeError(
+                            f"batch[{i}] ({pair.name!r}).{name} is {cloud.dtype} on {cloud.device} but the model's "
+                            f"parameters are {ref.dtype} on {ref.device}; convert the pair (or the model)"
+                        )
         return [(i, pair) for i, pair in enumerate(batch) if i % self.world_size == self.rank]
 
     def _preprocess(self, pair: RegistrationPair) -> tuple[Tensor, Tensor]:

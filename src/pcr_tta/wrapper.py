@@ -177,6 +177,15 @@ class TTAWrapper(nn.Module):
             raise ValueError(f"aux_points must be None or an integer >= 3, got {aux_points!r}")
         if isinstance(seed, bool) or not isinstance(seed, int):
             raise TypeError(f"seed must be an int, got {type(seed).__name__}")
+        if not 0 <= seed < 2**63:
+            raise ValueError(f"seed must be in [0, 2**63) (a torch.Generator seed), got {seed}")
+        if task_options is not None and (
+            not isinstance(task_options, Mapping) or not all(isinstance(v, Mapping) for v in task_options.values())
+        ):
+            raise TypeError(
+                "task_options must map task names to keyword dicts, e.g. {'correspondence': {'max_translation': 0.3}}"
+                f", got {task_options!r}"
+            )
         if divergence_ratio is not None and not (
             isinstance(divergence_ratio, (int, float)) and math.isfinite(divergence_ratio) and divergence_ratio > 1
         ):

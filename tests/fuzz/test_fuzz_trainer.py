@@ -123,6 +123,8 @@ def _step_problem(trainer: MetaAuxTrainer, record: Any) -> str | None:
     if not isinstance(record, dict):
         return f"step returned {type(record).__name__}"
     bad = {k: v for k, v in record.items() if isinstance(v, float) and not math.isfinite(v)}
+    if record.get("pairs") == 0:  # every pair was skipped (too few points): no step, losses undefined (NaN)
+        bad = {}
     return first_problem(f"non-finite record entries {bad}" if bad else None,
                          finite_params_problem(trainer.wrapper, "parameters after the step"))
 

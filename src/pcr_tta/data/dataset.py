@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import tokenize
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -151,6 +152,10 @@ def load_pair_npz(path: str | os.PathLike[str]) -> RegistrationPair:
                     raise PairFileError(f"{path}: 'meta' must decode to a JSON object, got {type(meta).__name__}")
     except PairFileError:
         raise
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:  # truncated members surface on access
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, SyntaxError, tokenize.TokenError) as exc:
+        # truncated members surface on access; numpy parses member headers with tokenize
         raise PairFileError(f"{path}: corrupt .npz pair file ({exc})") from exc
-    return RegistrationPair(source=source, target=target, T_target_source=T, meta=meta)
+    try:
+        return RegistrationPair(source=source, target=target, T_target_source=T, meta=meta)
+    except (TypeError, ValueError) as exc:  # the pair's own checks (clouds, rigid ground truth): name the file
+        raise PairFileError(f"{path}: {exc}") from None
