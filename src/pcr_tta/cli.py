@@ -736,7 +736,11 @@ def _cmd_eval(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
               file=sys.stderr)
     print(f"wrote {csv_path}, {out / JSON_NAME}, {out / TABLE_NAME}, {out / PNG_NAME}")
     total = sum(len(rows) for rows in scores.values())
-    return 1 if failed and len(failed) == total else 0
+    if failed and len(failed) == total:
+        print(f"pcr-tta eval: error: every pair failed ({total} score(s)); see the 'error' column of {csv_path}",
+              file=sys.stderr)
+        return 1
+    return 0
 
 
 def _majority_preset(scores: dict[str, list[PairScore]]) -> str:

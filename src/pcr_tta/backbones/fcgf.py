@@ -316,7 +316,8 @@ def from_official_state_dict(
         elif w1.dim() == 2:
             (in_channels, c1), k3 = w1.shape, 1
         else:
-            raise ValueError(f"conv1.kernel must be 2-D or 3-D, got shape {tuple(w1.shape)}")
+            raise ValueError(f"not an FCGF ResUNetBN2C state dict: conv1.kernel must be 2-D or 3-D, got shape "
+                             f"{tuple(w1.shape)}")
         channels = (int(c1), int(sd["conv2.kernel"].shape[2]), int(sd["conv3.kernel"].shape[2]),
                     int(sd["conv4.kernel"].shape[2]))
         tr_channels = (int(sd["conv1_tr.kernel"].shape[-1]), int(sd["conv2_tr.kernel"].shape[2]),
@@ -328,7 +329,8 @@ def from_official_state_dict(
         ) from err
     k = round(int(k3) ** (1.0 / dimension))
     if k**dimension != int(k3):
-        raise ValueError(f"conv1.kernel has {k3} offsets, which is not k^{dimension} for a {dimension}-D network")
+        raise ValueError(f"not an FCGF ResUNetBN2C state dict: conv1.kernel has {k3} offsets, which is not "
+                         f"k^{dimension} for a {dimension}-D network")
     expected = official_state_dict_shapes(int(in_channels), out_channels, k, channels, tr_channels, dimension)
     missing = sorted(set(expected) - set(sd))
     unexpected = sorted(set(sd) - set(expected))
