@@ -1,4 +1,8 @@
-"""MetaAuxTrainer: joint training (L_pri + L_aux), then meta-auxiliary training (MAML over the auxiliary loss).
+"""MetaAuxTrainer: primary training (L_pri), joint training (L_pri + L_aux), then meta-auxiliary training (MAML).
+
+Primary training (the paper's first stage) descends the batch mean of the model's own supervised loss only (for
+the voxel backbones: the head's loss plus ``descriptor_weight`` x FCGF's hardest-contrastive loss); the task heads
+and the balancer receive no gradient. It uses ``joint_lr``.
 
 Meta-auxiliary training (Point-TTA, Algorithm 1), per batch ``B`` of pairs:
 
@@ -84,7 +88,7 @@ class TrainerConfig:
         inner_lr: inner step size α (paper: 2.5e-5), finite, ``>= 0``.
         outer_lr: outer step size β for meta-training (paper: 2.5e-5), finite, ``>= 0``. It scales the *mean*
             gradient over the batch (see the module docstring), so it does not depend on the batch size.
-        joint_lr: learning rate of joint training (finite, ``>= 0``; also applied to the batch mean).
+        joint_lr: learning rate of joint and primary training (finite, ``>= 0``; also applied to the batch mean).
         first_order: drop second-order terms of the meta-gradient.
         outer_optimizer: ``"adam"`` or ``"sgd"`` (SGD with momentum 0.9; for both phases).
         aux_weight: weight (finite, ``>= 0``) of the auxiliary loss in joint training and of the
@@ -206,7 +210,7 @@ class MetaAuxTrainer:
 
     def _make_optimizer(self, phase: str, config: TrainerConfig | None = None) -> torch.optim.Optimizer:
         config = config or self.config
-        lr = config.joint_lr if phase == "joint" else config.outer_lr
+        lr = config.outer_lr if phase == "meta" else config.joint_lr
         if config.outer_optimizer == "adam":
             return torch.optim.Adam(self._trainable(), lr=lr)
         return torch.optim.SGD(self._trainable(), lr=lr, momentum=0.9)
@@ -322,6 +326,40 @@ class MetaAuxTrainer:
             raise
 
     # --------------------------------------------------------------------------------------------- steps
+    def primary_step(self, batch: Batch) -> dict[str, Any]:
+        """One primary step on the batch mean of ``L_pri`` alone (training mode, learning rate ``joint_lr``).
+
+        All-or-nothing like :meth:`joint_step`. The record's ``aux_loss`` is ``nan`` (not computed).
+
+        Raises:
+            TypeError / ValueError: a malformed batch, before any computation.
+            NonFiniteLossError: the averaged gradient is NaN/inf.
+        """
+        return self._transactional(self._primary_step, batch)
+
+    def _primary_step(self, batch: Batch) -> dict[str, Any]:
+        w = self.wrapper
+        items = self._local_items(batch)
+        optimizer = self._ensure_phase("primary")
+        t0 = time.perf_counter()
+        w.train()
+        pri_sum = 0.0
+        contributed = 0
+        for _, pair in items:
+            try:
+                self._preprocess(pair)
+                pri, _ = w.primary_objective(pair.source, pair.target, pair.T_target_source)
+            except InsufficientPointsError:
+                self.skipped += 1
+                continue
+            pri.backward()
+            pri_sum += float(pri.detach())
+            contributed += 1
+        norm = self._reduce_and_step(optimizer, contributed)
+        record = self._log("primary", contributed, pri_sum, 0.0, norm, t0)
+        record["aux_loss"] = math.nan
+        return record
+
     def joint_step(self, batch: Batch) -> dict[str, Any]:
         """One joint step on the batch mean of ``L_pri + aux_weight · L_aux`` (training mode; BYOL's target is the
         EMA copy). All-or-nothing: if it raises, parameters, optimizer, EMA, buffers and step are unchanged.
@@ -450,6 +488,10 @@ class MetaAuxTrainer:
         return record
 
     # ----------------------------------------------------------------------------------------------- fit
+    def fit_primary(self, loader: Iterable[Batch], epochs: int = 1, *, progress: bool = True) -> list[dict[str, Any]]:
+        """Primary training (L_pri only) over ``epochs`` passes of ``loader`` (same rules as :meth:`fit_joint`)."""
+        return self._fit(self.primary_step, loader, epochs, progress, "primary")
+
     def fit_joint(self, loader: Iterable[Batch], epochs: int = 1, *, progress: bool = True) -> list[dict[str, Any]]:
         """Joint training over ``epochs`` passes of ``loader`` (a re-iterable of lists of pairs).
 
@@ -599,8 +641,10 @@ class MetaAuxTrainer:
         if not isinstance(history, list) or not all(isinstance(r, dict) for r in history):
             raise ValueError(f"trainer checkpoint {where}: 'history' must be a list of dicts")
         phase = state["phase"]
-        if phase not in (None, "joint", "meta"):
-            raise ValueError(f"trainer checkpoint {where}: 'phase' must be None, 'joint' or 'meta', got {phase!r}")
+        if phase not in (None, "primary", "joint", "meta"):
+            raise ValueError(
+                f"trainer checkpoint {where}: 'phase' must be None, 'primary', 'joint' or 'meta', got {phase!r}"
+            )
         optimizer = self._checked_optimizer(state, phase, config, where, on_config_mismatch)
 
         # Commit: nothing above wrote to the trainer or the wrapper.
@@ -701,7 +745,7 @@ class MetaAuxTrainer:
                     )
                 if isinstance(value, Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
                     raise ValueError(f"trainer checkpoint {where}: optimizer state {key!r} contains NaN or inf")
-        lr = config.joint_lr if phase == "joint" else config.outer_lr
+        lr = config.outer_lr if phase == "meta" else config.joint_lr
         for group in optimizer.param_groups:
             group["lr"] = lr  # load_state_dict restores the saved lr; the (checked) config decides
         return optimizer

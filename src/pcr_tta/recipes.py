@@ -1,0 +1,505 @@
+"""Training recipes: every setting of a three-stage Point-TTA training run, as JSON-serialisable dataclasses.
+
+A :class:`TrainingRecipe` says what to train (:class:`ModelSpec`: backbone, FCGF widths, head settings), on what
+(:class:`DomainSpec`: a synthetic generator domain, its training pool and a fixed seeded validation split), how
+(:class:`StageSpec` per stage: steps, learning rate, batch size, validation interval, declared CPU budget) and
+which test-time adaptation settings the meta stage trains for (:class:`TTASpec`). The three stages follow the
+paper:
+
+1. ``primary``: encoder + head on ``L_pri`` (the head's loss + ``descriptor_weight`` x FCGF's hardest-contrastive
+   descriptor loss);
+2. ``joint``: ``L_pri + aux_weight * L_aux`` (the auxiliary heads learn their tasks on the trained encoder);
+3. ``meta``: meta-auxiliary training (Algorithm 1, :meth:`pcr_tta.MetaAuxTrainer.meta_step`).
+
+A recipe round-trips through JSON (:meth:`TrainingRecipe.to_json` / :meth:`TrainingRecipe.from_json`) and is
+stored in every checkpoint :func:`pcr_tta.training.run_recipe` writes. :data:`RECIPES` holds the built-in ones:
+``pointdsc-indoor`` / ``pointdsc-outdoor`` (the shipped models' recipes), ``dgr-indoor`` / ``dhvr-indoor`` (the
+other heads on the same encoder) and ``smoke`` (tiny models, all three stages in seconds, for tests).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import numbers
+import os
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+from ._atomic import atomic_write
+
+__all__ = [
+    "DomainSpec",
+    "ModelSpec",
+    "StageSpec",
+    "TTASpec",
+    "TrainingRecipe",
+    "RECIPES",
+    "STAGES",
+    "BACKBONES",
+    "get_recipe",
+]
+
+#: Stage names in training order.
+STAGES = ("primary", "joint", "meta")
+#: Backbones a :class:`ModelSpec` can build (all on the FCGF encoder).
+BACKBONES = ("pointdsc", "dgr", "dhvr")
+_RECIPE_FORMAT = "pcr_tta.TrainingRecipe/1"
+
+
+def _int(value: Any, name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an int, got {value!r} ({type(value).__name__})")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def _float(value: Any, name: str, *, positive: bool = False, maximum: float = math.inf) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number, got {value!r} ({type(value).__name__})")
+    value = float(value)
+    if not math.isfinite(value) or value < 0 or (positive and value == 0) or value > maximum:
+        kind = "positive" if positive else "non-negative"
+        raise ValueError(f"{name} must be a finite {kind} number <= {maximum}, got {value}")
+    return value
+
+
+def _jsonable(value: Any, name: str) -> Any:
+    """Tuples become lists, so that a recipe equals its JSON round trip; anything JSON cannot hold is refused."""
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v, name) for v in value]
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v, f"{name}[{k!r}]") for k, v in value.items()}
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    if isinstance(value, numbers.Real) and math.isfinite(float(value)):
+        return float(value)
+    raise TypeError(f"{name} must hold JSON values (numbers, strings, lists, dicts), got {value!r}")
+
+
+def _put(obj: Any, name: str, value: Any) -> None:
+    object.__setattr__(obj, name, value)
+
+
+@dataclass(frozen=True)
+class DomainSpec:
+    """Where the training and validation pairs come from (:mod:`pcr_tta.data.synthetic`).
+
+    Attributes:
+        name: a domain of :data:`pcr_tta.data.synthetic.DOMAINS` (``"indoor-rgbd"``, ``"outdoor-lidar"``, ...).
+        overrides: :func:`~pcr_tta.data.synthetic.shift` knobs applied to it (e.g. ``{"num_points": 4096}``).
+        train_pairs: size of the training pool; step ``s`` of a stage reads pool items
+            ``(s * batch_size + j) mod train_pairs`` (a fixed order, so a resumed run sees the same batches).
+        train_seed: :class:`~pcr_tta.data.synthetic.SyntheticPairs` seed of the pool.
+        val_pairs: size of the validation split (0: no validation).
+        val_seed: its seed; must differ from ``train_seed`` (disjoint pair seeds, hence different scenes).
+        thresholds: registration-recall preset of :data:`pcr_tta.metrics.PRESETS` (``"indoor"``: 15 deg / 0.3 m,
+            ``"outdoor"``: 5 deg / 0.6 m).
+        rotation_augmentation_deg: FCGF's augmentation: each training source cloud is rotated about its centroid
+            by a random angle uniform in ``[0, this]`` degrees (ground truth updated), so descriptors learn
+            rotation robustness. 0 disables it.
+        jitter_m: standard deviation of Gaussian jitter added to every training point, metres (0: off).
+        cache: cache generated training/validation pairs as NPZ under ``OUT/cache`` (generation is the
+            dominant cost of small models).
+    """
+
+    name: str = "indoor-rgbd"
+    overrides: dict[str, Any] = field(default_factory=dict)
+    train_pairs: int = 2000
+    train_seed: int = 0
+    val_pairs: int = 32
+    val_seed: int = 1
+    thresholds: str = "indoor"
+    rotation_augmentation_deg: float = 180.0
+    jitter_m: float = 0.0
+    cache: bool = True
+
+    def __post_init__(self) -> None:
+        from .data.synthetic import DOMAINS  # lazy: open3d is heavy
+
+        if self.name not in DOMAINS:
+            raise ValueError(f"domain.name must be one of {sorted(DOMAINS)}, got {self.name!r}")
+        if not isinstance(self.overrides, Mapping):
+            raise TypeError(f"domain.overrides must be a dict of shift knobs, got {type(self.overrides).__name__}")
+        _put(self, "overrides", _jsonable(dict(self.overrides), "domain.overrides"))
+        _put(self, "train_pairs", _int(self.train_pairs, "domain.train_pairs", 1))
+        _put(self, "train_seed", _int(self.train_seed, "domain.train_seed", 0))
+        _put(self, "val_pairs", _int(self.val_pairs, "domain.val_pairs", 0))
+        _put(self, "val_seed", _int(self.val_seed, "domain.val_seed", 0))
+        if self.val_pairs and self.val_seed == self.train_seed:
+            raise ValueError(f"domain.val_seed must differ from domain.train_seed ({self.train_seed}): "
+                             "the validation split would repeat training pairs")
+        if self.thresholds not in ("indoor", "outdoor"):
+            raise ValueError(f"domain.thresholds must be 'indoor' or 'outdoor', got {self.thresholds!r}")
+        _put(self, "rotation_augmentation_deg",
+             _float(self.rotation_augmentation_deg, "domain.rotation_augmentation_deg", maximum=180.0))
+        _put(self, "jitter_m", _float(self.jitter_m, "domain.jitter_m"))
+        if not isinstance(self.cache, bool):
+            raise TypeError(f"domain.cache must be True or False, got {self.cache!r}")
+
+    def config(self):
+        """The :class:`~pcr_tta.data.synthetic.DomainConfig` (validated; a bad override raises ``ValueError``)."""
+        from .data.synthetic import shift
+
+        return shift(self.name, **self.overrides) if self.overrides else shift(self.name)
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """The network: an FCGF encoder (:class:`~pcr_tta.backbones.FCGFEncoder`) and a registration head.
+
+    Attributes:
+        backbone: ``"pointdsc"``, ``"dgr"`` or ``"dhvr"``.
+        voxel_size: preprocessing and FCGF voxel edge, metres (0.05 indoor, 0.30 outdoor).
+        fcgf_channels: FCGF encoder widths at tensor strides 1, 2, 4, 8 (official: 32, 64, 128, 256).
+        fcgf_tr_channels: FCGF decoder widths at strides 1, 2, 4, 8 (official: 64, 64, 64, 128).
+        feature_dim: descriptor channels (official: 32).
+        conv1_kernel_size: FCGF's first kernel (official: 7 indoor, 5 outdoor).
+        head: keyword settings of the head: :class:`~pcr_tta.backbones.PointDSC` arguments (``num_layers``,
+            ``num_channels``, ``inlier_threshold``, ``sigma_d``, ``nms_radius``, ...) for ``"pointdsc"``,
+            :class:`~pcr_tta.backbones.DGRConfig` / :class:`~pcr_tta.backbones.DHVRConfig` fields otherwise.
+        max_correspondences: cap on correspondences after matching (PointDSC only; ``None``: no cap).
+        descriptor_weight: weight of the hardest-contrastive descriptor loss inside ``L_pri``
+            (:attr:`~pcr_tta.backbones._common.VoxelEncoderModel.descriptor_weight`); ``> 0`` trains the encoder.
+        aux_tasks: auxiliary task names of the :class:`~pcr_tta.TTAWrapper`.
+    """
+
+    backbone: str = "pointdsc"
+    voxel_size: float = 0.05
+    fcgf_channels: tuple[int, int, int, int] = (16, 32, 64, 64)
+    fcgf_tr_channels: tuple[int, int, int, int] = (32, 32, 32, 64)
+    feature_dim: int = 32
+    conv1_kernel_size: int = 5
+    head: dict[str, Any] = field(default_factory=dict)
+    max_correspondences: int | None = 2000
+    descriptor_weight: float = 1.0
+    aux_tasks: tuple[str, ...] = ("reconstruction", "byol", "correspondence")
+
+    def __post_init__(self) -> None:
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"model.backbone must be one of {BACKBONES}, got {self.backbone!r}")
+        _put(self, "voxel_size", _float(self.voxel_size, "model.voxel_size", positive=True))
+        for name in ("fcgf_channels", "fcgf_tr_channels"):
+            value = getattr(self, name)
+            if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 4:
+                raise ValueError(f"model.{name} must be 4 widths (strides 1, 2, 4, 8), got {value!r}")
+            _put(self, name, tuple(_int(v, f"model.{name}[{i}]", 1) for i, v in enumerate(value)))
+        _put(self, "feature_dim", _int(self.feature_dim, "model.feature_dim", 1))
+        _put(self, "conv1_kernel_size", _int(self.conv1_kernel_size, "model.conv1_kernel_size", 1))
+        if not isinstance(self.head, Mapping):
+            raise TypeError(f"model.head must be a dict of head settings, got {type(self.head).__name__}")
+        _put(self, "head", _jsonable(dict(self.head), "model.head"))
+        if self.max_correspondences is not None:
+            _put(self, "max_correspondences", _int(self.max_correspondences, "model.max_correspondences", 3))
+        _put(self, "descriptor_weight", _float(self.descriptor_weight, "model.descriptor_weight"))
+        if isinstance(self.aux_tasks, str) or not all(isinstance(t, str) for t in self.aux_tasks):
+            raise TypeError(f"model.aux_tasks must be a list of task names, got {self.aux_tasks!r}")
+        _put(self, "aux_tasks", tuple(self.aux_tasks))
+        if not self.aux_tasks:
+            raise ValueError("model.aux_tasks must name at least one auxiliary task (stages 2 and 3 train them)")
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """One training stage.
+
+    Attributes:
+        steps: optimisation steps (0 skips the stage).
+        lr: learning rate (Adam; for ``meta`` the outer step size β).
+        batch_size: pairs per step.
+        val_every: validate every this many steps (and always after the last one); 0: only after the last.
+        checkpoint_every: save the checkpoint every this many steps (and after the last one and on a time stop).
+        cpu_budget_hours: declared CPU cost of the full stage (core-hours, an estimate from ``docs/training.md``;
+            reported next to the measured cost, never enforced: ``max_seconds`` bounds one sitting).
+        inner_steps: inner-loop steps on ``L_aux`` (``meta`` only; paper: 5).
+        inner_lr: inner step size α (``meta`` only; paper: 2.5e-5).
+        first_order: drop the second-order terms of the meta-gradient (``meta`` only).
+        aux_weight: weight of ``L_aux`` (``joint``) or of the auxiliary-branch update (``meta``).
+        grad_clip: max global gradient norm (``None``: off).
+    """
+
+    steps: int = 1000
+    lr: float = 1e-3
+    batch_size: int = 4
+    val_every: int = 250
+    checkpoint_every: int = 50
+    cpu_budget_hours: float = 1.0
+    inner_steps: int = 5
+    inner_lr: float = 2.5e-5
+    first_order: bool = False
+    aux_weight: float = 1.0
+    grad_clip: float | None = 10.0
+
+    def __post_init__(self) -> None:
+        _put(self, "steps", _int(self.steps, "steps", 0))
+        _put(self, "lr", _float(self.lr, "lr"))
+        _put(self, "batch_size", _int(self.batch_size, "batch_size", 1))
+        _put(self, "val_every", _int(self.val_every, "val_every", 0))
+        _put(self, "checkpoint_every", _int(self.checkpoint_every, "checkpoint_every", 1))
+        _put(self, "cpu_budget_hours", _float(self.cpu_budget_hours, "cpu_budget_hours"))
+        _put(self, "inner_steps", _int(self.inner_steps, "inner_steps", 0))
+        _put(self, "inner_lr", _float(self.inner_lr, "inner_lr"))
+        if not isinstance(self.first_order, bool):
+            raise TypeError(f"first_order must be True or False, got {self.first_order!r}")
+        _put(self, "aux_weight", _float(self.aux_weight, "aux_weight"))
+        if self.grad_clip is not None:
+            _put(self, "grad_clip", _float(self.grad_clip, "grad_clip", positive=True))
+
+
+@dataclass(frozen=True)
+class TTASpec:
+    """Test-time adaptation settings of the trained :class:`~pcr_tta.TTAWrapper` (the meta stage trains for them).
+
+    Attributes:
+        steps: adaptation steps per pair (paper: 5).
+        lr: adaptation step size α (paper: 2.5e-5; the meta stage's ``inner_lr`` should match it).
+        optimizer: ``"sgd"`` or ``"adam"``.
+        adapt: parameter selection (group names or globs, see :class:`~pcr_tta.TTAWrapper`).
+        norm: ``"frozen"`` or ``"batch"``.
+        grad_clip: max gradient norm per adaptation step (``None``: off).
+    """
+
+    steps: int = 5
+    lr: float = 2.5e-5
+    optimizer: str = "sgd"
+    adapt: tuple[str, ...] = ("auto",)
+    norm: str = "frozen"
+    grad_clip: float | None = None
+
+    def __post_init__(self) -> None:
+        _put(self, "steps", _int(self.steps, "tta.steps", 0))
+        _put(self, "lr", _float(self.lr, "tta.lr"))
+        if self.optimizer not in ("sgd", "adam"):
+            raise ValueError(f"tta.optimizer must be 'sgd' or 'adam', got {self.optimizer!r}")
+        adapt = (self.adapt,) if isinstance(self.adapt, str) else tuple(self.adapt)
+        if not adapt or not all(isinstance(a, str) for a in adapt):
+            raise TypeError(f"tta.adapt must be a non-empty list of group names or globs, got {self.adapt!r}")
+        _put(self, "adapt", adapt)
+        if self.norm not in ("frozen", "batch"):
+            raise ValueError(f"tta.norm must be 'frozen' or 'batch', got {self.norm!r}")
+        if self.grad_clip is not None:
+            _put(self, "grad_clip", _float(self.grad_clip, "tta.grad_clip", positive=True))
+
+
+_SECTIONS = {"domain": DomainSpec, "model": ModelSpec, "primary": StageSpec, "joint": StageSpec,
+             "meta": StageSpec, "tta": TTASpec}
+
+
+def _section(cls: type, data: Any, where: str) -> Any:
+    if isinstance(data, cls):
+        return data
+    if not isinstance(data, Mapping):
+        raise TypeError(f"recipe section {where!r} must be a dict, got {type(data).__name__}")
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"recipe section {where!r} has unknown setting(s) {unknown}; valid: {sorted(known)}")
+    try:
+        return cls(**data)
+    except (TypeError, ValueError) as exc:
+        raise type(exc)(f"recipe section {where!r}: {exc}") from exc
+
+
+@dataclass(frozen=True)
+class TrainingRecipe:
+    """A complete three-stage training run (see the module docstring).
+
+    Attributes:
+        name: recipe name (checkpoint and model-card label).
+        domain: :class:`DomainSpec`.
+        model: :class:`ModelSpec`.
+        primary, joint, meta: :class:`StageSpec` of the three stages, run in that order.
+        tta: :class:`TTASpec`.
+        seed: seeds the weight initialisation, the per-step augmentation and the trainers' per-item draws.
+        description: free text.
+
+    Sections may be given as dicts (as in JSON); they are validated on construction and a bad value raises
+    ``TypeError`` / ``ValueError`` naming the section and setting.
+    """
+
+    name: str
+    domain: DomainSpec = field(default_factory=DomainSpec)
+    model: ModelSpec = field(default_factory=ModelSpec)
+    primary: StageSpec = field(default_factory=StageSpec)
+    joint: StageSpec = field(default_factory=StageSpec)
+    meta: StageSpec = field(default_factory=StageSpec)
+    tta: TTASpec = field(default_factory=TTASpec)
+    seed: int = 0
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"recipe name must be a non-empty string, got {self.name!r}")
+        for name, cls in _SECTIONS.items():
+            _put(self, name, _section(cls, getattr(self, name), name))
+        _put(self, "seed", _int(self.seed, "seed", 0))
+        if not isinstance(self.description, str):
+            raise TypeError(f"description must be a string, got {type(self.description).__name__}")
+
+    def stage(self, name: str) -> StageSpec:
+        """The :class:`StageSpec` of ``name`` (one of :data:`STAGES`)."""
+        if name not in STAGES:
+            raise ValueError(f"unknown stage {name!r}; stages are {STAGES}")
+        return getattr(self, name)
+
+    def replace(self, **changes: Any) -> TrainingRecipe:
+        """A copy with some top-level fields changed (sections as dataclasses or dicts), validated."""
+        return dataclasses.replace(self, **changes)
+
+    # -------------------------------------------------------------------------------------- serialisation
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON types only (tuples as lists), with a ``format`` tag."""
+        return {"format": _RECIPE_FORMAT, **_jsonable(asdict(self), "recipe")}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TrainingRecipe:
+        """Inverse of :meth:`to_dict`.
+
+        Raises:
+            ValueError / TypeError: not a recipe (wrong ``format``), unknown sections or settings, bad values.
+        """
+        if not isinstance(data, Mapping):
+            raise TypeError(f"a recipe must be a dict, got {type(data).__name__}")
+        data = dict(data)
+        fmt = data.pop("format", _RECIPE_FORMAT)
+        if fmt != _RECIPE_FORMAT:
+            raise ValueError(f"not a training recipe: format {fmt!r}, expected {_RECIPE_FORMAT!r}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"recipe has unknown field(s) {unknown}; valid: {sorted(known)}")
+        if "name" not in data:
+            raise ValueError("recipe has no 'name'")
+        return cls(**data)
+
+    def to_json(self, *, indent: int | None = 2) -> str:
+        """The recipe as a JSON document."""
+        return json.dumps(self.to_dict(), indent=indent, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> TrainingRecipe:
+        """Parse :meth:`to_json` output (``ValueError`` naming the problem for malformed JSON)."""
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"recipe is not valid JSON: {exc}") from exc
+        return cls.from_dict(data)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write :meth:`to_json` to ``path`` atomically."""
+        with atomic_write(path, "w") as fh:
+            fh.write(self.to_json() + "\n")
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> TrainingRecipe:
+        """Read a recipe JSON file (``ValueError`` naming the file when it is missing or invalid)."""
+        try:
+            text = Path(path).read_text()
+        except OSError as exc:
+            raise ValueError(f"cannot read recipe file {os.fspath(path)!r}: {exc}") from exc
+        try:
+            return cls.from_json(text)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"recipe file {os.fspath(path)!r}: {exc}") from exc
+
+    def fingerprint(self) -> str:
+        """Short hash of every setting except ``description`` (a resume checks it)."""
+        data = self.to_dict()
+        data.pop("description", None)
+        return hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
+
+
+# ------------------------------------------------------------------------------------------------ built-ins
+def _pointdsc_head(indoor: bool, **kw: Any) -> dict[str, Any]:
+    # Official 3DMatch / KITTI test settings (PointDSC config.json); fewer layers than the released 12 to fit CPU
+    # training (see docs/training.md for the cost model).
+    base = (dict(inlier_threshold=0.10, sigma_d=0.10, nms_radius=0.10) if indoor
+            else dict(inlier_threshold=0.60, sigma_d=1.20, nms_radius=0.60, refine_threshold=1.20))
+    return {**base, "num_layers": 6, "num_channels": 64, **kw}
+
+
+def _real(name: str, backbone: str, indoor: bool, description: str) -> TrainingRecipe:
+    if indoor:
+        domain = DomainSpec(name="indoor-rgbd", train_pairs=4000, train_seed=0, val_pairs=64, val_seed=1,
+                            thresholds="indoor", rotation_augmentation_deg=180.0, jitter_m=0.005)
+        model = dict(voxel_size=0.05, conv1_kernel_size=7)
+    else:
+        domain = DomainSpec(name="outdoor-lidar", train_pairs=3000, train_seed=0, val_pairs=64, val_seed=1,
+                            thresholds="outdoor", rotation_augmentation_deg=15.0, jitter_m=0.02)
+        model = dict(voxel_size=0.30, conv1_kernel_size=5)
+    head = _pointdsc_head(indoor) if backbone == "pointdsc" else {}
+    return TrainingRecipe(
+        name=name,
+        description=description,
+        domain=domain,
+        model=ModelSpec(backbone=backbone, head=head, max_correspondences=2000, descriptor_weight=1.0, **model),
+        primary=StageSpec(steps=6000, lr=1e-3, batch_size=4, val_every=500, checkpoint_every=50,
+                          cpu_budget_hours=12.0, grad_clip=10.0),
+        joint=StageSpec(steps=1500, lr=2e-4, batch_size=4, val_every=500, checkpoint_every=50,
+                        cpu_budget_hours=4.0, aux_weight=1.0),
+        meta=StageSpec(steps=600, lr=2.5e-5, batch_size=2, val_every=200, checkpoint_every=10,
+                       cpu_budget_hours=6.0, inner_steps=5, inner_lr=2.5e-5, first_order=False, aux_weight=1.0),
+        tta=TTASpec(steps=5, lr=2.5e-5, optimizer="sgd", adapt=("auto",), norm="frozen"),
+        seed=0,
+    )
+
+
+def _smoke() -> TrainingRecipe:
+    return TrainingRecipe(
+        name="smoke",
+        description="tiny models on small object pairs: all three stages in seconds (tests, CI, plumbing checks)",
+        domain=DomainSpec(name="object", overrides={"num_points": 256}, train_pairs=4, train_seed=0,
+                          val_pairs=2, val_seed=1, thresholds="indoor", rotation_augmentation_deg=30.0,
+                          jitter_m=0.0005, cache=False),
+        model=ModelSpec(backbone="pointdsc", voxel_size=0.01, fcgf_channels=(4, 8, 8, 8),
+                        fcgf_tr_channels=(8, 8, 8, 8), feature_dim=8, conv1_kernel_size=3,
+                        head=dict(num_layers=1, num_channels=8, inlier_threshold=0.02, sigma_d=0.02,
+                                  nms_radius=0.02, k=8),
+                        max_correspondences=128, descriptor_weight=1.0,
+                        aux_tasks=("reconstruction", "correspondence")),
+        primary=StageSpec(steps=3, lr=1e-3, batch_size=2, val_every=2, checkpoint_every=1, cpu_budget_hours=0.001),
+        joint=StageSpec(steps=2, lr=1e-3, batch_size=2, val_every=0, checkpoint_every=1, cpu_budget_hours=0.001),
+        meta=StageSpec(steps=2, lr=1e-4, batch_size=2, val_every=0, checkpoint_every=1, cpu_budget_hours=0.001,
+                       inner_steps=1, inner_lr=1e-3, first_order=True),
+        tta=TTASpec(steps=1, lr=1e-3),
+        seed=0,
+    )
+
+
+#: Built-in recipes by name.
+RECIPES: dict[str, TrainingRecipe] = {
+    r.name: r
+    for r in [
+        _real("pointdsc-indoor", "pointdsc", True, "FCGF + PointDSC on synthetic RGB-D rooms (3DMatch-like, 5 cm)"),
+        _real("pointdsc-outdoor", "pointdsc", False,
+              "FCGF + PointDSC on synthetic LiDAR streets (KITTI-like, 30 cm)"),
+        _real("dgr-indoor", "dgr", True, "FCGF + DGR head on synthetic RGB-D rooms"),
+        _real("dhvr-indoor", "dhvr", True, "FCGF + DHVR head on synthetic RGB-D rooms"),
+        _smoke(),
+    ]
+}
+
+
+def get_recipe(recipe: str | os.PathLike | TrainingRecipe) -> TrainingRecipe:
+    """A built-in recipe by name, a recipe JSON file by path, or a :class:`TrainingRecipe` passed through.
+
+    Raises:
+        ValueError: neither a built-in name nor a readable recipe file (the message lists the built-ins).
+    """
+    if isinstance(recipe, TrainingRecipe):
+        return recipe
+    if isinstance(recipe, str) and recipe in RECIPES:
+        return RECIPES[recipe]
+    if isinstance(recipe, (str, os.PathLike)):
+        path = Path(recipe)
+        if path.suffix == ".json" or path.exists():
+            return TrainingRecipe.load(path)
+        raise ValueError(f"unknown recipe {os.fspath(recipe)!r}: not a built-in ({sorted(RECIPES)}) "
+                         "nor an existing JSON file")
+    raise TypeError(f"recipe must be a name, a JSON path or a TrainingRecipe, got {type(recipe).__name__}")

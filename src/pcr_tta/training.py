@@ -1,0 +1,479 @@
+"""Run a :class:`~pcr_tta.recipes.TrainingRecipe`: three resumable stages, metrics, curves and validation.
+
+:func:`run_recipe` trains ``primary`` -> ``joint`` -> ``meta`` (:data:`~pcr_tta.recipes.STAGES`) with
+:class:`~pcr_tta.MetaAuxTrainer` and writes into ``out_dir``:
+
+* ``checkpoint.pt``: the trainer state (weights, optimizer, EMA, step) of the current stage plus the recipe, a
+  ``cursor`` ``{"stage", "step"}``, every metrics row and every validation record. Saved atomically every
+  ``checkpoint_every`` steps, after each stage and when a sitting stops (``max_seconds`` / ``max_steps``), so a
+  killed run loses at most ``checkpoint_every`` steps and a resumed run continues from the cursor;
+* ``recipe.json``: the recipe;
+* ``metrics.csv``: one row per optimisation step (stage, step, losses, gradient norm, pairs, seconds, lambdas);
+* ``validation.csv``: registration recall on the fixed validation split (``domain.val_pairs`` pairs of seed
+  ``domain.val_seed``), every ``val_every`` steps and after each stage;
+* ``loss_curve.png``: losses per step and validation recall;
+* ``final.pt``: after the last stage, the trained :class:`~pcr_tta.TTAWrapper` state dict with the recipe and the
+  final validation (load it with :func:`load_trained`).
+
+Determinism: batch ``s`` of a stage is the training pool items ``(s * batch_size + j) mod train_pairs``, its
+augmentation is drawn from a generator seeded by ``(seed, stage, s, j)``, and the trainer seeds its per-item draws
+from its step; so a run stopped and resumed from its checkpoint ends with the weights an uninterrupted run has.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from ._atomic import atomic_write
+from .geometry import InsufficientPointsError
+from .metrics import PRESETS, rotation_error, translation_error
+from .recipes import STAGES, ModelSpec, StageSpec, TrainingRecipe, TTASpec, get_recipe
+from .trainer import MetaAuxTrainer, TrainerConfig
+from .types import RegistrationPair
+from .wrapper import TTAWrapper
+
+__all__ = ["run_recipe", "RunResult", "build_wrapper", "training_batch", "augment_pair", "validate",
+           "load_trained"]
+
+_RUN_FORMAT = "pcr_tta.training/1"
+CHECKPOINT = "checkpoint.pt"
+FINAL = "final.pt"
+_BASE_COLUMNS = ["stage", "step", "global_step", "primary_loss", "aux_loss", "grad_norm", "pairs", "seconds"]
+_VAL_COLUMNS = ["stage", "step", "global_step", "recall", "median_re_deg", "median_te_m", "failed", "pairs",
+                "seconds"]
+
+
+@dataclass
+class RunResult:
+    """What one :func:`run_recipe` sitting did.
+
+    Attributes:
+        finished: all three stages are complete (``final.pt`` written).
+        stage: the cursor's stage (the stage that runs next, or the last one when finished).
+        step: steps done in that stage.
+        steps_this_sitting: optimisation steps taken by this call.
+        stopped_by: ``None`` (finished), ``"max_seconds"`` or ``"max_steps"``.
+        validation: every validation record so far (dicts with the :data:`_VAL_COLUMNS` keys).
+        out_dir: the run folder.
+        wrapper: the wrapper holding the weights at the end of the sitting.
+    """
+
+    finished: bool
+    stage: str
+    step: int
+    steps_this_sitting: int
+    stopped_by: str | None
+    validation: list[dict[str, Any]]
+    out_dir: Path
+    wrapper: TTAWrapper = field(repr=False)
+
+
+# ------------------------------------------------------------------------------------------------ building
+def build_wrapper(recipe: TrainingRecipe, device: str | torch.device = "cpu") -> TTAWrapper:
+    """The recipe's untrained :class:`~pcr_tta.TTAWrapper` (FCGF encoder + head + auxiliary tasks).
+
+    Weights are initialised from ``recipe.seed`` without touching the caller's global RNG, so two builds are equal.
+    """
+    from .backbones.fcgf import FCGFConfig, FCGFEncoder
+
+    spec: ModelSpec = recipe.model
+    tta: TTASpec = recipe.tta
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(recipe.seed)
+        encoder = FCGFEncoder(FCGFConfig(
+            voxel_size=spec.voxel_size, out_channels=spec.feature_dim, conv1_kernel_size=spec.conv1_kernel_size,
+            channels=spec.fcgf_channels, tr_channels=spec.fcgf_tr_channels,
+        ))
+        model = _head(spec, encoder)
+        model.descriptor_weight = spec.descriptor_weight
+        adapt: Any = tta.adapt[0] if len(tta.adapt) == 1 else list(tta.adapt)
+        wrapper = TTAWrapper(model, aux_tasks=list(spec.aux_tasks), steps=tta.steps, lr=tta.lr,
+                             optimizer=tta.optimizer, adapt=adapt, norm=tta.norm, grad_clip=tta.grad_clip,
+                             seed=recipe.seed)
+    return wrapper.to(device)
+
+
+def _head(spec: ModelSpec, encoder: torch.nn.Module):
+    head = dict(spec.head)
+    try:
+        if spec.backbone == "pointdsc":
+            from .backbones.pointdsc import PointDSC, PointDSCModel
+
+            return PointDSCModel(encoder, PointDSC(**head), voxel_size=spec.voxel_size,
+                                 max_correspondences=spec.max_correspondences)
+        if spec.backbone == "dgr":
+            from .backbones.dgr import DGRConfig, DGRModel
+
+            return DGRModel(encoder, voxel_size=spec.voxel_size, config=DGRConfig(**head))
+        from .backbones.dhvr import DHVRConfig, DHVRModel
+
+        return DHVRModel(encoder, voxel_size=spec.voxel_size, config=DHVRConfig(**head))
+    except TypeError as exc:
+        raise ValueError(f"model.head settings {sorted(head)} do not fit the {spec.backbone} head: {exc}") from exc
+
+
+# ---------------------------------------------------------------------------------------------------- data
+def _rotation(axis: Tensor, angle: float) -> Tensor:
+    K = torch.zeros(3, 3, dtype=torch.float64)
+    K[0, 1], K[0, 2], K[1, 2] = -axis[2], axis[1], -axis[0]
+    K = K - K.T
+    return torch.eye(3, dtype=torch.float64) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
+
+
+def augment_pair(pair: RegistrationPair, generator: torch.Generator, *, rotation_deg: float,
+                 jitter_m: float) -> RegistrationPair:
+    """FCGF-style augmentation: rotate the source about its centroid, jitter both clouds; ground truth follows.
+
+    Args:
+        pair: a pair with ``T_target_source`` (4x4, ``y = R x + t``).
+        generator: the randomness (CPU ``torch.Generator``).
+        rotation_deg: rotation angle uniform in ``[0, rotation_deg]`` degrees about a uniform random axis.
+        jitter_m: Gaussian jitter std, metres, added to every point of both clouds.
+
+    Returns:
+        A new pair; ``apply_transform(T_new, source_new)`` lands where ``apply_transform(T, source)`` did (up to
+        the jitter).
+    """
+    src = pair.source.double()
+    tgt = pair.target.double()
+    T = pair.T_target_source.double().clone()
+    if rotation_deg > 0:
+        axis = torch.randn(3, generator=generator, dtype=torch.float64)
+        axis = axis / axis.norm().clamp_min(1e-12)
+        angle = math.radians(float(torch.rand((), generator=generator, dtype=torch.float64)) * rotation_deg)
+        A = torch.eye(4, dtype=torch.float64)
+        A[:3, :3] = _rotation(axis, angle)
+        c = src.mean(0)
+        A[:3, 3] = c - A[:3, :3] @ c
+        src = src @ A[:3, :3].T + A[:3, 3]
+        T = T @ torch.linalg.inv(A)
+        T[3] = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)
+    if jitter_m > 0:
+        src = src + jitter_m * torch.randn(src.shape, generator=generator, dtype=torch.float64)
+        tgt = tgt + jitter_m * torch.randn(tgt.shape, generator=generator, dtype=torch.float64)
+    return RegistrationPair(src.to(pair.source.dtype), tgt.to(pair.target.dtype), T, dict(pair.meta))
+
+
+class _Data:
+    """The training pool and validation split of a recipe (lazily generated, optionally NPZ-cached)."""
+
+    def __init__(self, recipe: TrainingRecipe, out_dir: Path) -> None:
+        from .data.synthetic import SyntheticPairs
+
+        d = recipe.domain
+        cfg = d.config()
+        cache = out_dir / "cache" if d.cache else None
+        if cache is not None:
+            cache.mkdir(parents=True, exist_ok=True)
+        self.train = SyntheticPairs(cfg, d.train_pairs, seed=d.train_seed, cache_dir=cache)
+        self.val = SyntheticPairs(cfg, d.val_pairs, seed=d.val_seed, cache_dir=cache)
+        self.recipe = recipe
+
+
+def training_batch(recipe: TrainingRecipe, pool, stage: str, step: int, device: str | torch.device = "cpu"
+                   ) -> list[RegistrationPair]:
+    """Batch ``step`` (0-based) of ``stage``: pool items ``(step * batch_size + j) mod len(pool)``, augmented.
+
+    A pure function of ``(recipe, stage, step)`` (the pool is deterministic), which is what makes resuming exact.
+    """
+    spec = recipe.stage(stage)
+    k = STAGES.index(stage)
+    out = []
+    for j in range(spec.batch_size):
+        pair = pool[(step * spec.batch_size + j) % len(pool)]
+        g = torch.Generator().manual_seed((((recipe.seed * 7 + k) * 1_000_003 + step) * 1009 + j) % 2**63)
+        pair = augment_pair(pair, g, rotation_deg=recipe.domain.rotation_augmentation_deg,
+                            jitter_m=recipe.domain.jitter_m)
+        if torch.device(device).type != "cpu":
+            pair = RegistrationPair(pair.source.to(device), pair.target.to(device),
+                                    pair.T_target_source.to(device), pair.meta)
+        out.append(pair)
+    return out
+
+
+def validate(wrapper: TTAWrapper, pairs, thresholds: str = "indoor", device: str | torch.device = "cpu"
+             ) -> dict[str, Any]:
+    """Plain (unadapted) registration recall of ``wrapper`` on ``pairs``.
+
+    A pair the model cannot register (too few points or correspondences) counts as a failure.
+
+    Returns:
+        ``{"recall", "median_re_deg", "median_te_m", "failed", "pairs", "seconds"}`` (``recall`` is ``nan`` for
+        zero pairs).
+    """
+    th = PRESETS[thresholds]
+    t0 = time.perf_counter()
+    res, tes, ok, failed = [], [], 0, 0
+    for pair in pairs:
+        try:
+            result = wrapper.register(pair.source.to(device), pair.target.to(device))
+        except InsufficientPointsError:
+            failed += 1
+            res.append(math.inf)
+            tes.append(math.inf)
+            continue
+        T = result.transform.detach().double().cpu()
+        T_gt = pair.T_target_source.double().cpu()
+        re, te = float(rotation_error(T, T_gt)), float(translation_error(T, T_gt))
+        res.append(re)
+        tes.append(te)
+        ok += int(re < th.rotation_deg and te < th.translation_m)
+    n = len(res)
+
+    def median(xs: list[float]) -> float:
+        return float(torch.tensor(xs, dtype=torch.float64).median()) if xs else math.nan
+
+    return {"recall": ok / n if n else math.nan, "median_re_deg": median(res), "median_te_m": median(tes),
+            "failed": failed, "pairs": n, "seconds": time.perf_counter() - t0}
+
+
+# --------------------------------------------------------------------------------------------- writing
+def _columns(recipe: TrainingRecipe) -> list[str]:
+    return _BASE_COLUMNS + [f"lambda_{t}" for t in recipe.model.aux_tasks]
+
+
+def _write_csv(path: Path, columns: list[str], rows: list[dict[str, Any]]) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    with atomic_write(path, "w", newline="") as fh:
+        fh.write(buf.getvalue())
+
+
+def _write_curve(path: Path, rows: list[dict[str, Any]], val: list[dict[str, Any]], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.figure import Figure  # the object API: no pyplot global state, safe in any backend
+
+    fig = Figure(figsize=(8, 4.5), dpi=100)
+    ax = fig.add_subplot(1, 1, 1)
+    for stage in STAGES:
+        sel = [r for r in rows if r["stage"] == stage]
+        if not sel:
+            continue
+        x = [r["global_step"] for r in sel]
+        ax.plot(x, [r["primary_loss"] for r in sel], label=f"{stage} L_pri", lw=1)
+        if stage != "primary":
+            ax.plot(x, [r["aux_loss"] for r in sel], label=f"{stage} L_aux", lw=1, ls="--")
+    ax.set_xlabel("step (all stages)")
+    ax.set_ylabel("loss")
+    ax.set_title(title)
+    if val:
+        ax2 = ax.twinx()
+        ax2.plot([v["global_step"] for v in val], [v["recall"] for v in val], "ko-", ms=3, lw=1, label="val RR")
+        ax2.set_ylim(-0.02, 1.02)
+        ax2.set_ylabel("validation registration recall")
+        ax2.legend(loc="upper right", fontsize=8)
+    if rows:
+        ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    with atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format="png")
+
+
+# ---------------------------------------------------------------------------------------------- running
+def _trainer_config(recipe: TrainingRecipe, stage: str) -> TrainerConfig:
+    s: StageSpec = recipe.stage(stage)
+    return TrainerConfig(inner_steps=s.inner_steps, inner_lr=s.inner_lr, outer_lr=s.lr, joint_lr=s.lr,
+                         first_order=s.first_order, outer_optimizer="adam", aux_weight=s.aux_weight,
+                         grad_clip=s.grad_clip, seed=recipe.seed * len(STAGES) + STAGES.index(stage))
+
+
+def _offset(recipe: TrainingRecipe, stage: str) -> int:
+    return sum(recipe.stage(s).steps for s in STAGES[: STAGES.index(stage)])
+
+
+def _check_device(device: str | torch.device) -> torch.device:
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {device!r}") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} requested but CUDA is not available on this machine; use 'cpu'")
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
+    return dev
+
+
+def _read_checkpoint(path: Path, recipe: TrainingRecipe) -> dict[str, Any]:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - re-raised with the file name
+        raise ValueError(f"cannot read training checkpoint {os.fspath(path)!r}: {exc}") from exc
+    if not isinstance(state, dict) or state.get("run_format") != _RUN_FORMAT:
+        raise ValueError(f"{os.fspath(path)!r} is not a pcr_tta training checkpoint (run_recipe)")
+    saved = TrainingRecipe.from_dict(state["recipe"])
+    if saved.fingerprint() != recipe.fingerprint():
+        a, b = saved.to_dict(), recipe.to_dict()
+        diff = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k) and k != "description")
+        raise ValueError(
+            f"checkpoint {os.fspath(path)!r} was written by another recipe (sections differing: {diff}); "
+            "resume with the recipe stored in it (OUT/recipe.json) or use another output folder"
+        )
+    cursor = state.get("cursor")
+    if not (isinstance(cursor, dict) and cursor.get("stage") in STAGES and isinstance(cursor.get("step"), int)):
+        raise ValueError(f"training checkpoint {os.fspath(path)!r} has no valid cursor: {cursor!r}")
+    return state
+
+
+def run_recipe(
+    recipe: TrainingRecipe | str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    resume: bool = True,
+    device: str | torch.device = "cpu",
+    max_seconds: float | None = None,
+    max_steps: int | None = None,
+    progress: bool = True,
+    on_step: Callable[[dict[str, Any]], None] | None = None,
+) -> RunResult:
+    """Train (or continue training) ``recipe`` into ``out_dir`` (see the module docstring for the files).
+
+    Args:
+        recipe: a :class:`~pcr_tta.recipes.TrainingRecipe`, a built-in name or a recipe JSON path.
+        out_dir: run folder (created). It holds one run: a checkpoint of another recipe is refused.
+        resume: continue from ``out_dir/checkpoint.pt`` when it exists. ``False`` with an existing checkpoint
+            raises ``FileExistsError`` (training is never silently overwritten).
+        device: ``"cpu"`` or ``"cuda"`` (``ValueError`` when CUDA is unavailable).
+        max_seconds: wall-clock budget of this sitting, seconds: after the step that crosses it the checkpoint is
+            saved and the call returns (``stopped_by="max_seconds"``); run again to continue.
+        max_steps: stop after this many optimisation steps in this sitting (same semantics; for tests and for
+            splitting a run into fixed slices).
+        progress: show a tqdm bar per stage with the losses.
+        on_step: called with each metrics row (e.g. for logging).
+
+    Returns:
+        A :class:`RunResult`.
+
+    Raises:
+        ValueError: bad arguments, an unreadable checkpoint or one written by another recipe.
+        FileExistsError: ``resume=False`` and a checkpoint exists.
+    """
+    recipe = get_recipe(recipe)
+    dev = _check_device(device)
+    if max_seconds is not None and not (isinstance(max_seconds, (int, float)) and max_seconds > 0
+                                        and math.isfinite(max_seconds)):
+        raise ValueError(f"max_seconds must be a positive number of seconds or None, got {max_seconds!r}")
+    if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1):
+        raise ValueError(f"max_steps must be a positive int or None, got {max_steps!r}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / CHECKPOINT
+    state: dict[str, Any] | None = None
+    if ckpt_path.exists():
+        if not resume:
+            raise FileExistsError(f"{ckpt_path} exists; resume it (resume=True / --resume) or choose another out_dir")
+        state = _read_checkpoint(ckpt_path, recipe)
+    recipe.save(out / "recipe.json")
+
+    wrapper = build_wrapper(recipe, dev)
+    data = _Data(recipe, out)
+    rows: list[dict[str, Any]] = list(state["rows"]) if state else []
+    val: list[dict[str, Any]] = list(state["validation"]) if state else []
+    cursor_stage = state["cursor"]["stage"] if state else STAGES[0]
+    columns = _columns(recipe)
+    t_start = time.perf_counter()
+    taken = 0
+    stopped_by: str | None = None
+
+    def save(trainer: MetaAuxTrainer, stage: str) -> None:
+        full = trainer.state_dict()
+        full.update(run_format=_RUN_FORMAT, recipe=recipe.to_dict(), cursor={"stage": stage, "step": trainer.step},
+                    rows=rows, validation=val)
+        with atomic_write(ckpt_path, "wb") as fh:
+            torch.save(full, fh)
+        _write_csv(out / "metrics.csv", columns, rows)
+        _write_csv(out / "validation.csv", _VAL_COLUMNS, val)
+        _write_curve(out / "loss_curve.png", rows, val, recipe.name)
+
+    def run_validation(stage: str, step: int) -> None:
+        if recipe.domain.val_pairs == 0 or any(v["stage"] == stage and v["step"] == step for v in val):
+            return
+        record = validate(wrapper, data.val, recipe.domain.thresholds, dev)
+        val.append({"stage": stage, "step": step, "global_step": _offset(recipe, stage) + step, **record})
+
+    stage = cursor_stage
+    trainer: MetaAuxTrainer | None = None
+    for stage in STAGES[STAGES.index(cursor_stage):]:
+        spec = recipe.stage(stage)
+        trainer = MetaAuxTrainer(wrapper, config=_trainer_config(recipe, stage))
+        if state is not None and stage == cursor_stage:
+            trainer.load_checkpoint(ckpt_path)  # settings checked against this stage's; weights restored
+        step_fn = {"primary": trainer.primary_step, "joint": trainer.joint_step, "meta": trainer.meta_step}[stage]
+        bar = tqdm(total=spec.steps, initial=trainer.step, desc=f"{recipe.name}:{stage}", disable=not progress,
+                   dynamic_ncols=True)
+        try:
+            while trainer.step < spec.steps:
+                batch = training_batch(recipe, data.train, stage, trainer.step, dev)
+                rec = step_fn(batch)
+                taken += 1
+                row = {"stage": stage, "step": rec["step"], "global_step": _offset(recipe, stage) + rec["step"],
+                       **{k: v for k, v in rec.items() if k not in ("phase", "step")}}
+                rows.append(row)
+                if on_step is not None:
+                    on_step(row)
+                bar.update(1)
+                bar.set_postfix(pri=f"{rec['primary_loss']:.3f}", aux=f"{rec['aux_loss']:.3f}")
+                done = trainer.step >= spec.steps
+                if spec.val_every and trainer.step % spec.val_every == 0 and not done:
+                    run_validation(stage, trainer.step)
+                    bar.set_postfix(pri=f"{rec['primary_loss']:.3f}", rr=f"{val[-1]['recall']:.2f}")
+                if max_steps is not None and taken >= max_steps:
+                    stopped_by = "max_steps"
+                elif max_seconds is not None and time.perf_counter() - t_start >= max_seconds:
+                    stopped_by = "max_seconds"
+                if done or stopped_by or trainer.step % spec.checkpoint_every == 0:
+                    if done:
+                        run_validation(stage, trainer.step)
+                    save(trainer, stage)
+                if stopped_by:
+                    break
+        finally:
+            bar.close()
+        if stopped_by:
+            break
+        if trainer.step >= spec.steps and spec.steps == 0:
+            save(trainer, stage)  # an empty stage still moves the cursor past itself
+    finished = stopped_by is None
+    if finished:
+        last = val[-1] if val else None
+        final = {"run_format": _RUN_FORMAT, "recipe": recipe.to_dict(), "wrapper": wrapper.state_dict(),
+                 "validation": last}
+        with atomic_write(out / FINAL, "wb") as fh:
+            torch.save(final, fh)
+    return RunResult(finished=finished, stage=stage, step=trainer.step if trainer else 0,
+                     steps_this_sitting=taken, stopped_by=stopped_by, validation=val, out_dir=out, wrapper=wrapper)
+
+
+def load_trained(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[TTAWrapper, TrainingRecipe]:
+    """Rebuild the trained wrapper from ``final.pt`` (or a ``checkpoint.pt``): ``(wrapper, recipe)``.
+
+    Raises:
+        ValueError: not a file written by :func:`run_recipe`, or weights that do not fit its recipe.
+    """
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - re-raised with the file name
+        raise ValueError(f"cannot read {os.fspath(path)!r}: {exc}") from exc
+    if not isinstance(state, dict) or state.get("run_format") != _RUN_FORMAT:
+        raise ValueError(f"{os.fspath(path)!r} was not written by pcr_tta.training.run_recipe")
+    recipe = TrainingRecipe.from_dict(state["recipe"])
+    wrapper = build_wrapper(recipe, "cpu")
+    try:
+        wrapper.load_state_dict(state["wrapper"])
+    except RuntimeError as exc:
+        raise ValueError(f"{os.fspath(path)!r}: weights do not fit recipe {recipe.name!r}: {exc}") from exc
+    return wrapper.to(_check_device(device)).eval(), recipe
