@@ -1,0 +1,113 @@
+"""Specification of training recipes: validation, JSON round trip, built-ins, model building."""
+
+import json
+
+import pytest
+import torch
+
+from pcr_tta.recipes import RECIPES, STAGES, DomainSpec, ModelSpec, StageSpec, TrainingRecipe, get_recipe
+from pcr_tta.training import build_wrapper
+
+
+@pytest.mark.parametrize("name", sorted(RECIPES))
+def test_builtin_recipes_round_trip_through_json(name):
+    recipe = RECIPES[name]
+    again = TrainingRecipe.from_json(recipe.to_json())
+    assert again == recipe
+    assert again.fingerprint() == recipe.fingerprint()
+    assert json.loads(recipe.to_json())["format"] == "pcr_tta.TrainingRecipe/1"
+
+
+def test_save_load_and_get_recipe_by_path(tmp_path):
+    path = tmp_path / "r.json"
+    RECIPES["smoke"].save(path)
+    assert TrainingRecipe.load(path) == RECIPES["smoke"]
+    assert get_recipe(str(path)) == RECIPES["smoke"]
+    assert get_recipe("pointdsc-indoor") is RECIPES["pointdsc-indoor"]
+
+
+def test_required_builtins_and_stage_order():
+    assert {"pointdsc-indoor", "pointdsc-outdoor", "smoke"} <= set(RECIPES)
+    assert STAGES == ("primary", "joint", "meta")
+    indoor, outdoor = RECIPES["pointdsc-indoor"], RECIPES["pointdsc-outdoor"]
+    assert indoor.model.voxel_size == 0.05 and outdoor.model.voxel_size == 0.30
+    assert indoor.domain.thresholds == "indoor" and outdoor.domain.thresholds == "outdoor"
+    assert all(indoor.stage(s).cpu_budget_hours > 0 for s in STAGES)
+
+
+def test_sections_accept_dicts_and_convert_lists():
+    recipe = TrainingRecipe(name="x", model={"fcgf_channels": [8, 8, 8, 8], "aux_tasks": ["byol"]},
+                            primary={"steps": 3})
+    assert isinstance(recipe.model, ModelSpec) and recipe.model.fcgf_channels == (8, 8, 8, 8)
+    assert recipe.model.aux_tasks == ("byol",)
+    assert recipe.primary == StageSpec(steps=3)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"primary": {"lr": -1.0}}, "'primary'.*lr"),
+        ({"joint": {"steps": 1.5}}, "'joint'.*steps must be an int"),
+        ({"meta": {"stepz": 3}}, "unknown setting.*stepz"),
+        ({"model": {"backbone": "rpmnet"}}, "model.backbone"),
+        ({"domain": {"name": "mars"}}, "domain.name"),
+        ({"domain": {"val_seed": 0, "train_seed": 0}}, "val_seed must differ"),
+        ({"tta": {"norm": "group"}}, "tta.norm"),
+        ({"seed": -1}, "seed must be >= 0"),
+    ],
+)
+def test_bad_settings_are_named(kwargs, match):
+    with pytest.raises((TypeError, ValueError), match=match):
+        TrainingRecipe(name="bad", **kwargs)
+
+
+def test_from_dict_refuses_other_formats_and_unknown_fields():
+    data = RECIPES["smoke"].to_dict()
+    with pytest.raises(ValueError, match="unknown field"):
+        TrainingRecipe.from_dict({**data, "epochs": 3})
+    with pytest.raises(ValueError, match="not a training recipe"):
+        TrainingRecipe.from_dict({**data, "format": "something/9"})
+    with pytest.raises(ValueError, match="not valid JSON"):
+        TrainingRecipe.from_json("{")
+
+
+def test_unknown_recipe_name_lists_builtins(tmp_path):
+    with pytest.raises(ValueError, match="pointdsc-indoor"):
+        get_recipe("pointdsc-mars")
+    with pytest.raises(ValueError, match="cannot read recipe file"):
+        get_recipe(str(tmp_path / "missing.json"))
+
+
+def test_fingerprint_ignores_description_only():
+    smoke = RECIPES["smoke"]
+    assert smoke.replace(description="other words").fingerprint() == smoke.fingerprint()
+    assert smoke.replace(seed=1).fingerprint() != smoke.fingerprint()
+
+
+def test_domain_spec_builds_the_shifted_domain():
+    cfg = DomainSpec(name="object", overrides={"num_points": 300}, val_seed=1).config()
+    assert cfg.num_points == 300 and cfg.scene == "object"
+    with pytest.raises(ValueError, match="num_points"):
+        DomainSpec(name="object", overrides={"num_points": -3}).config()
+
+
+@pytest.mark.parametrize("backbone", ["pointdsc", "dgr", "dhvr"])
+def test_build_wrapper_is_seeded_and_follows_the_spec(backbone):
+    smoke = RECIPES["smoke"]
+    head = smoke.model.head if backbone == "pointdsc" else {}
+    recipe = smoke.replace(model={**smoke.to_dict()["model"], "backbone": backbone, "head": head})
+    a, b = build_wrapper(recipe), build_wrapper(recipe)
+    assert a.model.descriptor_weight == recipe.model.descriptor_weight
+    assert list(a.aux_tasks) == list(recipe.model.aux_tasks)
+    assert a.model.encoder.out_channels == recipe.model.feature_dim
+    sa, sb = a.state_dict(), b.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    other = build_wrapper(recipe.replace(seed=5)).state_dict()
+    assert any(not torch.equal(sa[k], other[k]) for k in sa if sa[k].is_floating_point() and sa[k].numel() > 1)
+
+
+def test_bad_head_settings_name_the_head():
+    smoke = RECIPES["smoke"]
+    recipe = smoke.replace(model={**smoke.to_dict()["model"], "head": {"num_leyers": 2}})
+    with pytest.raises(ValueError, match="pointdsc head"):
+        build_wrapper(recipe)

@@ -1,0 +1,216 @@
+"""Specification of the training runner (run_recipe), the primary trainer phase and the ``train`` command."""
+
+import argparse
+import csv
+import math
+
+import pytest
+import torch
+
+from helpers import surface_pair, tiny_wrapper
+from pcr_tta import MetaAuxTrainer
+from pcr_tta.geometry import InsufficientPointsError, apply_transform
+from pcr_tta.recipes import RECIPES, STAGES, TrainingRecipe
+from pcr_tta.train_cli import EXIT_STOPPED, add_train_parser, run_train
+from pcr_tta.training import augment_pair, load_trained, run_recipe, training_batch, validate
+from pcr_tta.types import RegistrationResult
+
+SMOKE = RECIPES["smoke"]
+
+
+def read_csv(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("smoke")
+    return run_recipe(SMOKE, out, progress=False)
+
+
+class TestPrimaryPhase:
+    def test_primary_step_trains_the_model_not_the_aux_heads(self):
+        tr = MetaAuxTrainer(tiny_wrapper(120), joint_lr=1e-2)
+        before = {n: p.detach().clone() for n, p in tr.wrapper.named_parameters()}
+        rec = tr.primary_step([surface_pair(i, n=120) for i in range(2)])
+        assert rec["phase"] == "primary" and rec["pairs"] == 2 and math.isnan(rec["aux_loss"])
+        changed = {n for n, p in tr.wrapper.named_parameters() if not torch.equal(p, before[n])}
+        assert any(n.startswith("model.") for n in changed)
+        assert not any(n.startswith(("aux_tasks.", "balancer.")) for n in changed)
+
+    def test_primary_checkpoint_resumes(self, tmp_path):
+        # Before the primary phase existed, load_checkpoint refused phase "primary".
+        batch = [surface_pair(0, n=120)]
+        tr = MetaAuxTrainer(tiny_wrapper(120))
+        tr.primary_step(batch)
+        tr.save_checkpoint(tmp_path / "c.pt")
+        other = MetaAuxTrainer(tiny_wrapper(120))
+        other.load_checkpoint(tmp_path / "c.pt")
+        assert other.phase == "primary" and other.step == 1
+        tr.primary_step(batch)
+        other.primary_step(batch)
+        for (n, a), (_, b) in zip(tr.wrapper.named_parameters(), other.wrapper.named_parameters()):
+            assert torch.equal(a, b), n
+
+
+class TestRun:
+    def test_smoke_recipe_runs_all_three_stages(self, full_run):
+        assert full_run.finished and full_run.stopped_by is None and full_run.stage == "meta"
+        rows = read_csv(full_run.out_dir / "metrics.csv")
+        assert [r["stage"] for r in rows] == [s for s in STAGES for _ in range(SMOKE.stage(s).steps)]
+        assert [int(r["global_step"]) for r in rows] == list(range(1, len(rows) + 1))
+        assert all(math.isfinite(float(r["primary_loss"])) for r in rows)
+        assert all(math.isfinite(float(r["aux_loss"])) for r in rows if r["stage"] != "primary")
+        assert {"lambda_reconstruction", "lambda_correspondence"} <= set(rows[0])
+
+    def test_loss_curve_png_is_written(self, full_run):
+        data = (full_run.out_dir / "loss_curve.png").read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000
+
+    def test_validation_recall_every_n_steps_and_after_each_stage(self, full_run):
+        val = read_csv(full_run.out_dir / "validation.csv")
+        # primary: val_every=2 with 3 steps -> steps 2 and 3; joint and meta: after their last step.
+        assert [(v["stage"], int(v["step"])) for v in val] == [("primary", 2), ("primary", 3), ("joint", 2), ("meta", 2)]
+        for v in val:
+            assert 0.0 <= float(v["recall"]) <= 1.0 and int(v["pairs"]) == SMOKE.domain.val_pairs
+
+    def test_final_weights_load_into_a_ready_wrapper(self, full_run):
+        wrapper, recipe = load_trained(full_run.out_dir / "final.pt")
+        assert recipe == SMOKE
+        trained = full_run.wrapper.state_dict()
+        assert all(torch.equal(v, trained[k]) for k, v in wrapper.state_dict().items())
+        assert wrapper.config.steps == SMOKE.tta.steps
+
+    def test_recipe_json_is_stored_next_to_the_checkpoint(self, full_run):
+        assert TrainingRecipe.load(full_run.out_dir / "recipe.json") == SMOKE
+        state = torch.load(full_run.out_dir / "checkpoint.pt", weights_only=True)
+        assert TrainingRecipe.from_dict(state["recipe"]) == SMOKE
+        assert state["cursor"] == {"stage": "meta", "step": SMOKE.meta.steps}
+
+    def test_stop_and_resume_equals_an_uninterrupted_run(self, full_run, tmp_path):
+        first = run_recipe(SMOKE, tmp_path, progress=False, max_steps=4)
+        assert not first.finished and first.stopped_by == "max_steps"
+        assert (first.stage, first.step, first.steps_this_sitting) == ("joint", 1, 4)
+        second = run_recipe(SMOKE, tmp_path, progress=False)
+        assert second.finished and second.steps_this_sitting == 3
+        expected = full_run.wrapper.state_dict()
+        for k, v in second.wrapper.state_dict().items():
+            assert torch.equal(v, expected[k]), k
+        # One row per step, no duplicates from the stopped sitting, and the same losses (timings aside).
+        untimed = lambda path: [{k: v for k, v in r.items() if k != "seconds"} for r in read_csv(path)]  # noqa: E731
+        assert untimed(tmp_path / "metrics.csv") == untimed(full_run.out_dir / "metrics.csv")
+
+    def test_max_seconds_stops_after_the_step_that_crosses_it(self, tmp_path):
+        recipe = SMOKE.replace(domain={**SMOKE.to_dict()["domain"], "val_pairs": 0})
+        result = run_recipe(recipe, tmp_path, progress=False, max_seconds=1e-9)
+        assert result.stopped_by == "max_seconds" and result.steps_this_sitting == 1
+        state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+        assert state["cursor"] == {"stage": "primary", "step": 1}
+
+    def test_existing_checkpoint_is_never_overwritten_without_resume(self, full_run):
+        with pytest.raises(FileExistsError, match="resume"):
+            run_recipe(SMOKE, full_run.out_dir, resume=False, progress=False)
+
+    def test_checkpoint_of_another_recipe_is_refused(self, full_run):
+        with pytest.raises(ValueError, match="another recipe.*primary"):
+            run_recipe(SMOKE.replace(primary={"steps": 5}), full_run.out_dir, progress=False)
+
+    @pytest.mark.parametrize("kwargs, match", [({"max_seconds": 0}, "max_seconds"), ({"max_steps": 0}, "max_steps"),
+                                               ({"device": "tpu"}, "device")])
+    def test_bad_arguments(self, tmp_path, kwargs, match):
+        with pytest.raises(ValueError, match=match):
+            run_recipe(SMOKE, tmp_path, progress=False, **kwargs)
+
+    @pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA present")
+    def test_cuda_request_without_cuda_is_a_clear_error(self, tmp_path):
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            run_recipe(SMOKE, tmp_path, device="cuda", progress=False)
+
+
+class TestData:
+    def test_augmentation_keeps_the_ground_truth(self):
+        pair = surface_pair(3, n=100, noise=0.0)
+        aug = augment_pair(pair, torch.Generator().manual_seed(0), rotation_deg=180.0, jitter_m=0.0)
+        assert not torch.allclose(aug.source, pair.source, atol=1e-3)
+        moved = apply_transform(aug.T_target_source, aug.source.double())
+        ref = apply_transform(pair.T_target_source, pair.source.double())
+        assert torch.allclose(moved, ref, atol=1e-5)
+
+    def test_batches_are_a_pure_function_of_stage_and_step(self):
+        from pcr_tta.data.synthetic import SyntheticPairs
+
+        pool = SyntheticPairs(SMOKE.domain.config(), SMOKE.domain.train_pairs, seed=SMOKE.domain.train_seed)
+        a = training_batch(SMOKE, pool, "joint", 1)
+        b = training_batch(SMOKE, pool, "joint", 1)
+        c = training_batch(SMOKE, pool, "meta", 1)
+        assert len(a) == SMOKE.joint.batch_size
+        assert all(torch.equal(x.source, y.source) and torch.equal(x.T_target_source, y.T_target_source)
+                   for x, y in zip(a, b))
+        assert not torch.equal(a[0].source, c[0].source)  # another stage draws another augmentation
+
+
+class _Oracle:
+    """A stand-in wrapper: returns the ground truth, the identity, or fails, per pair name."""
+
+    def __init__(self, pairs, mode):
+        self.gt = {id(p.source): p.T_target_source for p in pairs}
+        self.mode = mode
+
+    def register(self, source, target):
+        if self.mode == "fail":
+            raise InsufficientPointsError("too few")
+        T = self.gt[id(source)] if self.mode == "gt" else torch.eye(4, dtype=torch.float64)
+        return RegistrationResult(T, torch.zeros(0, 2, dtype=torch.int64), torch.zeros(0))
+
+
+class TestValidate:
+    PAIRS = [surface_pair(i, n=50, max_angle_deg=60.0) for i in range(3)]
+
+    def test_recall_of_the_ground_truth_is_one(self):
+        out = validate(_Oracle(self.PAIRS, "gt"), self.PAIRS)
+        assert out["recall"] == 1.0 and out["median_re_deg"] < 1e-3 and out["pairs"] == 3
+
+    def test_identity_fails_large_motions(self):
+        out = validate(_Oracle(self.PAIRS, "identity"), self.PAIRS)
+        assert out["recall"] < 1.0 and out["median_re_deg"] > 1.0
+
+    def test_unregistrable_pairs_count_as_failures(self):
+        out = validate(_Oracle(self.PAIRS, "fail"), self.PAIRS)
+        assert out["recall"] == 0.0 and out["failed"] == 3
+
+
+class TestCommand:
+    def parse(self, *argv):
+        parser = argparse.ArgumentParser(prog="pcr-tta")
+        add_train_parser(parser.add_subparsers(dest="command", required=True))
+        return parser.parse_args(["train", *argv])
+
+    def test_train_stop_resume_and_refuse(self, tmp_path, capsys):
+        tiny = SMOKE.replace(name="tiny", primary={"steps": 1, "checkpoint_every": 1},
+                             joint={"steps": 1, "checkpoint_every": 1},
+                             meta={"steps": 1, "inner_steps": 1, "first_order": True, "checkpoint_every": 1},
+                             domain={**SMOKE.to_dict()["domain"], "val_pairs": 0})
+        recipe = tmp_path / "tiny.json"
+        tiny.save(recipe)
+        out = tmp_path / "run"
+        args = self.parse(str(recipe), "--out", str(out), "--max-steps", "1", "--no-progress")
+        assert args.func is run_train
+        assert run_train(args) == EXIT_STOPPED
+        assert "--resume" in capsys.readouterr().out
+        assert run_train(self.parse(str(recipe), "--out", str(out), "--no-progress")) == 2
+        assert "exists" in capsys.readouterr().err
+        assert run_train(self.parse(str(recipe), "--out", str(out), "--resume", "--no-progress")) == 0
+        assert "finished" in capsys.readouterr().out and (out / "final.pt").exists()
+
+    def test_unknown_recipe_is_one_line_and_exit_2(self, tmp_path, capsys):
+        assert run_train(self.parse("nope", "--out", str(tmp_path))) == 2
+        assert "unknown recipe" in capsys.readouterr().err
+
+    def test_print_recipe(self, tmp_path, capsys):
+        assert run_train(self.parse("pointdsc-outdoor", "--out", str(tmp_path), "--print-recipe")) == 0
+        assert TrainingRecipe.from_json(capsys.readouterr().out) == RECIPES["pointdsc-outdoor"]
+
+    def test_bad_numbers_are_rejected_by_the_parser(self, tmp_path):
+        with pytest.raises(SystemExit):
+            self.parse("smoke", "--out", str(tmp_path), "--max-seconds", "-1")
