@@ -19,7 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-__all__ = ["PinholeCamera", "SpinningLidar", "RangeScan", "cast_scan", "look_at_camera", "lidar_pose"]
+__all__ = ["PinholeCamera", "SpinningLidar", "RangeScan", "cast_scan", "look_at_camera", "lidar_pose",
+           "quantize_depth", "biased_ring_directions"]
 
 
 @dataclass(frozen=True)
@@ -111,19 +112,26 @@ class RangeScan:
 
 
 def cast_scan(raycaster: o3d.t.geometry.RaycastingScene, sensor: Sensor, T_world_sensor: np.ndarray,
-              directions: np.ndarray | None = None) -> RangeScan:
+              directions: np.ndarray | None = None, *, measured_directions: np.ndarray | None = None) -> RangeScan:
     """Cast the sensor's rays from ``T_world_sensor`` and keep valid hits (within range, not grazing).
 
     Args:
         raycaster: scene to cast into (world frame, metres).
         sensor: a :class:`PinholeCamera` or :class:`SpinningLidar`.
         T_world_sensor: ``(4, 4)`` float64 sensor pose.
-        directions: precomputed ``sensor.directions()`` (an optimisation; computed when ``None``).
+        directions: precomputed ``sensor.directions()`` (an optimisation; computed when ``None``), or the
+            physical beams of a miscalibrated sensor (:func:`biased_ring_directions`).
+        measured_directions: ``(K, 3)`` directions the sensor *believes* it fired along, row for row with
+            ``directions`` (the nominal ones of a miscalibrated LiDAR); the scan reports ranges along these.
+            ``None``: the cast directions.
 
     Returns:
         The :class:`RangeScan` of valid hits.
     """
     d = sensor.directions() if directions is None else directions
+    if measured_directions is not None and measured_directions.shape != d.shape:
+        raise ValueError(f"measured_directions must have the shape of directions {d.shape}, "
+                         f"got {measured_directions.shape}")
     R, t = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
     rays = np.empty((d.shape[0], 6), dtype=np.float32)
     rays[:, :3] = t
@@ -136,7 +144,39 @@ def cast_scan(raycaster: o3d.t.geometry.RaycastingScene, sensor: Sensor, T_world
     ok = np.isfinite(r) & (depth >= sensor.min_range) & (depth <= sensor.max_range)
     cos_inc = np.abs(np.einsum("ij,ij->i", n, rays[:, 3:].astype(np.float64)))
     ok &= cos_inc >= np.cos(np.radians(sensor.max_incidence_deg))
-    return RangeScan(directions=d[ok], ranges=r[ok], T_world_sensor=np.asarray(T_world_sensor, dtype=np.float64))
+    reported = d if measured_directions is None else measured_directions
+    return RangeScan(directions=reported[ok], ranges=r[ok],
+                     T_world_sensor=np.asarray(T_world_sensor, dtype=np.float64))
+
+
+def quantize_depth(depth: np.ndarray, step_at_1m: float) -> np.ndarray:
+    """Disparity quantisation of a structured-light / stereo depth camera.
+
+    Disparity is proportional to ``1 / depth`` and measured in discrete steps, so depth is rounded to steps
+    that grow quadratically: about ``step_at_1m * (depth / 1 m) ** 2`` metres (Kinect v1: ~3 mm at 1 m, ~2.7 cm
+    at 3 m). ``depth`` in metres (positive); returns the quantised depth (same shape, float64).
+    """
+    if not step_at_1m > 0:
+        raise ValueError(f"step_at_1m must be positive (metres), got {step_at_1m!r}")
+    inv = 1.0 / np.maximum(np.asarray(depth, dtype=np.float64), 1e-9)
+    return 1.0 / np.maximum(np.round(inv / step_at_1m), 1.0) / step_at_1m
+
+
+def biased_ring_directions(sensor: SpinningLidar, offsets_deg: np.ndarray) -> np.ndarray:
+    """Beam directions of a LiDAR whose ring ``i`` fires ``offsets_deg[i]`` degrees above its nominal elevation.
+
+    Row for row with ``sensor.directions()`` (ring-major), so a scan cast along these and reported along the
+    nominal directions simulates an elevation calibration error.
+    """
+    offsets = np.asarray(offsets_deg, dtype=np.float64)
+    if offsets.shape != (sensor.rings,):
+        raise ValueError(f"offsets_deg must have one entry per ring ({sensor.rings}), got shape {offsets.shape}")
+    lo, hi = np.radians(sensor.vertical_fov_deg[0]), np.radians(sensor.vertical_fov_deg[1])
+    el = np.linspace(lo, hi, sensor.rings) if sensor.rings > 1 else np.array([(lo + hi) / 2])
+    el = el + np.radians(offsets)
+    az = np.linspace(-np.pi, np.pi, sensor.columns, endpoint=False)
+    E, A = np.meshgrid(el, az, indexing="ij")
+    return np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], axis=-1).reshape(-1, 3)
 
 
 def look_at_camera(eye: np.ndarray, target: np.ndarray, up: np.ndarray | None = None,

@@ -44,8 +44,9 @@ from torch.utils.data import Dataset
 from ..types import RegistrationPair
 from .dataset import PairFileError, load_pair_npz, save_pair_npz
 from .preprocessing import voxel_downsample
-from .scenes import SCENE_KINDS, Scene, build_scene
-from .sensors import PinholeCamera, RangeScan, SpinningLidar, cast_scan, lidar_pose, look_at_camera
+from .scenes import SCENE_KINDS, Scene, build_scene, ground_height
+from .sensors import (PinholeCamera, RangeScan, SpinningLidar, biased_ring_directions, cast_scan, lidar_pose,
+                      look_at_camera, quantize_depth)
 
 __all__ = [
     "DomainConfig",
@@ -118,6 +119,16 @@ class DomainConfig:
         pairs_per_scene: consecutive seeds ``k * pairs_per_scene ... (k + 1) * pairs_per_scene - 1`` share one
             scene (built once and cached), which speeds up generation when scene building dominates.
         min_points: fewest points a view may have after voxelisation before the viewpoint is rejected.
+        scene_detail: 0 (original scenes) or 1 (richer scenes: indoor walls with door/window openings, sofas,
+            beds, clutter; outdoor sloped cambered roads with kerbs, vegetation, varied and moving vehicles).
+        dropout_ratio: fraction in ``[0, 0.9]`` of valid returns randomly lost (dark/specular surfaces, packet
+            loss), before voxelisation.
+        depth_quantization: disparity quantisation of a structured-light camera: depth is rounded to steps of
+            ``depth_quantization * (depth / 1 m) ** 2`` metres (Kinect v1: about 0.003), 0 = off (pinhole only).
+        lidar_ring_bias_deg: standard deviation of a per-ring elevation calibration error, degrees, drawn per
+            scan: rays are cast along the biased beams but reconstructed along the nominal ones (LiDAR only).
+        strict_overlap: also redraw the target view (up to ``max_view_tries`` rounds) until the *measured* overlap
+            of the final clouds lies in ``overlap_range``; ``meta["overlap_in_range"]`` says whether it does.
     """
 
     name: str
@@ -149,6 +160,11 @@ class DomainConfig:
     ceiling_probability: float = 0.7
     pairs_per_scene: int = 1
     min_points: int = 64
+    scene_detail: int = 0
+    dropout_ratio: float = 0.0
+    depth_quantization: float = 0.0
+    lidar_ring_bias_deg: float = 0.0
+    strict_overlap: bool = False
 
     def __post_init__(self) -> None:
         def setf(name: str, value: Any) -> None:
@@ -200,6 +216,14 @@ class DomainConfig:
         real("max_rotation_deg", 0.0, 180.0)
         real("max_translation_m", 0.0)
         real("ceiling_probability", 0.0, 1.0)
+        real("dropout_ratio", 0.0, 0.9)
+        real("depth_quantization", 0.0, 0.1)
+        real("lidar_ring_bias_deg", 0.0, 5.0)
+        if isinstance(self.scene_detail, bool) or self.scene_detail not in (0, 1):
+            raise ValueError(f"scene_detail must be 0 or 1, got {self.scene_detail!r}")
+        setf("scene_detail", int(self.scene_detail))
+        if not isinstance(self.strict_overlap, bool):
+            raise ValueError(f"strict_overlap must be True or False, got {self.strict_overlap!r}")
         setf("lidar_vertical_fov_deg", _range_pair(self.lidar_vertical_fov_deg, "lidar_vertical_fov_deg", -90, 90))
         setf("view_rotation_deg", _range_pair(self.view_rotation_deg, "view_rotation_deg", 0.0, 180.0))
         setf("view_translation_m", _range_pair(self.view_translation_m, "view_translation_m"))
@@ -218,10 +242,21 @@ class DomainConfig:
                              self.max_range)
 
     def fingerprint(self) -> str:
-        """A short hash of every field and :data:`GENERATOR_VERSION` (cache validation)."""
-        blob = json.dumps([GENERATOR_VERSION, dataclasses.asdict(self)], sort_keys=True)
+        """A short hash of every field and :data:`GENERATOR_VERSION` (cache validation).
+
+        Fields added after version 1 enter the hash only when they differ from their defaults, so configs that
+        do not use them keep their fingerprints (and their cache files).
+        """
+        data = dataclasses.asdict(self)
+        for name, default in _LATER_DEFAULTS.items():
+            if data[name] == default:
+                del data[name]
+        blob = json.dumps([GENERATOR_VERSION, data], sort_keys=True)
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
+
+_LATER_DEFAULTS = {"scene_detail": 0, "dropout_ratio": 0.0, "depth_quantization": 0.0, "lidar_ring_bias_deg": 0.0,
+                   "strict_overlap": False}
 
 _INDOOR = dict(scene="indoor", sensor="pinhole", image_width=160, image_height=120, fov_deg=58.0, min_range=0.3,
                max_range=4.5, noise_std=0.0015, noise_depth_power=2.0, voxel_size=0.05,
@@ -261,6 +296,11 @@ DOMAINS: dict[str, DomainConfig] = {
         _domain("object-lomatch", _OBJECT, view_rotation_deg=(90.0, 150.0), overlap_range=(0.1, 0.4),
                 max_view_tries=24),
         _domain("object-rotated", _OBJECT, max_rotation_deg=180.0),
+        # Training domains of the shipped models: richer scenes, sensor artefacts, overlap held in 30-90 %.
+        _domain("indoor-varied", _INDOOR, scene_detail=1, overlap_range=(0.3, 0.9), strict_overlap=True,
+                dropout_ratio=0.03, depth_quantization=0.003, outlier_ratio=0.01, max_view_tries=16),
+        _domain("outdoor-varied", _OUTDOOR, scene_detail=1, overlap_range=(0.3, 0.9), strict_overlap=True,
+                dropout_ratio=0.05, lidar_ring_bias_deg=0.05, noise_std=0.03, max_view_tries=12),
     ]
 }
 
@@ -321,7 +361,7 @@ _SCENE_CACHE_SIZE = 4
 
 
 def _scene_for(cfg: DomainConfig, scene_seed: int) -> Scene:
-    key = (cfg.scene, cfg.object_scale_m, cfg.ceiling_probability, scene_seed, GENERATOR_VERSION)
+    key = (cfg.scene, cfg.object_scale_m, cfg.ceiling_probability, cfg.scene_detail, scene_seed, GENERATOR_VERSION)
     scene = _SCENE_CACHE.get(key)
     if scene is not None:
         _SCENE_CACHE.move_to_end(key)
@@ -332,6 +372,8 @@ def _scene_for(cfg: DomainConfig, scene_seed: int) -> Scene:
         kwargs["scale_range"] = cfg.object_scale_m
     elif cfg.scene == "indoor":
         kwargs["ceiling_probability"] = cfg.ceiling_probability
+    if cfg.scene_detail and cfg.scene != "object":
+        kwargs["detail"] = cfg.scene_detail
     scene = build_scene(cfg.scene, rng, **kwargs)
     if cfg.pairs_per_scene > 1:
         _SCENE_CACHE[key] = scene
@@ -384,6 +426,7 @@ def _first_view(cfg: DomainConfig, scene: Scene, rng: np.random.Generator) -> tu
     if cfg.scene == "outdoor":
         lane = max(scene.info["road_half_width"] - 2.4, 0.3)
         pos = np.array([rng.uniform(-20.0, 20.0), rng.uniform(-lane, lane), 1.73])
+        pos[2] += float(ground_height(scene.info, pos[0], pos[1]))  # 0 on flat streets
         yaw = (0.0 if rng.random() < 0.5 else np.pi) + np.radians(rng.normal(0, 5.0))
         T = lidar_pose(pos, yaw, np.radians(rng.normal(0, 1.0)), np.radians(rng.normal(0, 1.0)))
         return T, {"eye": pos, "yaw": yaw, "lane": lane}
@@ -421,6 +464,7 @@ def _second_view(cfg: DomainConfig, scene: Scene, first: dict[str, Any], rng: np
         sign = 1.0 if rng.random() < 0.5 else -1.0
         pos = first["eye"] + sign * baseline * np.array([np.cos(yaw0), np.sin(yaw0), 0.0])
         pos[1] = np.clip(pos[1] + rng.normal(0, 0.5), -first["lane"], first["lane"])
+        pos[2] = 1.73 + float(ground_height(scene.info, pos[0], pos[1]))
         return lidar_pose(pos, yaw0 + angle, np.radians(rng.normal(0, 1.0)), np.radians(rng.normal(0, 1.0)))
     d0 = first["direction"]
     axis = _unit(np.cross(d0, _unit(rng.normal(size=3))))
@@ -501,7 +545,12 @@ def _finalize(cfg: DomainConfig, scan: RangeScan, rng: np.random.Generator) -> n
         depth = ranges * scan.directions[:, 2] if cfg.sensor == "pinhole" else ranges
         sigma = cfg.noise_std * np.power(np.maximum(depth, 1e-6), cfg.noise_depth_power)
         ranges = ranges + rng.standard_normal(ranges.shape[0]) * sigma
+    if cfg.depth_quantization > 0 and cfg.sensor == "pinhole":
+        cos = scan.directions[:, 2]
+        ranges = quantize_depth(ranges * cos, cfg.depth_quantization) / cos
     pts = scan.points(ranges)
+    if cfg.dropout_ratio > 0 and pts.shape[0] > 0:
+        pts = pts[rng.random(pts.shape[0]) >= cfg.dropout_ratio]
     if cfg.partiality > 0 and pts.shape[0] > 0:
         u = _unit(rng.normal(size=3))
         proj = pts @ u
@@ -532,6 +581,14 @@ def _random_motion(cfg: DomainConfig, centroid: np.ndarray, rng: np.random.Gener
         t = _unit(rng.normal(size=3)) * rng.uniform(0.0, cfg.max_translation_m)
     A[:3, 3] = centroid - A[:3, :3] @ centroid + t
     return A
+
+
+def _cast(cfg: DomainConfig, raycaster: Any, sensor: Any, T: np.ndarray, dirs: np.ndarray,
+          rng: np.random.Generator) -> RangeScan:
+    if cfg.lidar_ring_bias_deg > 0 and isinstance(sensor, SpinningLidar):
+        offsets = rng.normal(0.0, cfg.lidar_ring_bias_deg, size=sensor.rings)
+        return cast_scan(raycaster, sensor, T, biased_ring_directions(sensor, offsets), measured_directions=dirs)
+    return cast_scan(raycaster, sensor, T, dirs)
 
 
 def _check_seed(seed: Any) -> int:
@@ -567,12 +624,30 @@ def make_pair(domain: str | DomainConfig, seed: int) -> RegistrationPair:
     dirs = _directions(sensor)
     rng_view = np.random.default_rng([seed, 0x71E3])
     rng_noise = np.random.default_rng([seed, 0x2015E])
+    rounds = cfg.max_view_tries if cfg.strict_overlap else 1
+    best_pair: tuple[float, RegistrationPair] | None = None
+    for _ in range(rounds):
+        pair = _one_pair(cfg, seed, scene, raycaster, sensor, dirs, rng_view, rng_noise, scene_seed)
+        lo, hi = cfg.overlap_range
+        miss = max(lo - pair.meta["overlap"], pair.meta["overlap"] - hi, 0.0)
+        if best_pair is None or miss < best_pair[0]:
+            best_pair = (miss, pair)
+        if miss == 0.0:
+            break
+    assert best_pair is not None
+    if cfg.strict_overlap:
+        best_pair[1].meta["overlap_in_range"] = best_pair[0] == 0.0
+    return best_pair[1]
 
+
+def _one_pair(cfg: DomainConfig, seed: int, scene: Scene, raycaster: Any, sensor: Any, dirs: np.ndarray,
+              rng_view: np.random.Generator, rng_noise: np.random.Generator, scene_seed: int) -> RegistrationPair:
+    """One draw of views, scans and corruption (the body of :func:`make_pair`; strict overlap repeats it)."""
     target_scan: RangeScan | None = None
     first: dict[str, Any] = {}
     for _ in range(cfg.max_view_tries):
         T_world_target, first = _first_view(cfg, scene, rng_view)
-        scan = cast_scan(raycaster, sensor, T_world_target, dirs)
+        scan = _cast(cfg, raycaster, sensor, T_world_target, dirs, rng_noise)
         tgt_world, _ = _voxelise(scan.world_points(), cfg.voxel_size)
         if tgt_world.shape[0] >= cfg.min_points:
             target_scan = scan
@@ -589,7 +664,7 @@ def make_pair(domain: str | DomainConfig, seed: int) -> RegistrationPair:
         T_world_source = _second_view(cfg, scene, first, rng_view)
         if T_world_source is None:
             continue
-        scan = cast_scan(raycaster, sensor, T_world_source, dirs)
+        scan = _cast(cfg, raycaster, sensor, T_world_source, dirs, rng_noise)
         src_world, _ = _voxelise(scan.world_points(), cfg.voxel_size)
         if src_world.shape[0] < cfg.min_points:
             continue
