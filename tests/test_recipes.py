@@ -54,6 +54,7 @@ def test_sections_accept_dicts_and_convert_lists():
         ({"domain": {"val_seed": 0, "train_seed": 0}}, "val_seed must differ"),
         ({"tta": {"norm": "group"}}, "tta.norm"),
         ({"seed": -1}, "seed must be >= 0"),
+        ({"meta": {"inner_steps": 2}, "tta": {"steps": 5}}, "must equal tta.steps"),
     ],
 )
 def test_bad_settings_are_named(kwargs, match):

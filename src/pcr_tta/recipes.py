@@ -105,8 +105,9 @@ class DomainSpec:
             by a random angle uniform in ``[0, this]`` degrees (ground truth updated), so descriptors learn
             rotation robustness. 0 disables it.
         jitter_m: standard deviation of Gaussian jitter added to every training point, metres (0: off).
-        cache: cache generated training/validation pairs as NPZ under ``OUT/cache`` (generation is the
-            dominant cost of small models).
+        cache: cache generated training/validation pairs as NPZ under ``OUT/cache``. Worth it only when
+            generation rivals the step cost (tiny models); an indoor pair takes ~0.03 s to generate and ~0.1 MB
+            to store, a real training step seconds, so the built-in recipes generate on the fly.
     """
 
     name: str = "indoor-rgbd"
@@ -118,7 +119,7 @@ class DomainSpec:
     thresholds: str = "indoor"
     rotation_augmentation_deg: float = 180.0
     jitter_m: float = 0.0
-    cache: bool = True
+    cache: bool = False
 
     def __post_init__(self) -> None:
         from .data.synthetic import DOMAINS  # lazy: open3d is heavy
@@ -339,6 +340,13 @@ class TrainingRecipe:
         for name, cls in _SECTIONS.items():
             _put(self, name, _section(cls, getattr(self, name), name))
         _put(self, "seed", _int(self.seed, "seed", 0))
+        if self.meta.steps and (self.meta.inner_steps, self.meta.inner_lr) != (self.tta.steps, self.tta.lr):
+            # Algorithm 1 meta-learns for the adaptation that runs at test time; another inner loop would
+            # optimise the model for a procedure it never meets.
+            raise ValueError(
+                f"meta.inner_steps / meta.inner_lr ({self.meta.inner_steps}, {self.meta.inner_lr}) must equal "
+                f"tta.steps / tta.lr ({self.tta.steps}, {self.tta.lr}): meta-training trains for the test-time loop"
+            )
         if not isinstance(self.description, str):
             raise TypeError(f"description must be a string, got {type(self.description).__name__}")
 
@@ -426,11 +434,11 @@ def _pointdsc_head(indoor: bool, **kw: Any) -> dict[str, Any]:
 
 def _real(name: str, backbone: str, indoor: bool, description: str) -> TrainingRecipe:
     if indoor:
-        domain = DomainSpec(name="indoor-rgbd", train_pairs=4000, train_seed=0, val_pairs=64, val_seed=1,
+        domain = DomainSpec(name="indoor-varied", train_pairs=4000, train_seed=0, val_pairs=64, val_seed=1,
                             thresholds="indoor", rotation_augmentation_deg=180.0, jitter_m=0.005)
         model = dict(voxel_size=0.05, conv1_kernel_size=7)
     else:
-        domain = DomainSpec(name="outdoor-lidar", train_pairs=3000, train_seed=0, val_pairs=64, val_seed=1,
+        domain = DomainSpec(name="outdoor-varied", train_pairs=3000, train_seed=0, val_pairs=64, val_seed=1,
                             thresholds="outdoor", rotation_augmentation_deg=15.0, jitter_m=0.02)
         model = dict(voxel_size=0.30, conv1_kernel_size=5)
     head = _pointdsc_head(indoor) if backbone == "pointdsc" else {}

@@ -253,10 +253,8 @@ def _write_csv(path: Path, columns: list[str], rows: list[dict[str, Any]]) -> No
 
 
 def _write_curve(path: Path, rows: list[dict[str, Any]], val: list[dict[str, Any]], title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure  # the object API: no pyplot global state, safe in any backend
+    # The object API renders with Agg by itself: no pyplot, no global backend switch in the user's process.
+    from matplotlib.figure import Figure
 
     fig = Figure(figsize=(8, 4.5), dpi=100)
     ax = fig.add_subplot(1, 1, 1)
