@@ -189,7 +189,8 @@ class TestCommand:
     def test_train_stop_resume_and_refuse(self, tmp_path, capsys):
         tiny = SMOKE.replace(name="tiny", primary={"steps": 1, "checkpoint_every": 1},
                              joint={"steps": 1, "checkpoint_every": 1},
-                             meta={"steps": 1, "inner_steps": 1, "first_order": True, "checkpoint_every": 1},
+                             meta={"steps": 1, "inner_steps": 1, "inner_lr": 1e-3, "first_order": True,
+                                   "checkpoint_every": 1},
                              domain={**SMOKE.to_dict()["domain"], "val_pairs": 0})
         recipe = tmp_path / "tiny.json"
         tiny.save(recipe)

@@ -447,12 +447,14 @@ def _real(name: str, backbone: str, indoor: bool, description: str) -> TrainingR
         description=description,
         domain=domain,
         model=ModelSpec(backbone=backbone, head=head, max_correspondences=2000, descriptor_weight=1.0, **model),
+        # Declared budgets: CPU core-hours extrapolated from one measured step of each stage on the shared 2-core
+        # machine (docs/training.md, "What it costs"); estimates, not enforced.
         primary=StageSpec(steps=6000, lr=1e-3, batch_size=4, val_every=500, checkpoint_every=50,
-                          cpu_budget_hours=12.0, grad_clip=10.0),
-        joint=StageSpec(steps=1500, lr=2e-4, batch_size=4, val_every=500, checkpoint_every=50,
-                        cpu_budget_hours=4.0, aux_weight=1.0),
-        meta=StageSpec(steps=600, lr=2.5e-5, batch_size=2, val_every=200, checkpoint_every=10,
-                       cpu_budget_hours=6.0, inner_steps=5, inner_lr=2.5e-5, first_order=False, aux_weight=1.0),
+                          cpu_budget_hours=96.0, grad_clip=10.0),
+        joint=StageSpec(steps=1500, lr=2e-4, batch_size=4, val_every=500, checkpoint_every=20,
+                        cpu_budget_hours=100.0, aux_weight=1.0),
+        meta=StageSpec(steps=600, lr=2.5e-5, batch_size=2, val_every=200, checkpoint_every=5,
+                       cpu_budget_hours=170.0, inner_steps=5, inner_lr=2.5e-5, first_order=False, aux_weight=1.0),
         tta=TTASpec(steps=5, lr=2.5e-5, optimizer="sgd", adapt=("auto",), norm="frozen"),
         seed=0,
     )
