@@ -2,6 +2,7 @@
 
     python benchmarks/bench_training_step.py                                  # the smoke recipe, all stages
     python benchmarks/bench_training_step.py --recipe pointdsc-indoor --steps 1 --threads 2
+    python benchmarks/bench_training_step.py --recipe pointdsc-indoor --warmup 0 --steps 1 --pairs 1  # "cold"
     python benchmarks/bench_training_step.py --encoder-widths --points 20000  # FCGF sizes on one fragment
 
 Per stage it builds the recipe's wrapper and trainer, takes ``--warmup`` steps and then times ``--steps`` steps
@@ -25,7 +26,7 @@ from pcr_tta.trainer import MetaAuxTrainer
 from pcr_tta.training import _Data, _trainer_config, build_wrapper, training_batch
 
 
-def bench_stages(name: str, steps: int, warmup: int, threads: int) -> None:
+def bench_stages(name: str, steps: int, warmup: int, threads: int, pairs: int | None = None) -> None:
     recipe = get_recipe(name)
     wrapper = build_wrapper(recipe)
     with tempfile.TemporaryDirectory() as tmp:
@@ -36,7 +37,7 @@ def bench_stages(name: str, steps: int, warmup: int, threads: int) -> None:
             spec = recipe.stage(stage)
             trainer = MetaAuxTrainer(wrapper, config=_trainer_config(recipe, stage))
             fn = {"primary": trainer.primary_step, "joint": trainer.joint_step, "meta": trainer.meta_step}[stage]
-            batches = [training_batch(recipe, data.train, stage, s) for s in range(warmup + steps)]
+            batches = [training_batch(recipe, data.train, stage, s)[:pairs] for s in range(warmup + steps)]
             points = sum(p.source.shape[0] + p.target.shape[0] for p in batches[-1]) / (2 * len(batches[-1]))
             for b in batches[:warmup]:
                 fn(b)
@@ -44,8 +45,8 @@ def bench_stages(name: str, steps: int, warmup: int, threads: int) -> None:
             for b in batches[warmup:]:
                 fn(b)
             sec = (time.perf_counter() - t0) / steps
-            hours = sec * spec.steps * threads / 3600
-            print(f"  {stage:8s} batch {spec.batch_size} (~{points:.0f} pts/cloud): {sec:8.2f} s/step -> "
+            hours = sec * spec.batch_size / len(batches[-1]) * spec.steps * threads / 3600
+            print(f"  {stage:8s} batch {len(batches[-1])} (~{points:.0f} pts/cloud): {sec:8.2f} s/step -> "
                   f"{spec.steps} steps ~ {hours:6.2f} CPU h (declared {spec.cpu_budget_hours} h)")
 
 
@@ -77,6 +78,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=2)
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--pairs", type=int, default=None, help="use only this many pairs of each batch")
     ap.add_argument("--encoder-widths", action="store_true")
     ap.add_argument("--points", type=int, default=20000)
     args = ap.parse_args()
@@ -84,7 +86,7 @@ def main() -> None:
     if args.encoder_widths:
         bench_encoders(args.points)
     else:
-        bench_stages(args.recipe, args.steps, args.warmup, args.threads)
+        bench_stages(args.recipe, args.steps, args.warmup, args.threads, args.pairs)
 
 
 if __name__ == "__main__":

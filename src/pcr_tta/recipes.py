@@ -442,19 +442,20 @@ def _real(name: str, backbone: str, indoor: bool, description: str) -> TrainingR
                             thresholds="outdoor", rotation_augmentation_deg=15.0, jitter_m=0.02)
         model = dict(voxel_size=0.30, conv1_kernel_size=5)
     head = _pointdsc_head(indoor) if backbone == "pointdsc" else {}
+    # Declared budgets: CPU core-hours extrapolated from one measured step of each stage on the shared 2-core
+    # machine (docs/training.md, "What it costs"); estimates, not enforced.
+    budget = (96.0, 100.0, 170.0) if indoor else (100.0, 60.0, 270.0)
     return TrainingRecipe(
         name=name,
         description=description,
         domain=domain,
         model=ModelSpec(backbone=backbone, head=head, max_correspondences=2000, descriptor_weight=1.0, **model),
-        # Declared budgets: CPU core-hours extrapolated from one measured step of each stage on the shared 2-core
-        # machine (docs/training.md, "What it costs"); estimates, not enforced.
         primary=StageSpec(steps=6000, lr=1e-3, batch_size=4, val_every=500, checkpoint_every=50,
-                          cpu_budget_hours=96.0, grad_clip=10.0),
+                          cpu_budget_hours=budget[0], grad_clip=10.0),
         joint=StageSpec(steps=1500, lr=2e-4, batch_size=4, val_every=500, checkpoint_every=20,
-                        cpu_budget_hours=100.0, aux_weight=1.0),
+                        cpu_budget_hours=budget[1], aux_weight=1.0),
         meta=StageSpec(steps=600, lr=2.5e-5, batch_size=2, val_every=200, checkpoint_every=5,
-                       cpu_budget_hours=170.0, inner_steps=5, inner_lr=2.5e-5, first_order=False, aux_weight=1.0),
+                       cpu_budget_hours=budget[2], inner_steps=5, inner_lr=2.5e-5, first_order=False, aux_weight=1.0),
         tta=TTASpec(steps=5, lr=2.5e-5, optimizer="sgd", adapt=("auto",), norm="frozen"),
         seed=0,
     )
