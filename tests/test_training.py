@@ -196,8 +196,7 @@ class TestCommand:
         tiny.save(recipe)
         out = tmp_path / "run"
         args = self.parse(str(recipe), "--out", str(out), "--max-steps", "1", "--no-progress")
-        assert args.func is run_train
-        assert run_train(args) == EXIT_STOPPED
+        assert args.func(None, args) == EXIT_STOPPED  # how pcr_tta.cli.main dispatches: func(parser, args)
         assert "--resume" in capsys.readouterr().out
         assert run_train(self.parse(str(recipe), "--out", str(out), "--no-progress")) == 2
         assert "exists" in capsys.readouterr().err

@@ -1,7 +1,7 @@
 """``pcr-tta train RECIPE_OR_JSON --out DIR [--resume] [--device cpu|cuda] [--max-seconds S] [--max-steps N]``.
 
-Hooked into :mod:`pcr_tta.cli` with ``add_train_parser(subparsers)``; the parsed arguments go to
-:func:`run_train`, which returns the process exit status: 0 when the recipe finished, 3 when the sitting stopped
+Hooked into :mod:`pcr_tta.cli` with ``add_train_parser(subparsers)`` (it sets ``func``, which ``cli.main``
+calls as ``args.func(parser, args)``); the parsed arguments go to :func:`run_train`, which returns the process exit status: 0 when the recipe finished, 3 when the sitting stopped
 on its budget (run the same command with ``--resume`` to continue), 2 for bad input (a one-line message on
 stderr, no traceback).
 """
@@ -58,8 +58,13 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--threads", type=_positive_int, default=None, help="torch CPU threads (default: torch's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--print-recipe", action="store_true", help="print the recipe JSON and exit")
-    p.set_defaults(func=run_train)
+    p.set_defaults(func=_dispatch)
     return p
+
+
+def _dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    # pcr_tta.cli.main calls ``args.func(parser, args)``.
+    return run_train(args)
 
 
 def run_train(args: argparse.Namespace) -> int:
