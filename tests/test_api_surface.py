@@ -24,7 +24,9 @@ MODULES = [
     "pcr_tta.matching",
     "pcr_tta.metrics",
     "pcr_tta.protocol",
+    "pcr_tta.recipes",
     "pcr_tta.trainer",
+    "pcr_tta.training",
     "pcr_tta.types",
     "pcr_tta.wrapper",
 ]

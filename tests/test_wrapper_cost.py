@@ -172,6 +172,16 @@ class TestAuxPoints:
         assert task.sizes and max(task.sizes) == 40
         assert out.source_points.shape[0] == w.model.preprocess(pair.source).shape[0] > 40
 
+    @pytest.mark.parametrize("step", ["joint_step", "meta_step"])
+    def test_training_sees_what_adaptation_sees(self, step, pair):
+        from pcr_tta import MetaAuxTrainer
+
+        task = RecordingTask()
+        w = seeded(lambda: TTAWrapper(tiny_model(max_points=150), aux_tasks=[task], steps=1, lr=1e-3,
+                                      aux_points=40))
+        getattr(MetaAuxTrainer(w, inner_steps=1), step)([pair])
+        assert task.sizes and max(task.sizes) == 40
+
     @pytest.mark.parametrize("bad", [2, 0, -5, 2.5, True])
     def test_bad_aux_points(self, bad):
         with pytest.raises(ValueError, match="aux_points"):

@@ -920,6 +920,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     dm = sub.add_parser("demo", help="how to run the demo")
     dm.set_defaults(func=_cmd_demo)
+    from .train_cli import add_train_parser
+
+    add_train_parser(sub)
     return parser
 
 

@@ -398,7 +398,7 @@ class MetaAuxTrainer:
             except InsufficientPointsError:
                 self.skipped += 1  # too few points or matches to fit a transform: no primary signal from this pair
                 continue
-            aux, _ = w.aux_objective(src_p, tgt_p, ctx)
+            aux, _ = w.aux_objective(*w.aux_inputs(src_p, tgt_p, ctx.generator), ctx)
             (pri + self.config.aux_weight * aux).backward()
             pri_sum += float(pri.detach())
             aux_sum += float(aux.detach())
@@ -449,6 +449,7 @@ class MetaAuxTrainer:
                     prefixes=prefixes,
                     encodings=w.encoding_cache(keep_graph=self.inner_config.create_graph),
                 )
+                src_p, tgt_p = w.aux_inputs(src_p, tgt_p, ctx.generator)  # what test-time adaptation sees
                 loss_fn = w.aux_loss_fn(src_p, tgt_p, ctx, {**live, **buffers})
                 start = {n: live[n] for n in w.adapt_names}
                 inner = inner_loop(loss_fn, start, self.inner_config)

@@ -287,6 +287,19 @@ class TTAWrapper(nn.Module):
         """Balanced auxiliary loss on preprocessed clouds: ``(L_aux, {task: ℓ_task})``. Never sees ground truth."""
         return self.aux_objective_from_plans(self.aux_plans(source, target, ctx), ctx)
 
+    def aux_inputs(self, source: Tensor, target: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        """The clouds the auxiliary tasks see: the preprocessed ones, or a seeded subset of ``aux_points`` of each.
+
+        Test-time adaptation and :class:`~pcr_tta.MetaAuxTrainer` both go through here, so training sees what
+        adaptation sees.
+        """
+        if self.aux_points is None:
+            return source, target
+        with torch.no_grad():
+            src = source[subsample_indices(source.shape[0], self.aux_points, generator, source.device)]
+            tgt = target[subsample_indices(target.shape[0], self.aux_points, generator, target.device)]
+        return src, tgt
+
     def aux_plans(self, source: Tensor, target: Tensor, ctx: AuxContext) -> dict[str, Any]:
         """Every task's :meth:`~pcr_tta.auxiliary.AuxiliaryTask.prepare` (its random draws), in task order."""
         with torch.no_grad():
@@ -460,9 +473,7 @@ class TTAWrapper(nn.Module):
             src_p, tgt_p = self.model.preprocess(src), self.model.preprocess(tgt)
             check_preprocessed_points(src_p, "source")
             check_preprocessed_points(tgt_p, "target")
-            if self.aux_points is not None:
-                src_p = src_p[subsample_indices(src_p.shape[0], self.aux_points, generator, src_p.device)]
-                tgt_p = tgt_p[subsample_indices(tgt_p.shape[0], self.aux_points, generator, tgt_p.device)]
+            src_p, tgt_p = self.aux_inputs(src_p, tgt_p, generator)
         evaluate_final = self.accept == "loss_decreased"
         with torch.enable_grad(), self.norm_mode():
             with _timed(phases, "plans"):
