@@ -282,8 +282,9 @@ def run_cli(spec: Any) -> Outcome:
                 if isinstance(spec, dict) and spec.get("data") == "folder_one_bad" and "source.npy" in stderr:
                     return f"one unreadable pair aborted the whole evaluation: {lines[-1][:200]}"
                 return None
-            if code not in (0, None):
-                return f"main returned {code!r} without a message"
+            if code not in (0, None):  # returned, not raised: the same rule, a one-line reason on stderr
+                lines = [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith(" ")]
+                return None if lines else f"main returned {code!r} without a message"
             if isinstance(spec, dict) and spec["command"] == "register":
                 return _register_output_problem(out.getvalue())
             if isinstance(spec, dict) and spec["command"] == "eval":
