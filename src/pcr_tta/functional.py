@@ -169,7 +169,8 @@ def inner_loop(
         params: the parameters to adapt. For test-time adaptation pass detached leaf copies with
             ``requires_grad=True``; for MAML pass the live parameters (graph-connected).
         config: steps, step size, optimizer, second-order flag.
-        evaluate_final: also evaluate the loss at the final parameters (used by acceptance rules).
+        evaluate_final: also evaluate the loss at the final parameters (for acceptance rules; note that
+            ``TTAWrapper`` evaluates its own final loss on the first step's draws instead).
 
     Returns:
         :class:`InnerLoopResult`; a non-finite loss stops the loop, keeps the last finite parameters and sets
