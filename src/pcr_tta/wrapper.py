@@ -203,8 +203,6 @@ class TTAWrapper(nn.Module):
         ref = next(model.parameters(), None)
         for task in aux_tasks:
             if isinstance(task, str):
-                if task in self.aux_tasks:
-                    raise ValueError(f"auxiliary task {task!r} given twice")
                 feature_dim = getattr(model, "feature_dim", None)
                 task = build_task(task, feature_dim=None if feature_dim is None else int(feature_dim),
                                   **dict(options.pop(task, {})))

@@ -123,6 +123,34 @@ class AuxiliaryTask(nn.Module):
         return self.loss(model, source, target, ctx)
 
 
+class PerCloudTask(AuxiliaryTask):
+    """A task whose loss is the mean of one per-cloud loss over the source and the target (all built-in tasks).
+
+    Subclasses implement ``_cloud_plan(model, points, ctx)`` (the cloud's random draws and parameter-free tensors,
+    drawn source first, then target) and ``_cloud_loss(model, plan, ctx)``.
+    """
+
+    def _cloud_plan(self, model: "RegistrationModel", points: Tensor, ctx: AuxContext) -> Any:
+        raise NotImplementedError(f"{type(self).__name__} must implement _cloud_plan(model, points, ctx)")
+
+    def _cloud_loss(self, model: "RegistrationModel", plan: Any, ctx: AuxContext) -> Tensor:
+        raise NotImplementedError(f"{type(self).__name__} must implement _cloud_loss(model, plan, ctx)")
+
+    def prepare(self, model: "RegistrationModel", source: Tensor, target: Tensor, ctx: AuxContext) -> tuple[Any, Any]:
+        """``(source plan, target plan)``: each cloud's random draws and parameter-free tensors (``_cloud_plan``)."""
+        return self._cloud_plan(model, source, ctx), self._cloud_plan(model, target, ctx)
+
+    def loss_from_plan(self, model: "RegistrationModel", plan: tuple[Any, Any], ctx: AuxContext) -> Tensor:
+        """Mean of the two per-cloud losses with the current parameters."""
+        return 0.5 * (self._cloud_loss(model, plan[0], ctx) + self._cloud_loss(model, plan[1], ctx))
+
+    def loss(
+        self, model: "RegistrationModel", source: Tensor, target: Tensor, ctx: AuxContext | None = None
+    ) -> Tensor:
+        ctx = ctx or AuxContext()
+        return self.loss_from_plan(model, self.prepare(model, source, target, ctx), ctx)
+
+
 _REGISTRY: dict[str, Callable[..., AuxiliaryTask]] = {}
 
 

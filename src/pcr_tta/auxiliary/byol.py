@@ -10,7 +10,7 @@ from torch import Tensor
 
 from ..functional import call_method
 from ..geometry import apply_transform, make_transform, random_rotation
-from .base import AuxContext, AuxiliaryTask, mlp, point_spacing, register_task, subsample_indices
+from .base import AuxContext, PerCloudTask, mlp, point_spacing, register_task, subsample_indices
 
 __all__ = ["BYOL", "ViewAugmentation", "normalized_mse"]
 
@@ -54,7 +54,7 @@ def normalized_mse(p: Tensor, z: Tensor) -> Tensor:
 
 
 @register_task("byol")
-class BYOL(AuxiliaryTask):
+class BYOL(PerCloudTask):
     """Point-level BYOL: two augmented views of the same cloud, so point ``i`` of one view is point ``i`` of the other.
 
     ``online = predictor(projector(encoder(view)))`` regresses ``target = projector'(encoder'(other view))`` where the
@@ -100,6 +100,7 @@ class BYOL(AuxiliaryTask):
             return self.projector(feats)
 
     def _cloud_plan(self, model, points: Tensor, ctx: AuxContext) -> _CloudPlan:
+        """Two views, the sampled points and the target network's projections of both views."""
         v1 = self.augmentation(points, ctx.generator)
         v2 = self.augmentation(points, ctx.generator)
         idx = subsample_indices(points.shape[0], self.max_points, ctx.generator, points.device)
@@ -110,14 +111,3 @@ class BYOL(AuxiliaryTask):
         p1 = self.predictor(self.projector(ctx.encode(model, plan.v1)[plan.idx]))
         p2 = self.predictor(self.projector(ctx.encode(model, plan.v2)[plan.idx]))
         return normalized_mse(p1, plan.z2) + normalized_mse(p2, plan.z1)
-
-    def prepare(self, model, source: Tensor, target: Tensor, ctx: AuxContext) -> tuple[_CloudPlan, _CloudPlan]:
-        """Two views per cloud, the sampled points and the target network's projections of both views."""
-        return self._cloud_plan(model, source, ctx), self._cloud_plan(model, target, ctx)
-
-    def loss_from_plan(self, model, plan: tuple[_CloudPlan, _CloudPlan], ctx: AuxContext) -> Tensor:
-        return 0.5 * (self._cloud_loss(model, plan[0], ctx) + self._cloud_loss(model, plan[1], ctx))
-
-    def loss(self, model, source: Tensor, target: Tensor, ctx: AuxContext | None = None) -> Tensor:
-        ctx = ctx or AuxContext()
-        return self.loss_from_plan(model, self.prepare(model, source, target, ctx), ctx)

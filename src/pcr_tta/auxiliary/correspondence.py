@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..geometry import apply_transform, random_transform
-from .base import AuxContext, AuxiliaryTask, point_spacing, register_task, subsample_indices
+from .base import AuxContext, PerCloudTask, point_spacing, register_task, subsample_indices
 
 __all__ = ["CorrespondenceClassification"]
 
@@ -22,7 +22,7 @@ class _CloudPlan:
 
 
 @register_task("correspondence")
-class CorrespondenceClassification(AuxiliaryTask):
+class CorrespondenceClassification(PerCloudTask):
     """Classify correspondences between a cloud and a randomly rotated and translated copy of it.
 
     For each cloud ``X`` of the pair: draw ``T`` with a rotation in ``[0°, max_rotation_deg]`` about a uniformly
@@ -62,7 +62,8 @@ class CorrespondenceClassification(AuxiliaryTask):
         self.keep_ratio = keep_ratio
         self.max_points = max_points
 
-    def _cloud_plan(self, points: Tensor, ctx: AuxContext) -> _CloudPlan:
+    def _cloud_plan(self, model, points: Tensor, ctx: AuxContext) -> _CloudPlan:
+        """The subsampled cloud, its moved copy and the motion (matches depend on the features)."""
         g = ctx.generator
         points = points[subsample_indices(points.shape[0], self.max_points, g, points.device)]
         T = random_transform(
@@ -88,14 +89,3 @@ class CorrespondenceClassification(AuxiliaryTask):
             pos = labels.sum()
             pos_weight = ((labels.numel() - pos) / pos.clamp_min(1.0)).clamp(max=100.0)
         return F.binary_cross_entropy_with_logits(logits, labels, pos_weight=pos_weight)
-
-    def prepare(self, model, source: Tensor, target: Tensor, ctx: AuxContext) -> tuple[_CloudPlan, _CloudPlan]:
-        """The subsampled cloud, its moved copy and the motion, per cloud (matches depend on the features)."""
-        return self._cloud_plan(source, ctx), self._cloud_plan(target, ctx)
-
-    def loss_from_plan(self, model, plan: tuple[_CloudPlan, _CloudPlan], ctx: AuxContext) -> Tensor:
-        return 0.5 * (self._cloud_loss(model, plan[0], ctx) + self._cloud_loss(model, plan[1], ctx))
-
-    def loss(self, model, source: Tensor, target: Tensor, ctx: AuxContext | None = None) -> Tensor:
-        ctx = ctx or AuxContext()
-        return self.loss_from_plan(model, self.prepare(model, source, target, ctx), ctx)

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from ..geometry import pairwise_distances
-from .base import AuxContext, AuxiliaryTask, mlp, point_spacing, register_task, subsample_indices
+from .base import AuxContext, PerCloudTask, mlp, point_spacing, register_task, subsample_indices
 
 __all__ = ["Reconstruction"]
 
@@ -21,7 +21,7 @@ class _CloudPlan:
 
 
 @register_task("reconstruction")
-class Reconstruction(AuxiliaryTask):
+class Reconstruction(PerCloudTask):
     """Reconstruct each point's local neighbourhood from its feature.
 
     The paper reconstructs the cloud with an L1 loss. A translation-invariant encoder (FCGF, the reference model)
@@ -47,7 +47,8 @@ class Reconstruction(AuxiliaryTask):
         self.max_points = max_points
         self.decoder = mlp([feature_dim, hidden, hidden, 3 * k])
 
-    def _cloud_plan(self, points: Tensor, ctx: AuxContext) -> _CloudPlan:
+    def _cloud_plan(self, model, points: Tensor, ctx: AuxContext) -> _CloudPlan:
+        """Sampled points and their true neighbour offsets (no parameter involved)."""
         idx = subsample_indices(points.shape[0], self.max_points, ctx.generator, points.device)
         k = min(self.k, points.shape[0] - 1)
         with torch.no_grad():
@@ -62,14 +63,3 @@ class Reconstruction(AuxiliaryTask):
         pred = self.decoder(feats[plan.idx]).reshape(-1, self.k, 3)[:, :k]  # (S, k, 3)
         cost = (pred.unsqueeze(2) - plan.truth.unsqueeze(1)).abs().sum(-1)  # (S, k, k) L1 distances
         return cost.min(dim=2).values.mean() + cost.min(dim=1).values.mean()
-
-    def prepare(self, model, source: Tensor, target: Tensor, ctx: AuxContext) -> tuple[_CloudPlan, _CloudPlan]:
-        """Sampled points and their true neighbour offsets, per cloud (no parameter involved)."""
-        return self._cloud_plan(source, ctx), self._cloud_plan(target, ctx)
-
-    def loss_from_plan(self, model, plan: tuple[_CloudPlan, _CloudPlan], ctx: AuxContext) -> Tensor:
-        return 0.5 * (self._cloud_loss(model, plan[0], ctx) + self._cloud_loss(model, plan[1], ctx))
-
-    def loss(self, model, source: Tensor, target: Tensor, ctx: AuxContext | None = None) -> Tensor:
-        ctx = ctx or AuxContext()
-        return self.loss_from_plan(model, self.prepare(model, source, target, ctx), ctx)
