@@ -133,9 +133,12 @@ class TestData:
         pair = surface_pair(3, n=100, noise=0.0)
         aug = augment_pair(pair, torch.Generator().manual_seed(0), rotation_deg=180.0, jitter_m=0.0)
         assert not torch.allclose(aug.source, pair.source, atol=1e-3)
-        moved = apply_transform(aug.T_target_source, aug.source.double())
-        ref = apply_transform(pair.T_target_source, pair.source.double())
-        assert torch.allclose(moved, ref, atol=1e-5)
+        assert not torch.allclose(aug.target, pair.target, atol=1e-3)  # both clouds turn, independently
+        # Point i of the source still lands where it did relative to the target: residuals are unchanged.
+        def residual(p):
+            return (apply_transform(p.T_target_source, p.source.double())[:, None] - p.target.double()[None]
+                    ).norm(dim=-1).min(dim=1).values
+        assert torch.allclose(residual(aug), residual(pair), atol=1e-5)
 
     def test_batches_are_a_pure_function_of_stage_and_step(self):
         from pcr_tta.data.synthetic import SyntheticPairs

@@ -264,6 +264,8 @@ class TTASpec:
         adapt: parameter selection (group names or globs, see :class:`~pcr_tta.TTAWrapper`).
         norm: ``"frozen"`` or ``"batch"``.
         grad_clip: max gradient norm per adaptation step (``None``: off).
+        aux_points: the auxiliary tasks see a seeded subset of at most this many points per cloud, at test time
+            and in the joint and meta stages (``None``: every point). Registration always uses every point.
     """
 
     steps: int = 5
@@ -272,9 +274,12 @@ class TTASpec:
     adapt: tuple[str, ...] = ("auto",)
     norm: str = "frozen"
     grad_clip: float | None = None
+    aux_points: int | None = None
 
     def __post_init__(self) -> None:
         _put(self, "steps", _int(self.steps, "tta.steps", 0))
+        if self.aux_points is not None:
+            _put(self, "aux_points", _int(self.aux_points, "tta.aux_points", 3))
         _put(self, "lr", _float(self.lr, "tta.lr"))
         if self.optimizer not in ("sgd", "adam"):
             raise ValueError(f"tta.optimizer must be 'sgd' or 'adam', got {self.optimizer!r}")
@@ -434,29 +439,29 @@ def _pointdsc_head(indoor: bool, **kw: Any) -> dict[str, Any]:
 
 def _real(name: str, backbone: str, indoor: bool, description: str) -> TrainingRecipe:
     if indoor:
-        domain = DomainSpec(name="indoor-varied", train_pairs=4000, train_seed=0, val_pairs=64, val_seed=1,
+        domain = DomainSpec(name="indoor-varied", train_pairs=4000, train_seed=0, val_pairs=32, val_seed=1,
                             thresholds="indoor", rotation_augmentation_deg=180.0, jitter_m=0.005)
         model = dict(voxel_size=0.05, conv1_kernel_size=7)
     else:
-        domain = DomainSpec(name="outdoor-varied", train_pairs=3000, train_seed=0, val_pairs=64, val_seed=1,
+        domain = DomainSpec(name="outdoor-varied", train_pairs=3000, train_seed=0, val_pairs=32, val_seed=1,
                             thresholds="outdoor", rotation_augmentation_deg=15.0, jitter_m=0.02)
         model = dict(voxel_size=0.30, conv1_kernel_size=5)
     head = _pointdsc_head(indoor) if backbone == "pointdsc" else {}
-    # Declared budgets: CPU core-hours extrapolated from one measured step of each stage on the shared 2-core
-    # machine (docs/training.md, "What it costs"); estimates, not enforced.
-    budget = (96.0, 100.0, 170.0) if indoor else (100.0, 60.0, 270.0)
+    # Sized for one sitting on two CPU cores (one thread per model, two models side by side). Declared budgets
+    # are core-hours = steps x batch x the per-pair step time measured with one thread on an idle 2-core machine
+    # (primary 1.6 s, joint 3.4 s, meta 13.4 s per pair, indoor, aux_points=1024; docs/training.md), rounded up.
     return TrainingRecipe(
         name=name,
         description=description,
         domain=domain,
         model=ModelSpec(backbone=backbone, head=head, max_correspondences=2000, descriptor_weight=1.0, **model),
-        primary=StageSpec(steps=6000, lr=1e-3, batch_size=4, val_every=500, checkpoint_every=50,
-                          cpu_budget_hours=budget[0], grad_clip=10.0),
-        joint=StageSpec(steps=1500, lr=2e-4, batch_size=4, val_every=500, checkpoint_every=20,
-                        cpu_budget_hours=budget[1], aux_weight=1.0),
-        meta=StageSpec(steps=600, lr=2.5e-5, batch_size=2, val_every=200, checkpoint_every=5,
-                       cpu_budget_hours=budget[2], inner_steps=5, inner_lr=2.5e-5, first_order=False, aux_weight=1.0),
-        tta=TTASpec(steps=5, lr=2.5e-5, optimizer="sgd", adapt=("auto",), norm="frozen"),
+        primary=StageSpec(steps=1000, lr=1e-3, batch_size=2, val_every=250, checkpoint_every=25,
+                          cpu_budget_hours=1.0, grad_clip=10.0),
+        joint=StageSpec(steps=60, lr=1e-3, batch_size=4, val_every=0, checkpoint_every=10,
+                        cpu_budget_hours=0.25, aux_weight=1.0),
+        meta=StageSpec(steps=24, lr=1e-4, batch_size=2, val_every=0, checkpoint_every=4,
+                       cpu_budget_hours=0.2, inner_steps=5, inner_lr=2.5e-5, first_order=False, aux_weight=1.0),
+        tta=TTASpec(steps=5, lr=2.5e-5, optimizer="sgd", adapt=("auto",), norm="frozen", aux_points=1024),
         seed=0,
     )
 

@@ -100,7 +100,7 @@ def build_wrapper(recipe: TrainingRecipe, device: str | torch.device = "cpu") ->
         adapt: Any = tta.adapt[0] if len(tta.adapt) == 1 else list(tta.adapt)
         wrapper = TTAWrapper(model, aux_tasks=list(spec.aux_tasks), steps=tta.steps, lr=tta.lr,
                              optimizer=tta.optimizer, adapt=adapt, norm=tta.norm, grad_clip=tta.grad_clip,
-                             seed=recipe.seed)
+                             aux_points=tta.aux_points, seed=recipe.seed)
     return wrapper.to(device)
 
 
@@ -131,33 +131,45 @@ def _rotation(axis: Tensor, angle: float) -> Tensor:
     return torch.eye(3, dtype=torch.float64) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
 
 
+def _random_rigid_about_centroid(points: Tensor, generator: torch.Generator, rotation_deg: float) -> Tensor:
+    """4x4 float64: a rotation by an angle uniform in ``[0, rotation_deg]`` degrees about a uniform random axis
+    through the centroid of ``points`` (so the cloud stays where it was)."""
+    axis = torch.randn(3, generator=generator, dtype=torch.float64)
+    axis = axis / axis.norm().clamp_min(1e-12)
+    angle = math.radians(float(torch.rand((), generator=generator, dtype=torch.float64)) * rotation_deg)
+    A = torch.eye(4, dtype=torch.float64)
+    A[:3, :3] = _rotation(axis, angle)
+    c = points.mean(0)
+    A[:3, 3] = c - A[:3, :3] @ c
+    return A
+
+
 def augment_pair(pair: RegistrationPair, generator: torch.Generator, *, rotation_deg: float,
                  jitter_m: float) -> RegistrationPair:
-    """FCGF-style augmentation: rotate the source about its centroid, jitter both clouds; ground truth follows.
+    """FCGF-style augmentation: rotate each cloud independently about its centroid, jitter both; ground truth follows.
+
+    As FCGF's training sets do, source and target each get their own random rotation, so the descriptor meets
+    arbitrary orientations on both sides (a real target is not gravity-aligned either).
 
     Args:
         pair: a pair with ``T_target_source`` (4x4, ``y = R x + t``).
         generator: the randomness (CPU ``torch.Generator``).
-        rotation_deg: rotation angle uniform in ``[0, rotation_deg]`` degrees about a uniform random axis.
+        rotation_deg: per cloud, a rotation angle uniform in ``[0, rotation_deg]`` degrees about a uniform random
+            axis.
         jitter_m: Gaussian jitter std, metres, added to every point of both clouds.
 
     Returns:
-        A new pair; ``apply_transform(T_new, source_new)`` lands where ``apply_transform(T, source)`` did (up to
-        the jitter).
+        A new pair whose ``T_target_source`` maps the new source onto the new target (up to the jitter).
     """
     src = pair.source.double()
     tgt = pair.target.double()
     T = pair.T_target_source.double().clone()
     if rotation_deg > 0:
-        axis = torch.randn(3, generator=generator, dtype=torch.float64)
-        axis = axis / axis.norm().clamp_min(1e-12)
-        angle = math.radians(float(torch.rand((), generator=generator, dtype=torch.float64)) * rotation_deg)
-        A = torch.eye(4, dtype=torch.float64)
-        A[:3, :3] = _rotation(axis, angle)
-        c = src.mean(0)
-        A[:3, 3] = c - A[:3, :3] @ c
+        A = _random_rigid_about_centroid(src, generator, rotation_deg)  # new source = A @ source
+        B = _random_rigid_about_centroid(tgt, generator, rotation_deg)  # new target = B @ target
         src = src @ A[:3, :3].T + A[:3, 3]
-        T = T @ torch.linalg.inv(A)
+        tgt = tgt @ B[:3, :3].T + B[:3, 3]
+        T = B @ T @ torch.linalg.inv(A)
         T[3] = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)
     if jitter_m > 0:
         src = src + jitter_m * torch.randn(src.shape, generator=generator, dtype=torch.float64)
