@@ -29,6 +29,7 @@ MODULES = [
     "pcr_tta.training",
     "pcr_tta.types",
     "pcr_tta.wrapper",
+    "pcr_tta.zoo",
 ]
 
 

@@ -24,3 +24,13 @@ def test_console_script_entry_point_exists():
     import importlib
 
     assert callable(getattr(importlib.import_module(module), func))
+
+
+def test_shipped_weights_are_package_data():
+    import fnmatch
+
+    globs = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["pcr_tta"]
+    pkg = REPO / "src" / "pcr_tta"
+    for path in (pkg / "weights").glob("*"):
+        rel = path.relative_to(pkg).as_posix()
+        assert any(fnmatch.fnmatch(rel, g) for g in globs), f"{rel} would be left out of the wheel"

@@ -13,6 +13,8 @@ SECTIONS = [
     ("Protocol and results", "pcr_tta", ["RegistrationModel", "RegistrationResult", "RegistrationPair", "inlier_labels"]),
     ("Test-time adaptation", "pcr_tta", ["TTAWrapper", "TTADiagnostics", "Adaptation"]),
     ("Training", "pcr_tta", ["MetaAuxTrainer", "TrainerConfig"]),
+    ("Pretrained models", "pcr_tta.zoo", ["pretrained", "available", "model_card", "export_pretrained",
+                                          "weights_dir", "PretrainedIntegrityError"]),
     ("Training recipes", "pcr_tta.recipes", ["TrainingRecipe", "get_recipe"]),
     ("Training runs", "pcr_tta.training", ["run_recipe", "RunResult", "load_trained"]),
     ("Auxiliary tasks", "pcr_tta.auxiliary", ["AuxiliaryTask", "AuxContext", "Reconstruction", "BYOL",

@@ -35,6 +35,7 @@ from .protocol import RegistrationModel, inlier_labels
 from .trainer import MetaAuxTrainer, TrainerConfig
 from .types import GroundTruthAccessError, RegistrationPair, RegistrationResult
 from .wrapper import DEFAULT_AUX_TASKS, Adaptation, TTADiagnostics, TTAWrapper
+from .zoo import pretrained
 
 __version__ = "0.2.0.dev0"
 
@@ -76,6 +77,7 @@ __all__ = [
     "inverse_transform",
     "make_transform",
     "match_features",
+    "pretrained",
     "random_rotation",
     "random_transform",
     "random_translation",

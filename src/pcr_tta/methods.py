@@ -6,7 +6,8 @@ target). The callable never reads ``pair.T_target_source`` (the evaluator hides 
 
 Registered names: ``fpfh-ransac`` (1M iterations), ``fpfh-ransac-4m`` (4M), ``fgr``, ``fpfh-ransac-icp``,
 ``reference`` (the library's :class:`~pcr_tta.models.ReferenceModel` inside a :class:`~pcr_tta.TTAWrapper`),
-``dgr`` and ``dhvr``.
+``dgr`` and ``dhvr``, the shipped models ``pointdsc-indoor`` / ``pointdsc-outdoor`` (:func:`pcr_tta.pretrained`)
+and ``trained`` (a ``final.pt`` written by ``pcr-tta train``, given as ``checkpoint=``).
 
 ``dgr`` and ``dhvr`` run an official DGR / DHVR checkpoint (pure PyTorch, no MinkowskiEngine), see
 :func:`pcr_tta.adapters._common.official_method`; ``dhvr`` also needs ``fcgf_checkpoint=``.
@@ -248,3 +249,51 @@ def _build_dhvr(**kwargs: Any) -> Method:
     from .adapters._common import official_method
 
     return official_method("dhvr", **kwargs)
+
+
+def _wrapper_method(wrapper: Any, tta: bool, options: dict[str, Any], name: str) -> Method:
+    import dataclasses
+
+    if options:
+        known = {f.name for f in dataclasses.fields(wrapper.config)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ValueError(f"method {name!r} does not take option(s) {unknown}; test-time settings: {sorted(known)}")
+        wrapper.config = dataclasses.replace(wrapper.config, **options)
+
+    def run(pair: RegistrationPair) -> RegistrationResult:
+        return wrapper(pair) if tta else wrapper.register(pair)
+
+    run.wrapper = wrapper  # type: ignore[attr-defined]
+    return run
+
+
+def _pretrained_builder(model_name: str) -> _Builder:
+    def build(*, preset: str, checkpoint: Any, tta: bool, seed: int | None = 0, **options: Any) -> Method:
+        from .zoo import pretrained
+
+        if checkpoint is not None:
+            raise ValueError(f"method {model_name!r} is a shipped model and takes no checkpoint; for your own "
+                             "trained model use method 'trained' with its final.pt")
+        # Its own voxel size and thresholds come with the weights; the preset only chooses recall thresholds.
+        return _wrapper_method(pretrained(model_name), tta, options, model_name)
+
+    return build
+
+
+# The shipped models (pcr_tta.pretrained); registered by name so that they are listed even where weights are
+# missing, in which case building them says so.
+for _name in ("pointdsc-indoor", "pointdsc-outdoor"):
+    register_method(_name)(_pretrained_builder(_name))
+
+
+@register_method("trained")
+def _build_trained(*, preset: str, checkpoint: str | os.PathLike[str] | None, tta: bool, seed: int | None = 0,
+                   **options: Any) -> Method:
+    """A model trained with ``pcr-tta train``: ``checkpoint`` is its ``final.pt``."""
+    from .training import load_trained
+
+    if checkpoint is None:
+        raise ValueError("method 'trained' needs checkpoint= (the final.pt written by `pcr-tta train`)")
+    wrapper, _ = load_trained(checkpoint)
+    return _wrapper_method(wrapper, tta, options, "trained")

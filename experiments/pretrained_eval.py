@@ -1,0 +1,251 @@
+"""Evaluate the shipped pretrained models: held-out synthetic test splits and the real samples, next to classical
+baselines, with bootstrap intervals. Writes ``docs/pretrained.md`` (+ plots) and the model cards' ``evaluation``.
+
+For each model (``pcr_tta.pretrained``), on its own domain:
+
+* a fixed synthetic test split: ``--pairs`` pairs of :class:`~pcr_tta.data.synthetic.SyntheticPairs` with
+  ``--seed`` (refused when it equals the recipe's training or validation seed, so the scenes differ from training);
+  methods: the model without adaptation, FPFH + RANSAC (1M iterations, confidence 0.999) and FGR (Open3D, same
+  5 cm / 30 cm voxel presets); optionally the model with test-time adaptation on the first ``--tta-pairs``;
+* the real pairs of ``../shared/data/pairs`` that fit the domain (3DMatch for indoor, KITTI for outdoor) when the
+  folder is present: the model with and without adaptation, FPFH + RANSAC and FGR, pair by pair.
+
+Registration recall uses the recipe's thresholds (indoor 15 deg / 30 cm, outdoor 5 deg / 60 cm). Intervals: 95 %
+percentile bootstrap over pairs (10 000 resamples, seeded); "paired" differences resample the same pairs for both
+methods. Seconds are wall time per pair with ``--threads`` torch threads (Open3D uses its own thread pool).
+
+    python experiments/pretrained_eval.py                       # both models, 200 pairs each, docs/pretrained.md
+    python experiments/pretrained_eval.py --pairs 20 --out /tmp/p.md --no-cards   # a quick look
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pcr_tta.data.folder import FolderPairs
+from pcr_tta.data.synthetic import SyntheticPairs
+from pcr_tta.evaluation import score_method, summarize
+from pcr_tta.methods import build_method
+from pcr_tta.metrics import PRESETS
+from pcr_tta.zoo import available, model_card, pretrained, weights_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data" / "pairs"
+REAL = {"indoor": ["3dmatch_redkitchen"], "outdoor": ["kitti_seq00"]}
+
+
+def bootstrap(success: np.ndarray, other: np.ndarray | None = None, *, resamples: int = 10_000,
+              seed: int = 0) -> tuple[float, float]:
+    """95 % percentile interval of the mean of ``success`` (or of ``success - other`` on the same pairs)."""
+    values = success.astype(float) - (other.astype(float) if other is not None else 0.0)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(values), size=(resamples, len(values)))
+    means = values[idx].mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def _commit() -> str:
+    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT)
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                           text=True, cwd=ROOT).stdout.strip()
+    return (out.stdout.strip() or "unknown") + ("+dirty" if dirty else "")
+
+
+def _model_method(wrapper, tta: bool):
+    def run(pair):
+        return wrapper(pair) if tta else wrapper.register(pair)
+
+    return run
+
+
+def evaluate_model(name: str, args: argparse.Namespace) -> dict:
+    wrapper = pretrained(name, directory=args.directory)
+    recipe = wrapper.recipe
+    preset = recipe.domain.thresholds
+    thr = PRESETS[preset]
+    if args.seed in (recipe.domain.train_seed, recipe.domain.val_seed):
+        raise SystemExit(f"--seed {args.seed} is the training or validation seed of {name}; choose another")
+    methods = {
+        name: _model_method(wrapper, False),
+        "fpfh-ransac-1m": build_method("fpfh-ransac", preset=preset, seed=0),
+        "fgr": build_method("fgr", preset=preset, seed=0),
+    }
+    test = SyntheticPairs(recipe.domain.config(), args.pairs, seed=args.seed)
+    pairs = [test[i] for i in range(len(test))]
+    t0 = time.perf_counter()
+    scores = {m: score_method(m, fn, pairs, thr, progress=not args.no_progress, total=len(pairs))
+              for m, fn in methods.items()}
+    if args.tta_pairs:
+        k = min(args.tta_pairs, len(pairs))
+        scores[f"{name}+tta"] = score_method(f"{name}+tta", _model_method(wrapper, True), pairs[:k], thr,
+                                             progress=not args.no_progress, total=k)
+    synthetic_seconds = time.perf_counter() - t0
+    ok = {m: np.array([s.success for s in rows]) for m, rows in scores.items()}
+    rows = []
+    for m, s in scores.items():
+        summ = summarize(s)
+        lo, hi = bootstrap(ok[m])
+        rows.append({"method": m, "pairs": summ.pairs, "recall": summ.recall, "ci": [lo, hi],
+                     "median_re_deg": summ.median_re, "median_te_m": summ.median_te,
+                     "seconds_per_pair": summ.seconds_per_pair, "failed": summ.failed})
+    ransac = ok["fpfh-ransac-1m"]
+    diff = float(ok[name].mean() - ransac.mean())
+    diff_ci = bootstrap(ok[name], ransac, seed=1)
+    sec = {m: summarize(s).seconds_per_pair for m, s in scores.items()}
+    bar = {
+        "recall_minus_ransac": diff, "recall_minus_ransac_ci": list(diff_ci),
+        "time_ratio_to_ransac": sec[name] / sec["fpfh-ransac-1m"],
+        "recall_at_least_ransac": bool(ok[name].mean() >= ransac.mean()),
+        "time_at_most_one_fifth": bool(sec[name] <= sec["fpfh-ransac-1m"] / 5),
+    }
+    if args.tta_pairs:
+        k = len(scores[f"{name}+tta"])
+        bar["tta_minus_plain"] = float(ok[f"{name}+tta"].mean() - ok[name][:k].mean())
+        bar["tta_minus_plain_ci"] = list(bootstrap(ok[f"{name}+tta"], ok[name][:k], seed=2))
+    curves = {m: sorted(x.rotation_error if math.isfinite(x.rotation_error) else 180.0 for x in s)
+              for m, s in scores.items()}
+    real_rows = []
+    for dataset in ([] if args.no_real else REAL[preset]):
+        folder = SHARED / dataset
+        if not folder.is_dir():
+            continue
+        real = FolderPairs(folder)
+        real_pairs = [real[i] for i in range(len(real))]
+        real_methods = {name: methods[name], f"{name}+tta": _model_method(wrapper, True),
+                        "fpfh-ransac-1m": methods["fpfh-ransac-1m"], "fgr": methods["fgr"]}
+        for m, fn in real_methods.items():
+            for s in score_method(m, fn, real_pairs, thr, progress=False):
+                real_rows.append({"dataset": dataset, "pair": s.pair, "method": m, "success": s.success,
+                                  "re_deg": s.rotation_error, "te_m": s.translation_error, "seconds": s.seconds,
+                                  "error": s.error})
+    return {"model": name, "domain": recipe.domain.name, "preset": preset, "test_seed": args.seed,
+            "sha256": wrapper.model_card["sha256"], "synthetic": rows, "bar": bar, "real": real_rows,
+            "curves": curves, "seconds": time.perf_counter() - t0, "synthetic_seconds": synthetic_seconds,
+            "thresholds": {"rotation_deg": thr.rotation_deg, "translation_m": thr.translation_m}}
+
+
+def _plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for m, errs in result["curves"].items():
+        errs = np.asarray(errs)
+        grid = np.linspace(0, 30, 301)
+        ax.plot(grid, [(errs < g).mean() for g in grid], label=m)
+    ax.axvline(result["thresholds"]["rotation_deg"], color="grey", ls=":", lw=1)
+    ax.set_xlabel("rotation error threshold (deg)")
+    ax.set_ylabel("fraction of pairs")
+    ax.set_title(f"{result['model']} on {result['domain']} test split (seed {result['test_seed']})", fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def render(results: list[dict], command: str, meta: dict) -> str:
+    out = ["# Pretrained models: measured", "",
+           f"Generated by `{command}` at commit `{meta['commit']}` on {meta['date']} "
+           f"({meta['machine']}, torch {meta['torch']}, {meta['threads']} torch thread(s)); "
+           f"{meta['seconds']:.0f} s in all. Do not edit by hand: rerun the command.", "",
+           "RR: registration recall with the model's thresholds; [lo, hi]: 95 % bootstrap interval over pairs; "
+           "RE / TE: medians over successful pairs; s/pair: median wall seconds per pair. "
+           "Test pairs are generated from a seed that neither training nor validation used (other scenes).", ""]
+    for r in results:
+        t = r["thresholds"]
+        out += [f"## {r['model']} (sha256 `{r['sha256'][:12]}`)", "",
+                f"Synthetic test split: {r['synthetic'][0]['pairs']} pairs of `{r['domain']}`, seed {r['test_seed']}, "
+                f"RE < {t['rotation_deg']:g} deg and TE < {100 * t['translation_m']:g} cm.", "",
+                "| method | pairs | RR % | 95 % interval | RE med (deg) | TE med (cm) | s/pair | failed |",
+                "|---|---|---|---|---|---|---|---|"]
+        for row in r["synthetic"]:
+            lo, hi = row["ci"]
+            out.append(f"| {row['method']} | {row['pairs']} | {_pct(row['recall'])} | [{_pct(lo)}, {_pct(hi)}] | "
+                       f"{row['median_re_deg']:.2f} | {100 * row['median_te_m']:.1f} | "
+                       f"{row['seconds_per_pair']:.2f} | {row['failed']} |")
+        b = r["bar"]
+        lo, hi = b["recall_minus_ransac_ci"]
+        out += ["", f"Model − FPFH+RANSAC (paired, same pairs): {100 * b['recall_minus_ransac']:+.1f} RR points, "
+                    f"95 % interval [{100 * lo:+.1f}, {100 * hi:+.1f}]; time per pair "
+                    f"{b['time_ratio_to_ransac']:.2f}x RANSAC's. Bar (RR ≥ RANSAC at ≤ 1/5 of its time): "
+                    f"recall {'met' if b['recall_at_least_ransac'] else 'NOT met'}, "
+                    f"time {'met' if b['time_at_most_one_fifth'] else 'NOT met'}."]
+        if "tta_minus_plain" in b:
+            lo, hi = b["tta_minus_plain_ci"]
+            out.append(f"TTA − no TTA (paired, first pairs): {100 * b['tta_minus_plain']:+.1f} RR points, "
+                       f"[{100 * lo:+.1f}, {100 * hi:+.1f}].")
+        out += ["", f"![recall curves](img/pretrained_{r['model']}.png)", ""]
+        if r["real"]:
+            out += ["Real pairs (`../shared/data/pairs`, never used for training):", "",
+                    "| dataset | pair | method | ok | RE (deg) | TE (cm) | s |", "|---|---|---|---|---|---|---|"]
+            for row in r["real"]:
+                out.append(f"| {row['dataset']} | {row['pair'].split('/')[-1]} | {row['method']} | "
+                           f"{'yes' if row['success'] else 'no'} | {row['re_deg']:.2f} | {100 * row['te_m']:.1f} | "
+                           f"{row['seconds']:.2f} |")
+            out.append("")
+        else:
+            out += ["Real pairs: not evaluated on this run (`--no-real`, or `../shared/data` absent).", ""]
+    return "\n".join(out) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--models", nargs="+", default=None, help="shipped model names (default: all)")
+    p.add_argument("--directory", default=None, help="read models from this folder instead of the package")
+    p.add_argument("--pairs", type=int, default=200, help="synthetic test pairs per model")
+    p.add_argument("--seed", type=int, default=2, help="SyntheticPairs seed of the test split")
+    p.add_argument("--tta-pairs", type=int, default=0, help="also run the model with TTA on the first N pairs")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--out", default=str(ROOT / "docs" / "pretrained.md"))
+    p.add_argument("--no-cards", action="store_true", help="do not write the results into the model cards")
+    p.add_argument("--no-real", action="store_true", help="skip the real pairs of ../shared/data")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    names = args.models or available(args.directory)
+    if not names:
+        raise SystemExit(f"no pretrained models in {args.directory or weights_dir()}")
+    t0 = time.perf_counter()
+    results = [evaluate_model(n, args) for n in names]
+    out = Path(args.out)
+    (out.parent / "img").mkdir(parents=True, exist_ok=True)
+    for r in results:
+        _plot(r, out.parent / "img" / f"pretrained_{r['model']}.png")
+    meta = {"commit": _commit(), "date": time.strftime("%Y-%m-%d"), "machine": f"{platform.machine()}, "
+            f"{torch.get_num_threads()} threads of {__import__('os').cpu_count()} cores", "torch": torch.__version__,
+            "threads": args.threads, "seconds": time.perf_counter() - t0}
+    command = "python experiments/pretrained_eval.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    out.write_text(render(results, command.strip(), meta))
+    out.with_suffix(".json").write_text(json.dumps({"meta": meta, "command": command.strip(), "results": [
+        {k: v for k, v in r.items() if k != "curves"} for r in results]}, indent=1, default=float) + "\n")
+    if not args.no_cards and args.directory is None:
+        for r in results:
+            path = weights_dir() / f"{r['model']}.json"
+            card = model_card(r["model"])
+            card["evaluation"] = {"command": command.strip(), "commit": meta["commit"], "date": meta["date"],
+                                  "synthetic": r["synthetic"], "bar": r["bar"], "real": r["real"],
+                                  "weights_sha256": r["sha256"]}
+            path.write_text(json.dumps(card, indent=2, sort_keys=True, default=float) + "\n")
+    print(out.read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,205 @@
+"""The model zoo: ``pcr_tta.pretrained("pointdsc-indoor")`` returns a shipped model as a ready :class:`~pcr_tta.TTAWrapper`.
+
+Each shipped model is two files inside the package, under ``pcr_tta/weights/``:
+
+* ``<name>.pt``: the trained wrapper's state dict (floating-point tensors stored as float16 to keep the wheel
+  small, restored to float32 on load) and the :class:`~pcr_tta.recipes.TrainingRecipe` that built and trained it;
+* ``<name>.json``: the model card: what it was trained on and how (recipe, its fingerprint, the commit, the CPU
+  cost of each stage, the last validation), the file's sha256 and size, and the evaluation that
+  ``experiments/pretrained_eval.py`` measured on held-out synthetic pairs and the real samples.
+
+:func:`pretrained` checks the sha256 before it reads the weights, rebuilds the recipe's wrapper (encoder, head,
+auxiliary heads, loss balancer and the test-time settings it was meta-trained with) and loads the weights strictly.
+:func:`export_pretrained` writes the two files from a :func:`~pcr_tta.training.run_recipe` output folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import subprocess
+import time
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ._atomic import atomic_write
+
+__all__ = ["pretrained", "available", "model_card", "export_pretrained", "weights_dir", "PretrainedIntegrityError"]
+
+_FORMAT = "pcr_tta.pretrained/1"
+
+
+class PretrainedIntegrityError(ValueError):
+    """A shipped weight file is missing, truncated or does not match the sha256 of its model card."""
+
+
+def weights_dir() -> Path:
+    """The folder holding the shipped ``<name>.pt`` / ``<name>.json`` pairs (inside the installed package)."""
+    return Path(str(resources.files("pcr_tta") / "weights"))
+
+
+def available(directory: str | os.PathLike | None = None) -> list[str]:
+    """Names of the shipped models (those with a model card), sorted."""
+    folder = Path(directory) if directory is not None else weights_dir()
+    return sorted(p.stem for p in folder.glob("*.json")) if folder.is_dir() else []
+
+
+def _paths(name: str, directory: str | os.PathLike | None) -> tuple[Path, Path]:
+    if not isinstance(name, str) or not name:
+        raise TypeError(f"model name must be a non-empty string, got {name!r}")
+    folder = Path(directory) if directory is not None else weights_dir()
+    names = available(folder)
+    if name not in names:
+        raise ValueError(f"no pretrained model {name!r}; available: {names or 'none (no weights in ' + str(folder) + ')'}")
+    return folder / f"{name}.pt", folder / f"{name}.json"
+
+
+def model_card(name: str, directory: str | os.PathLike | None = None) -> dict[str, Any]:
+    """The model card of ``name`` (a dict: ``name``, ``recipe``, ``training``, ``sha256``, ``evaluation``, ...)."""
+    _, card_path = _paths(name, directory)
+    try:
+        return json.loads(card_path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise PretrainedIntegrityError(f"model card {card_path} is unreadable: {exc}") from exc
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str | os.PathLike | None = None,
+               **overrides: Any):
+    """A shipped model as a ready :class:`~pcr_tta.TTAWrapper` (eval mode), e.g. ``pretrained("pointdsc-indoor")``.
+
+    Args:
+        name: one of :func:`available` (``"pointdsc-indoor"``: 3DMatch-like RGB-D scans, 5 cm voxels;
+            ``"pointdsc-outdoor"``: KITTI-like LiDAR sweeps, 30 cm voxels).
+        device: where the wrapper lives.
+        directory: read the files from here instead of the package (for exported, not yet shipped models).
+        **overrides: :class:`~pcr_tta.InnerLoopConfig` settings to change on the returned wrapper (e.g. ``steps=0``
+            for plain inference, ``lr=1e-4``); the defaults are the ones the model was meta-trained with.
+
+    Returns:
+        The :class:`~pcr_tta.TTAWrapper`; its recipe is ``wrapper.recipe`` and its card ``wrapper.model_card``.
+
+    Raises:
+        ValueError: unknown name (the message lists the available ones) or unknown override.
+        PretrainedIntegrityError: the weight file is missing or its sha256 differs from the card's.
+    """
+    from .recipes import TrainingRecipe
+    from .training import build_wrapper
+
+    weights_path, _ = _paths(name, directory)
+    card = model_card(name, directory)
+    if not weights_path.is_file():
+        raise PretrainedIntegrityError(f"weights of {name!r} are missing: {weights_path}")
+    digest = _sha256(weights_path)
+    if digest != card.get("sha256"):
+        raise PretrainedIntegrityError(f"{weights_path} has sha256 {digest}, its model card says {card.get('sha256')}: "
+                                       "the file is corrupt or was replaced; reinstall pcr-tta")
+    state = torch.load(weights_path, map_location="cpu", weights_only=True)
+    if not isinstance(state, dict) or state.get("format") != _FORMAT:
+        raise PretrainedIntegrityError(f"{weights_path} is not a pcr-tta pretrained file")
+    recipe = TrainingRecipe.from_dict(state["recipe"])
+    wrapper = build_wrapper(recipe, "cpu")
+    reference = wrapper.state_dict()
+    weights = {k: (v.to(reference[k].dtype) if k in reference and v.is_floating_point() else v)
+               for k, v in state["state_dict"].items()}
+    wrapper.load_state_dict(weights, strict=True)
+    if overrides:
+        known = {f.name for f in dataclasses.fields(wrapper.config)}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise ValueError(f"unknown test-time setting(s) {unknown} for pretrained({name!r}); valid: {sorted(known)}")
+        wrapper.config = dataclasses.replace(wrapper.config, **overrides)  # validated by InnerLoopConfig
+    wrapper.recipe = recipe
+    wrapper.model_card = card
+    return wrapper.to(device).eval()
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                             cwd=Path(__file__).parent)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def _training_summary(run_dir: Path) -> dict[str, Any]:
+    """Per-stage steps, pairs and measured seconds from ``metrics.csv``; the validation records."""
+    import csv
+
+    stages: dict[str, dict[str, float]] = {}
+    with open(run_dir / "metrics.csv", newline="") as fh:
+        for row in csv.DictReader(fh):
+            s = stages.setdefault(row["stage"], {"steps": 0, "pairs": 0, "seconds": 0.0})
+            s["steps"] += 1
+            s["pairs"] += int(float(row["pairs"]))
+            s["seconds"] += float(row["seconds"])
+    for s in stages.values():
+        s["seconds"] = round(s["seconds"], 1)
+    val = []
+    if (run_dir / "validation.csv").exists():
+        with open(run_dir / "validation.csv", newline="") as fh:
+            val = [dict(r) for r in csv.DictReader(fh)]
+    return {"stages": stages, "validation": val}
+
+
+def export_pretrained(run_dir: str | os.PathLike, name: str, out_dir: str | os.PathLike | None = None, *,
+                      threads: int | None = None) -> Path:
+    """Write ``<name>.pt`` (float16) and ``<name>.json`` (model card) from a finished training run folder.
+
+    Args:
+        run_dir: a :func:`~pcr_tta.training.run_recipe` folder with ``final.pt`` and ``metrics.csv``.
+        name: the model's name.
+        out_dir: destination (default: the package's weights folder).
+        threads: torch threads the run used (recorded on the card, so its CPU hours can be read).
+
+    Returns:
+        The path of the weight file.
+    """
+    from .training import FINAL, load_trained
+
+    run = Path(run_dir)
+    wrapper, recipe = load_trained(run / FINAL)
+    state = {k: (v.detach().to(torch.float16) if v.is_floating_point() else v.detach())
+             for k, v in wrapper.state_dict().items()}
+    out = Path(out_dir) if out_dir is not None else weights_dir()
+    out.mkdir(parents=True, exist_ok=True)
+    weights_path = out / f"{name}.pt"
+    with atomic_write(weights_path, "wb") as fh:
+        torch.save({"format": _FORMAT, "name": name, "recipe": recipe.to_dict(), "state_dict": state}, fh)
+    card_path = out / f"{name}.json"
+    old = json.loads(card_path.read_text()) if card_path.exists() else {}
+    card = {
+        "name": name,
+        "format": _FORMAT,
+        "description": recipe.description,
+        "recipe_name": recipe.name,
+        "recipe_fingerprint": recipe.fingerprint(),
+        "recipe": recipe.to_dict(),
+        "commit": _git_commit(),
+        "exported": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "parameters": sum(v.numel() for v in state.values() if v.is_floating_point()),
+        "storage": "float16 (restored to float32 on load)",
+        "bytes": weights_path.stat().st_size,
+        "sha256": _sha256(weights_path),
+        "training": {"threads": threads, **_training_summary(run),
+                     "data": f"synthetic domain {recipe.domain.name!r} only ({recipe.domain.train_pairs} pairs, seed "
+                             f"{recipe.domain.train_seed}); no real scan was used for training"},
+        # Filled by experiments/pretrained_eval.py; kept across re-exports until it runs again.
+        "evaluation": old.get("evaluation"),
+    }
+    with atomic_write(card_path, "w") as fh:
+        fh.write(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    return weights_path

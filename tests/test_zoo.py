@@ -1,0 +1,139 @@
+"""pcr_tta.zoo (pcr_tta.pretrained): export a trained run, load it back in one call, refuse corrupt files; the shipped models."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from pcr_tta import TTAWrapper
+from pcr_tta.data.synthetic import SyntheticPairs
+from pcr_tta.methods import available_methods, build_method
+from pcr_tta.metrics import PRESETS, rotation_error, translation_error
+from pcr_tta.zoo import (
+    PretrainedIntegrityError,
+    available,
+    export_pretrained,
+    model_card,
+    pretrained,
+    weights_dir,
+)
+from pcr_tta.training import load_trained, run_recipe
+
+SHIPPED = available()
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    run = tmp_path_factory.mktemp("run")
+    run_recipe("smoke", run, progress=False)
+    out = tmp_path_factory.mktemp("weights")
+    export_pretrained(run, "tiny", out, threads=1)
+    return run, out
+
+
+class TestExportAndLoad:
+    def test_round_trip_is_the_trained_wrapper_in_float16_storage(self, exported):
+        run, out = exported
+        trained, recipe = load_trained(run / "final.pt")
+        loaded = pretrained("tiny", directory=out)
+        assert isinstance(loaded, TTAWrapper) and not loaded.training
+        assert loaded.recipe == recipe
+        ref, got = trained.state_dict(), loaded.state_dict()
+        assert ref.keys() == got.keys()
+        for k, v in ref.items():
+            assert got[k].dtype == v.dtype, k  # float16 storage is restored to the model's dtype
+            expected = v.half().to(v.dtype) if v.is_floating_point() else v
+            assert torch.equal(got[k], expected), k
+
+    def test_loaded_model_keeps_the_meta_trained_settings(self, exported):
+        _, out = exported
+        loaded = pretrained("tiny", directory=out)
+        recipe = loaded.recipe
+        assert (loaded.config.steps, loaded.config.lr) == (recipe.tta.steps, recipe.tta.lr)
+        assert loaded.aux_points == recipe.tta.aux_points
+
+    def test_card_describes_data_recipe_cost_and_file(self, exported):
+        _, out = exported
+        card = model_card("tiny", directory=out)
+        assert card["name"] == "tiny" and card["recipe"]["name"] == "smoke"
+        assert set(card["training"]["stages"]) == {"primary", "joint", "meta"}
+        assert all(s["seconds"] > 0 for s in card["training"]["stages"].values())
+        assert card["bytes"] == (out / "tiny.pt").stat().st_size
+        assert len(card["sha256"]) == 64
+
+    def test_overrides_change_the_test_time_settings(self, exported):
+        _, out = exported
+        assert pretrained("tiny", directory=out, steps=0).config.steps == 0
+        with pytest.raises(ValueError, match="unknown test-time setting.*bogus"):
+            pretrained("tiny", directory=out, bogus=1)
+
+    def test_unknown_name_lists_what_exists(self, exported):
+        _, out = exported
+        with pytest.raises(ValueError, match=r"no pretrained model 'nope'; available: \['tiny'\]"):
+            pretrained("nope", directory=out)
+
+    def test_a_corrupt_weight_file_is_refused_by_its_sha256(self, exported, tmp_path):
+        _, out = exported
+        for f in out.iterdir():
+            (tmp_path / f.name).write_bytes(f.read_bytes())
+        data = bytearray((tmp_path / "tiny.pt").read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        (tmp_path / "tiny.pt").write_bytes(bytes(data))
+        with pytest.raises(PretrainedIntegrityError, match="sha256"):
+            pretrained("tiny", directory=tmp_path)
+
+    def test_missing_weights_next_to_a_card(self, exported, tmp_path):
+        _, out = exported
+        (tmp_path / "tiny.json").write_text((out / "tiny.json").read_text())
+        with pytest.raises(PretrainedIntegrityError, match="missing"):
+            pretrained("tiny", directory=tmp_path)
+
+    def test_method_trained_runs_a_final_pt(self, exported):
+        run, _ = exported
+        method = build_method("trained", checkpoint=run / "final.pt", tta=False)
+        pair = SyntheticPairs("object", 1, seed=5)[0]
+        result = method(pair.without_ground_truth())
+        assert result.transform.shape == (4, 4)
+        with pytest.raises(ValueError, match="needs checkpoint"):
+            build_method("trained")
+
+
+def test_shipped_models_are_methods():
+    assert {"pointdsc-indoor", "pointdsc-outdoor", "trained"} <= set(available_methods())
+
+
+@pytest.mark.skipif(not SHIPPED, reason="no shipped weights in this checkout")
+class TestShipped:
+    def test_all_weights_fit_the_wheel_budget(self):
+        total = sum(p.stat().st_size for p in weights_dir().iterdir())
+        assert total <= 30 * 2**20, f"{total / 2**20:.1f} MiB of shipped weights (budget 30 MiB)"
+
+    @pytest.mark.parametrize("name", SHIPPED)
+    def test_card_matches_the_file_and_names_its_evaluation(self, name):
+        card = model_card(name)
+        assert card["bytes"] == (weights_dir() / f"{name}.pt").stat().st_size
+        assert card["evaluation"] is not None, "run experiments/pretrained_eval.py to fill the card"
+        assert card["evaluation"]["weights_sha256"] == card["sha256"]  # the numbers belong to these weights
+        json.dumps(card)
+
+    @pytest.mark.parametrize("name", SHIPPED)
+    def test_registers_held_out_pairs_of_its_domain(self, name):
+        # Three pairs of the evaluation split (seed 2: scenes never seen in training): a broken export, a
+        # wrong voxel size or wrong thresholds fail this.
+        wrapper = pretrained(name)
+        recipe = wrapper.recipe
+        thr = PRESETS[recipe.domain.thresholds]
+        pairs = SyntheticPairs(recipe.domain.config(), 3, seed=2)
+        ok = 0
+        for i in range(3):
+            pair = pairs[i]
+            T = wrapper.register(pair.without_ground_truth()).transform.double()
+            ok += bool(rotation_error(T, pair.T_target_source) < thr.rotation_deg
+                       and translation_error(T, pair.T_target_source) < thr.translation_m)
+        assert ok >= 2, f"{name} registered {ok} of 3 held-out {recipe.domain.name} pairs"
+
+    def test_method_refuses_a_checkpoint(self):
+        with pytest.raises(ValueError, match="takes no checkpoint"):
+            build_method(SHIPPED[0], checkpoint="x.pt")
