@@ -455,8 +455,10 @@ def _real(name: str, backbone: str, indoor: bool, description: str) -> TrainingR
         description=description,
         domain=domain,
         model=ModelSpec(backbone=backbone, head=head, max_correspondences=2000, descriptor_weight=1.0, **model),
-        primary=StageSpec(steps=1000, lr=1e-3, batch_size=2, val_every=250, checkpoint_every=25,
-                          cpu_budget_hours=1.0, grad_clip=10.0),
+        # Outdoor clouds are ~1.6x larger after voxelisation (6.3 s vs 4.2 s per step measured side by side), so
+        # the outdoor primary stage has fewer steps to end in the same sitting.
+        primary=StageSpec(steps=1000 if indoor else 600, lr=1e-3, batch_size=2, val_every=250 if indoor else 200,
+                          checkpoint_every=25, cpu_budget_hours=1.0 if indoor else 1.1, grad_clip=10.0),
         joint=StageSpec(steps=60, lr=1e-3, batch_size=4, val_every=0, checkpoint_every=10,
                         cpu_budget_hours=0.25, aux_weight=1.0),
         meta=StageSpec(steps=24, lr=1e-4, batch_size=2, val_every=0, checkpoint_every=4,
