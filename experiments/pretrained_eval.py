@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from pcr_tta.data.folder import FolderPairs
-from pcr_tta.data.synthetic import SyntheticPairs
+from pcr_tta.data.synthetic import valid_pairs
 from pcr_tta.evaluation import score_method, summarize
 from pcr_tta.methods import build_method
 from pcr_tta.metrics import PRESETS
@@ -80,8 +80,7 @@ def evaluate_model(name: str, args: argparse.Namespace) -> dict:
         "fpfh-ransac-1m": build_method("fpfh-ransac", preset=preset, seed=0),
         "fgr": build_method("fgr", preset=preset, seed=0),
     }
-    test = SyntheticPairs(recipe.domain.config(), args.pairs, seed=args.seed)
-    pairs = [test[i] for i in range(len(test))]
+    pairs, skipped = valid_pairs(recipe.domain.config(), args.pairs, args.seed)
     t0 = time.perf_counter()
     scores = {m: score_method(m, fn, pairs, thr, progress=not args.no_progress, total=len(pairs))
               for m, fn in methods.items()}
@@ -129,6 +128,7 @@ def evaluate_model(name: str, args: argparse.Namespace) -> dict:
                                   "re_deg": s.rotation_error, "te_m": s.translation_error, "seconds": s.seconds,
                                   "error": s.error})
     return {"model": name, "domain": recipe.domain.name, "preset": preset, "test_seed": args.seed,
+            "skipped_seeds": skipped,
             "sha256": wrapper.model_card["sha256"], "synthetic": rows, "bar": bar, "real": real_rows,
             "curves": curves, "seconds": time.perf_counter() - t0, "synthetic_seconds": synthetic_seconds,
             "thresholds": {"rotation_deg": thr.rotation_deg, "translation_m": thr.translation_m}}
@@ -172,7 +172,9 @@ def render(results: list[dict], command: str, meta: dict) -> str:
         t = r["thresholds"]
         out += [f"## {r['model']} (sha256 `{r['sha256'][:12]}`)", "",
                 f"Synthetic test split: {r['synthetic'][0]['pairs']} pairs of `{r['domain']}`, seed {r['test_seed']}, "
-                f"RE < {t['rotation_deg']:g} deg and TE < {100 * t['translation_m']:g} cm.", "",
+                f"RE < {t['rotation_deg']:g} deg and TE < {100 * t['translation_m']:g} cm "
+                f"(the first {r['synthetic'][0]['pairs']} items the generator could produce; {r['skipped_seeds']} "
+                "seed(s) yielded no pair and were skipped).", "",
                 "| method | pairs | RR % | 95 % interval | RE med (deg) | TE med (cm) | s/pair | failed |",
                 "|---|---|---|---|---|---|---|---|"]
         for row in r["synthetic"]:

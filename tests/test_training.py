@@ -140,6 +140,39 @@ class TestData:
                     ).norm(dim=-1).min(dim=1).values
         assert torch.allclose(residual(aug), residual(pair), atol=1e-5)
 
+    def test_a_pool_item_that_cannot_be_generated_is_replaced_by_the_next(self):
+        from pcr_tta.data.synthetic import PairGenerationError
+        from pcr_tta.training import _pool_item
+
+        class Pool:
+            def __len__(self):
+                return 4
+
+            def __getitem__(self, i):
+                if i in (1, 2):
+                    raise PairGenerationError(f"seed {i}")
+                return i
+
+        assert [_pool_item(Pool(), i) for i in range(5)] == [0, 3, 3, 3, 0]
+
+    def test_validation_leaves_out_items_that_cannot_be_generated(self):
+        from pcr_tta.data.synthetic import PairGenerationError, SyntheticPairs
+
+        good = SyntheticPairs(SMOKE.domain.config(), 2, seed=1)
+
+        class Split:
+            def __len__(self):
+                return 3
+
+            def __getitem__(self, i):
+                if i == 1:
+                    raise PairGenerationError("no viewpoint")
+                return good[min(i, 1)]
+
+        from pcr_tta.training import build_wrapper
+
+        assert validate(build_wrapper(SMOKE), Split(), "indoor")["pairs"] == 2
+
     def test_batches_are_a_pure_function_of_stage_and_step(self):
         from pcr_tta.data.synthetic import SyntheticPairs
 

@@ -193,6 +193,19 @@ class _Data:
         self.recipe = recipe
 
 
+def _pool_item(pool, index: int, tries: int = 16) -> RegistrationPair:
+    """Pool item ``index mod len(pool)``; a seed the generator cannot turn into a pair (deterministic) is replaced
+    by the next pool item, so every batch is full and still a pure function of ``index``."""
+    from .data.synthetic import PairGenerationError
+
+    for k in range(min(tries, len(pool))):
+        try:
+            return pool[(index + k) % len(pool)]
+        except PairGenerationError as exc:
+            last = exc
+    raise ValueError(f"{min(tries, len(pool))} consecutive training pool items could not be generated: {last}")
+
+
 def training_batch(recipe: TrainingRecipe, pool, stage: str, step: int, device: str | torch.device = "cpu"
                    ) -> list[RegistrationPair]:
     """Batch ``step`` (0-based) of ``stage``: pool items ``(step * batch_size + j) mod len(pool)``, augmented.
@@ -203,7 +216,7 @@ def training_batch(recipe: TrainingRecipe, pool, stage: str, step: int, device: 
     k = STAGES.index(stage)
     out = []
     for j in range(spec.batch_size):
-        pair = pool[(step * spec.batch_size + j) % len(pool)]
+        pair = _pool_item(pool, step * spec.batch_size + j)
         g = torch.Generator().manual_seed((((recipe.seed * 7 + k) * 1_000_003 + step) * 1009 + j) % 2**63)
         pair = augment_pair(pair, g, rotation_deg=recipe.domain.rotation_augmentation_deg,
                             jitter_m=recipe.domain.jitter_m)
@@ -218,16 +231,23 @@ def validate(wrapper: TTAWrapper, pairs, thresholds: str = "indoor", device: str
              ) -> dict[str, Any]:
     """Plain (unadapted) registration recall of ``wrapper`` on ``pairs``.
 
-    A pair the model cannot register (too few points or correspondences) counts as a failure.
+    A pair the model cannot register (too few points or correspondences) counts as a failure; a split item the
+    generator cannot produce (:class:`~pcr_tta.data.synthetic.PairGenerationError`) is left out.
 
     Returns:
         ``{"recall", "median_re_deg", "median_te_m", "failed", "pairs", "seconds"}`` (``recall`` is ``nan`` for
         zero pairs).
     """
+    from .data.synthetic import PairGenerationError
+
     th = PRESETS[thresholds]
     t0 = time.perf_counter()
     res, tes, ok, failed = [], [], 0, 0
-    for pair in pairs:
+    for i in range(len(pairs)):
+        try:
+            pair = pairs[i]
+        except PairGenerationError:
+            continue  # a seed with no valid pair is not a pair the model failed; "pairs" counts the others
         try:
             result = wrapper.register(pair.source.to(device), pair.target.to(device))
         except InsufficientPointsError:

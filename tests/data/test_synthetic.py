@@ -412,3 +412,19 @@ class TestSyntheticPairs:
         p = make_pair("object", 9)
         q = load_pair_npz(save_pair_npz(p, tmp_path / "p.npz"))
         assert torch.equal(p.source, q.source) and q.meta == p.meta
+
+
+def test_valid_pairs_skips_seeds_without_a_pair(monkeypatch):
+    from pcr_tta.data import synthetic
+
+    real = synthetic.make_pair
+
+    def flaky(config, seed):
+        if seed % 3 == 1:
+            raise synthetic.PairGenerationError(f"seed {seed}")
+        return real(config, seed)
+
+    monkeypatch.setattr(synthetic, "make_pair", flaky)
+    pairs, skipped = synthetic.valid_pairs(synthetic.shift("object", num_points=128), 3, seed=0)
+    assert len(pairs) == 3 and skipped == 1
+    assert [p.meta["seed"] for p in pairs] == [0, 2, 3]

@@ -57,7 +57,14 @@ __all__ = [
     "measure_overlap",
     "SyntheticPairs",
     "GENERATOR_VERSION",
+    "PairGenerationError",
+    "valid_pairs",
 ]
+
+class PairGenerationError(RuntimeError):
+    """A seed's scene and sensor settings yield no valid pair (no viewpoint sees enough points, or corruption left
+    too few). Deterministic for a given (config, seed): callers that need many pairs skip that seed."""
+
 
 #: Bumped whenever the generator's output for a given (config, seed) changes; part of the cache key.
 GENERATOR_VERSION = 1
@@ -653,7 +660,7 @@ def _one_pair(cfg: DomainConfig, seed: int, scene: Scene, raycaster: Any, sensor
             target_scan = scan
             break
     if target_scan is None:
-        raise RuntimeError(f"{cfg.name} seed {seed}: no target viewpoint saw >= {cfg.min_points} points "
+        raise PairGenerationError(f"{cfg.name} seed {seed}: no target viewpoint saw >= {cfg.min_points} points "
                            f"(after voxelisation) in {cfg.max_view_tries} tries")
     tgt_tree = cKDTree(tgt_world)
     radius = _radius(cfg, tgt_world, tgt_tree)
@@ -676,7 +683,7 @@ def _one_pair(cfg: DomainConfig, seed: int, scene: Scene, raycaster: Any, sensor
         if miss == 0.0:
             break
     if best is None:
-        raise RuntimeError(f"{cfg.name} seed {seed}: no source viewpoint saw >= {cfg.min_points} points "
+        raise PairGenerationError(f"{cfg.name} seed {seed}: no source viewpoint saw >= {cfg.min_points} points "
                            f"(after voxelisation) in {cfg.max_view_tries} tries")
     source_scan = best[1]
 
@@ -684,7 +691,7 @@ def _one_pair(cfg: DomainConfig, seed: int, scene: Scene, raycaster: Any, sensor
     source = _finalize(cfg, source_scan, rng_noise)
     for name, cloud in (("target", target), ("source", source)):
         if cloud.shape[0] < 3:
-            raise RuntimeError(f"{cfg.name} seed {seed}: {name} cloud has {cloud.shape[0]} points after corruption")
+            raise PairGenerationError(f"{cfg.name} seed {seed}: {name} cloud has {cloud.shape[0]} points after corruption")
     T = np.linalg.inv(target_scan.T_world_sensor) @ source_scan.T_world_sensor
     if cfg.max_rotation_deg > 0 or cfg.max_translation_m > 0:
         A = _random_motion(cfg, source.mean(0), rng_view)
@@ -784,3 +791,28 @@ class SyntheticPairs(Dataset):
         if path is not None:
             save_pair_npz(pair, path)
         return pair
+
+
+def valid_pairs(domain: str | DomainConfig, n: int, seed: int = 0) -> tuple[list[RegistrationPair], int]:
+    """The first ``n`` items of ``SyntheticPairs(domain, ., seed)`` that the generator can produce.
+
+    Returns:
+        ``(pairs, skipped)``: the pairs, in item order, and how many seeds on the way yielded none
+        (:class:`PairGenerationError`; deterministic for a given domain and seed).
+
+    Raises:
+        RuntimeError: fewer than ``n`` pairs among the first ``2 n + 16`` items (the domain rarely yields a pair).
+    """
+    pool = SyntheticPairs(domain, 2 * n + 16, seed=seed)
+    pairs: list[RegistrationPair] = []
+    skipped = 0
+    for i in range(len(pool)):
+        if len(pairs) == n:
+            break
+        try:
+            pairs.append(pool[i])
+        except PairGenerationError:
+            skipped += 1
+    if len(pairs) < n:
+        raise RuntimeError(f"only {len(pairs)} of {n} pairs could be generated for {pool.config.name} (seed {seed})")
+    return pairs, skipped
