@@ -439,8 +439,11 @@ def _pointdsc_head(indoor: bool, **kw: Any) -> dict[str, Any]:
 
 def _real(name: str, backbone: str, indoor: bool, description: str) -> TrainingRecipe:
     if indoor:
+        # 30 deg per cloud, not FCGF's 360: a CPU-sized run (2000 pair-steps) cannot learn full rotation
+        # invariance (RR 12.5 % on validation after 250 steps at 180 deg), and indoor pairs (synthetic and
+        # 3DMatch's) differ by moderate rotations (3DMatch samples here: 5-17 deg).
         domain = DomainSpec(name="indoor-varied", train_pairs=4000, train_seed=0, val_pairs=32, val_seed=1,
-                            thresholds="indoor", rotation_augmentation_deg=180.0, jitter_m=0.005)
+                            thresholds="indoor", rotation_augmentation_deg=30.0, jitter_m=0.005)
         model = dict(voxel_size=0.05, conv1_kernel_size=7)
     else:
         domain = DomainSpec(name="outdoor-varied", train_pairs=3000, train_seed=0, val_pairs=32, val_seed=1,
