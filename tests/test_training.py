@@ -82,6 +82,18 @@ class TestRun:
         assert all(torch.equal(v, trained[k]) for k, v in wrapper.state_dict().items())
         assert wrapper.config.steps == SMOKE.tta.steps
 
+    def test_each_stage_keeps_its_own_end_weights(self, full_run):
+        from pcr_tta.training import STAGE_END
+
+        ends = {stage: load_trained(full_run.out_dir / STAGE_END.format(stage=stage))[0].state_dict()
+                for stage in ("primary", "joint", "meta")}
+        final = full_run.wrapper.state_dict()
+        assert all(torch.equal(v, final[k]) for k, v in ends["meta"].items())
+        # A later stage's steps changed the weights; the earlier snapshot still holds that stage's result.
+        assert any(not torch.equal(v, final[k]) for k, v in ends["primary"].items())
+        state = torch.load(full_run.out_dir / STAGE_END.format(stage="primary"), weights_only=True)
+        assert state["validation"]["stage"] == "primary"
+
     def test_recipe_json_is_stored_next_to_the_checkpoint(self, full_run):
         assert TrainingRecipe.load(full_run.out_dir / "recipe.json") == SMOKE
         state = torch.load(full_run.out_dir / "checkpoint.pt", weights_only=True)

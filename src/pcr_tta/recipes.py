@@ -462,11 +462,16 @@ def _real(name: str, backbone: str, indoor: bool, description: str) -> TrainingR
         # the outdoor primary stage has fewer steps to end in the same sitting.
         primary=StageSpec(steps=1000 if indoor else 600, lr=1e-3, batch_size=2, val_every=250 if indoor else 200,
                           checkpoint_every=25, cpu_budget_hours=1.0 if indoor else 1.1, grad_clip=10.0),
-        joint=StageSpec(steps=60, lr=1e-3, batch_size=4, val_every=0, checkpoint_every=10,
-                        cpu_budget_hours=0.25, aux_weight=1.0),
-        meta=StageSpec(steps=24, lr=1e-4, batch_size=2, val_every=0, checkpoint_every=4,
-                       cpu_budget_hours=0.2, inner_steps=5, inner_lr=2.5e-5, first_order=False, aux_weight=1.0),
-        tta=TTASpec(steps=5, lr=2.5e-5, optimizer="sgd", adapt=("auto",), norm="frozen", aux_points=1024),
+        # No meta stage, for now: in the first outdoor run it diverged from its first step (outer gradient norms
+        # 1e7-1e17, L_pri 11-8000 against 1.1 before it). Outdoor also skips the joint stage: there it cut
+        # validation RR from 90.6 % to 59.4 %, and without trained auxiliary heads the outdoor model ships with
+        # TTA off (tta.steps = 0). See docs/training.md, "What went wrong".
+        joint=StageSpec(steps=60 if indoor else 0, lr=1e-3, batch_size=4, val_every=0, checkpoint_every=10,
+                        cpu_budget_hours=0.25 if indoor else 0.0, aux_weight=1.0),
+        meta=StageSpec(steps=0, lr=1e-4, batch_size=2, val_every=0, checkpoint_every=4,
+                       cpu_budget_hours=0.0, inner_steps=5, inner_lr=2.5e-5, first_order=False, aux_weight=1.0),
+        tta=TTASpec(steps=5 if indoor else 0, lr=2.5e-5, optimizer="sgd", adapt=("auto",), norm="frozen",
+                    aux_points=1024),
         seed=0,
     )
 

@@ -12,6 +12,9 @@
 * ``validation.csv``: registration recall on the fixed validation split (``domain.val_pairs`` pairs of seed
   ``domain.val_seed``), every ``val_every`` steps and after each stage;
 * ``loss_curve.png``: losses per step and validation recall;
+* ``primary-end.pt`` / ``joint-end.pt`` / ``meta-end.pt``: the weights at the end of each stage, with that stage's
+  validation (a later stage that goes wrong cannot destroy an earlier stage's result; :func:`load_trained` reads
+  them);
 * ``final.pt``: after the last stage, the trained :class:`~pcr_tta.TTAWrapper` state dict with the recipe and the
   final validation (load it with :func:`load_trained`).
 
@@ -49,6 +52,8 @@ __all__ = ["run_recipe", "RunResult", "build_wrapper", "training_batch", "augmen
 _RUN_FORMAT = "pcr_tta.training/1"
 CHECKPOINT = "checkpoint.pt"
 FINAL = "final.pt"
+#: Weights at the end of each stage (``primary-end.pt``, ...), loadable with :func:`load_trained`.
+STAGE_END = "{stage}-end.pt"
 _BASE_COLUMNS = ["stage", "step", "global_step", "primary_loss", "aux_loss", "grad_norm", "pairs", "seconds"]
 _VAL_COLUMNS = ["stage", "step", "global_step", "recall", "median_re_deg", "median_te_m", "failed", "pairs",
                 "seconds"]
@@ -469,6 +474,9 @@ def run_recipe(
                     if done:
                         run_validation(stage, trainer.step)
                     save(trainer, stage)
+                    if done:
+                        # The stage's result survives whatever a later stage does to the weights.
+                        _save_weights(out / STAGE_END.format(stage=stage), recipe, wrapper, val[-1] if val else None)
                 if stopped_by:
                     break
         finally:
@@ -480,12 +488,16 @@ def run_recipe(
     finished = stopped_by is None
     if finished:
         last = val[-1] if val else None
-        final = {"run_format": _RUN_FORMAT, "recipe": recipe.to_dict(), "wrapper": wrapper.state_dict(),
-                 "validation": last}
-        with atomic_write(out / FINAL, "wb") as fh:
-            torch.save(final, fh)
+        _save_weights(out / FINAL, recipe, wrapper, last)
     return RunResult(finished=finished, stage=stage, step=trainer.step if trainer else 0,
                      steps_this_sitting=taken, stopped_by=stopped_by, validation=val, out_dir=out, wrapper=wrapper)
+
+
+def _save_weights(path: Path, recipe: TrainingRecipe, wrapper: TTAWrapper, validation: dict | None) -> None:
+    state = {"run_format": _RUN_FORMAT, "recipe": recipe.to_dict(), "wrapper": wrapper.state_dict(),
+             "validation": validation}
+    with atomic_write(path, "wb") as fh:
+        torch.save(state, fh)
 
 
 def load_trained(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[TTAWrapper, TrainingRecipe]:
