@@ -94,6 +94,21 @@ class TestRun:
         state = torch.load(full_run.out_dir / STAGE_END.format(stage="primary"), weights_only=True)
         assert state["validation"]["stage"] == "primary"
 
+    def test_joint_and_meta_end_with_norm_statistics_of_full_clouds(self, full_run):
+        # The final running statistics are those re-estimated on the fixed recalibration pairs, whatever the
+        # auxiliary passes did to them during the stage.
+        from pcr_tta.data.synthetic import SyntheticPairs
+        from pcr_tta.training import recalibrate_norm, recalibration_pairs
+
+        wrapper, recipe = load_trained(full_run.out_dir / "final.pt")
+        bns = [m for m in wrapper.model.encoder.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+        before = [m.running_mean.clone() for m in bns]
+        pool = SyntheticPairs(recipe.domain.config(), recipe.domain.train_pairs, seed=recipe.domain.train_seed)
+        for m in bns:
+            m.running_mean.fill_(100.0)  # whatever the stage left
+        assert recalibrate_norm(wrapper, recalibration_pairs(recipe, pool)) == len(bns) > 0
+        assert all(torch.allclose(m.running_mean, b, atol=1e-5) for m, b in zip(bns, before))
+
     def test_recipe_json_is_stored_next_to_the_checkpoint(self, full_run):
         assert TrainingRecipe.load(full_run.out_dir / "recipe.json") == SMOKE
         state = torch.load(full_run.out_dir / "checkpoint.pt", weights_only=True)

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from pcr_tta import TTAWrapper
-from pcr_tta.data.synthetic import SyntheticPairs
+from pcr_tta.data.synthetic import SyntheticPairs, valid_pairs
 from pcr_tta.methods import available_methods, build_method
 from pcr_tta.metrics import PRESETS, rotation_error, translation_error
 from pcr_tta.zoo import (
@@ -125,10 +125,8 @@ class TestShipped:
         wrapper = pretrained(name)
         recipe = wrapper.recipe
         thr = PRESETS[recipe.domain.thresholds]
-        pairs = SyntheticPairs(recipe.domain.config(), 3, seed=2)
         ok = 0
-        for i in range(3):
-            pair = pairs[i]
+        for pair in valid_pairs(recipe.domain.config(), 3, seed=2)[0]:
             T = wrapper.register(pair.without_ground_truth()).transform.double()
             ok += bool(rotation_error(T, pair.T_target_source) < thr.rotation_deg
                        and translation_error(T, pair.T_target_source) < thr.translation_m)

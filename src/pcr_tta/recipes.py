@@ -459,8 +459,8 @@ def _real(name: str, backbone: str, indoor: bool, description: str) -> TrainingR
         domain=domain,
         model=ModelSpec(backbone=backbone, head=head, max_correspondences=2000, descriptor_weight=1.0, **model),
         # Outdoor clouds are ~1.6x larger after voxelisation (6.3 s vs 4.2 s per step measured side by side), so
-        # the outdoor primary stage has fewer steps to end in the same sitting.
-        primary=StageSpec(steps=1000 if indoor else 600, lr=1e-3, batch_size=2, val_every=250 if indoor else 200,
+        # the outdoor primary stage has fewer steps to end in the same sitting (500: its run had to be cut short).
+        primary=StageSpec(steps=1000 if indoor else 500, lr=1e-3, batch_size=2, val_every=250 if indoor else 200,
                           checkpoint_every=25, cpu_budget_hours=1.0 if indoor else 1.1, grad_clip=10.0),
         # No meta stage, for now: in the first outdoor run it diverged from its first step (outer gradient norms
         # 1e7-1e17, L_pri 11-8000 against 1.1 before it). Outdoor also skips the joint stage: there it cut
