@@ -88,8 +88,8 @@ class TestRegister:
         np.save(tmp_path / "s.npy", pair.source.numpy())
         np.save(tmp_path / "t.npy", pair.target.numpy())
         png = tmp_path / "reg.png"
-        assert cli.main(["register", str(tmp_path / "s.npy"), str(tmp_path / "t.npy"), "--voxel-size", "0.005",
-                         "--png", str(png)]) == 0
+        assert cli.main(["register", str(tmp_path / "s.npy"), str(tmp_path / "t.npy"), "--method", "fpfh-ransac-icp",
+                         "--voxel-size", "0.005", "--png", str(png)]) == 0
         out = capsys.readouterr().out
         assert "into" in out and "frame" in out
         matrix = [line.split() for line in out.splitlines() if len(line.split()) == 4]
@@ -97,6 +97,14 @@ class TestRegister:
         assert T.shape == (4, 4) and torch.allclose(T[3], torch.tensor([0, 0, 0, 1.0], dtype=torch.float64))
         assert torch.allclose(T[:3, 3], pair.T_target_source[:3, 3], atol=0.02)
         assert png.stat().st_size > 1000
+
+    @pytest.mark.skipif(not __import__("pcr_tta.zoo").zoo.available(), reason="no shipped weights")
+    def test_default_method_is_the_shipped_model_of_the_preset(self, tmp_path, capsys):
+        pair = make_pair("indoor-rgbd", 0)
+        np.save(tmp_path / "s.npy", pair.source.numpy())
+        np.save(tmp_path / "t.npy", pair.target.numpy())
+        assert cli.main(["register", str(tmp_path / "s.npy"), str(tmp_path / "t.npy")]) == 0
+        assert "(pointdsc-indoor)" in capsys.readouterr().out
 
     def test_missing_file(self, tmp_path, capsys):
         with pytest.raises(SystemExit):

@@ -22,6 +22,29 @@ def test_readme_commands_exist_in_makefile():
     assert "make test" in (REPO / ".ci" / "run").read_text()
 
 
+def _readme_python_blocks() -> list[str]:
+    readme = (REPO / "README.md").read_text()
+    return [block.split("```", 1)[0] for block in readme.split("```python\n")[1:]]
+
+
+def test_readme_pretrained_three_lines_run():
+    import pytest
+    import torch
+
+    from pcr_tta.data.synthetic import make_pair
+    from pcr_tta.zoo import available
+
+    if "pointdsc-indoor" not in available():
+        pytest.skip("no shipped weights in this checkout")
+    code = _readme_python_blocks()[0]
+    assert len(code.strip().splitlines()) == 3 and "pretrained(" in code
+    pair = make_pair("indoor-rgbd", 0)
+    scope = {"src": pair.source, "tgt": pair.target}
+    exec(code, scope)
+    T = scope["T"]
+    assert T.shape == (4, 4) and bool(torch.isfinite(T).all())
+
+
 def test_readme_three_line_usage_runs(tmp_path):
     # The README's promise, with a small official-layout PointDSC state dict and a tiny FCGF encoder.
     import torch
@@ -35,8 +58,7 @@ def test_readme_three_line_usage_runs(tmp_path):
     fcgf = FCGFEncoder(FCGFConfig.tiny(voxel_size=0.02))
     pair = surface_pair(0)
     src, tgt = pair.source, pair.target
-    readme = (REPO / "README.md").read_text()
-    code = readme.split("```python\n", 1)[1].split("```", 1)[0].replace("model_best.pkl", str(tmp_path / "model_best.pkl"))
+    code = _readme_python_blocks()[1].replace("model_best.pkl", str(tmp_path / "model_best.pkl"))
     assert len(code.strip().splitlines()) == 3
     scope = {"src": src, "tgt": tgt, "fcgf": fcgf}
     exec(code, scope)

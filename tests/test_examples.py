@@ -195,3 +195,13 @@ class TestPointDSCCapsRealScans:
             result = model(s, t)
         assert result.correspondences.shape[0] == 300
 
+
+
+def test_demo_quick_registers_with_the_shipped_model(load, capsys, tmp_path):
+    from pcr_tta.zoo import available
+
+    if "pointdsc-indoor" not in available():
+        pytest.skip("no shipped weights")
+    rc, out, _ = run_main(load("demo"), ["--quick", "--threads", "1", "--out", str(tmp_path)], capsys)
+    assert rc == 0
+    assert "pointdsc-indoor+tta" in out and "fpfh-ransac-1m" in out and "RR %" in out

@@ -32,7 +32,7 @@ def test_required_builtins_and_stage_order():
     indoor, outdoor = RECIPES["pointdsc-indoor"], RECIPES["pointdsc-outdoor"]
     assert indoor.model.voxel_size == 0.05 and outdoor.model.voxel_size == 0.30
     assert indoor.domain.thresholds == "indoor" and outdoor.domain.thresholds == "outdoor"
-    assert all(indoor.stage(s).cpu_budget_hours > 0 for s in STAGES)
+    assert all(r.stage(s).cpu_budget_hours > 0 for r in (indoor, outdoor) for s in STAGES if r.stage(s).steps)
 
 
 def test_sections_accept_dicts_and_convert_lists():

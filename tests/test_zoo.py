@@ -100,6 +100,11 @@ class TestExportAndLoad:
             build_method("trained")
 
 
+def test_the_indoor_model_ships():
+    # The wheel's promise (README): a checkout without it fails here instead of skipping the tests below.
+    assert "pointdsc-indoor" in SHIPPED
+
+
 def test_shipped_models_are_methods():
     assert {"pointdsc-indoor", "pointdsc-outdoor", "trained"} <= set(available_methods())
 

@@ -388,6 +388,10 @@ def _method_options(method: str, tta: bool, args: argparse.Namespace) -> tuple[d
         record["threads"] = args.threads
         record["checkpoint"] = None if args.checkpoint is None else {
             "path": str(Path(args.checkpoint).resolve()), "sha256": _sha256(args.checkpoint)}
+        from .zoo import available as shipped, model_card
+
+        if method in shipped():  # results belong to these weights: a reinstall with new ones is another setting
+            record["weights_sha256"] = model_card(method)["sha256"]
     return options, record
 
 
@@ -787,6 +791,13 @@ def _cmd_register(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
         source, target = read_points(args.source), read_points(args.target)
     except (OSError, ValueError) as exc:
         raise CLIError(str(exc)) from None
+    if args.method is None:
+        from .zoo import available as shipped
+
+        args.method = f"pointdsc-{args.preset}"
+        if args.method not in shipped():
+            print(f"note: no shipped {args.method} model in this version; using fpfh-ransac-icp", file=sys.stderr)
+            args.method = "fpfh-ransac-icp"
     label, method, tta = _labels([args.method], "on" if args.tta else "off")[0]
     _check_checkpoint(args.checkpoint)
     _check_checkpoint(getattr(args, "fcgf_checkpoint", None), "--fcgf-checkpoint")
@@ -910,7 +921,9 @@ def build_parser() -> argparse.ArgumentParser:
     rg = sub.add_parser("register", help="register two point cloud files and print T_target_source")
     rg.add_argument("source", help="source cloud file (.npy/.npz/.ply/.pcd/.bin)")
     rg.add_argument("target", help="target cloud file")
-    rg.add_argument("--method", default="fpfh-ransac-icp", help=f"method name: {methods}")
+    rg.add_argument("--method", default=None,
+                    help=f"method name: {methods} (default: the shipped model of --preset, pointdsc-indoor or "
+                         "pointdsc-outdoor, or fpfh-ransac-icp where that model is not shipped)")
     rg.add_argument("--tta", action="store_true", help="adapt to the pair (learned methods)")
     rg.add_argument("--preset", choices=sorted(PRESETS), default="indoor",
                     help="classical voxel size and distances (indoor 5 cm, outdoor 30 cm)")

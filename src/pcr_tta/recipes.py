@@ -464,8 +464,9 @@ def _real(name: str, backbone: str, indoor: bool, description: str) -> TrainingR
                           checkpoint_every=25, cpu_budget_hours=1.0 if indoor else 1.1, grad_clip=10.0),
         # No meta stage, for now: in the first outdoor run it diverged from its first step (outer gradient norms
         # 1e7-1e17, L_pri 11-8000 against 1.1 before it). Outdoor also skips the joint stage: there it cut
-        # validation RR from 90.6 % to 59.4 %, and without trained auxiliary heads the outdoor model ships with
-        # TTA off (tta.steps = 0). See docs/training.md, "What went wrong".
+        # validation RR from 90.6 % to 59.4 % (the indoor run showed why: the auxiliary passes had moved the
+        # BatchNorm statistics, which run_recipe now re-estimates after the stage; the outdoor joint stage has not
+        # been rerun since). Without trained auxiliary heads the outdoor model runs with TTA off (tta.steps = 0).
         joint=StageSpec(steps=60 if indoor else 0, lr=1e-3, batch_size=4, val_every=0, checkpoint_every=10,
                         cpu_budget_hours=0.25 if indoor else 0.0, aux_weight=1.0),
         meta=StageSpec(steps=0, lr=1e-4, batch_size=2, val_every=0, checkpoint_every=4,
