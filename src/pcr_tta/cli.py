@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import hashlib
 import json
 import math
 import multiprocessing
@@ -329,11 +328,9 @@ class _Setting:
 
 
 def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    from .zoo import file_sha256
+
+    return file_sha256(path)
 
 
 def _labels(methods: Sequence[str], tta: str) -> list[tuple[str, str, bool]]:

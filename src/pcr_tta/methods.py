@@ -252,14 +252,9 @@ def _build_dhvr(**kwargs: Any) -> Method:
 
 
 def _wrapper_method(wrapper: Any, tta: bool, options: dict[str, Any], name: str) -> Method:
-    import dataclasses
+    from .zoo import with_settings
 
-    if options:
-        known = {f.name for f in dataclasses.fields(wrapper.config)}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise ValueError(f"method {name!r} does not take option(s) {unknown}; test-time settings: {sorted(known)}")
-        wrapper.config = dataclasses.replace(wrapper.config, **options)
+    with_settings(wrapper, options, f"method {name!r}")
 
     def run(pair: RegistrationPair) -> RegistrationResult:
         return wrapper(pair) if tta else wrapper.register(pair)

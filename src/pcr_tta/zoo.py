@@ -68,7 +68,8 @@ def model_card(name: str, directory: str | os.PathLike | None = None) -> dict[st
         raise PretrainedIntegrityError(f"model card {card_path} is unreadable: {exc}") from exc
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes (read in 1 MiB blocks)."""
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):
@@ -102,7 +103,7 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
     card = model_card(name, directory)
     if not weights_path.is_file():
         raise PretrainedIntegrityError(f"weights of {name!r} are missing: {weights_path}")
-    digest = _sha256(weights_path)
+    digest = file_sha256(weights_path)
     if digest != card.get("sha256"):
         raise PretrainedIntegrityError(f"{weights_path} has sha256 {digest}, its model card says {card.get('sha256')}: "
                                        "the file is corrupt or was replaced; reinstall pcr-tta")
@@ -115,15 +116,22 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
     weights = {k: (v.to(reference[k].dtype) if k in reference and v.is_floating_point() else v)
                for k, v in state["state_dict"].items()}
     wrapper.load_state_dict(weights, strict=True)
+    with_settings(wrapper, overrides, f"pretrained({name!r})")
+    wrapper.recipe = recipe
+    wrapper.model_card = card
+    return wrapper.to(device).eval()
+
+
+def with_settings(wrapper, overrides: dict[str, Any], what: str):
+    """Replace :class:`~pcr_tta.InnerLoopConfig` settings of ``wrapper`` (validated); ``ValueError`` naming
+    ``what`` for a setting that does not exist."""
     if overrides:
         known = {f.name for f in dataclasses.fields(wrapper.config)}
         unknown = sorted(set(overrides) - known)
         if unknown:
-            raise ValueError(f"unknown test-time setting(s) {unknown} for pretrained({name!r}); valid: {sorted(known)}")
-        wrapper.config = dataclasses.replace(wrapper.config, **overrides)  # validated by InnerLoopConfig
-    wrapper.recipe = recipe
-    wrapper.model_card = card
-    return wrapper.to(device).eval()
+            raise ValueError(f"unknown test-time setting(s) {unknown} for {what}; valid: {sorted(known)}")
+        wrapper.config = dataclasses.replace(wrapper.config, **overrides)
+    return wrapper
 
 
 def _git_commit() -> str | None:
@@ -193,7 +201,7 @@ def export_pretrained(run_dir: str | os.PathLike, name: str, out_dir: str | os.P
         "parameters": sum(v.numel() for v in state.values() if v.is_floating_point()),
         "storage": "float16 (restored to float32 on load)",
         "bytes": weights_path.stat().st_size,
-        "sha256": _sha256(weights_path),
+        "sha256": file_sha256(weights_path),
         "training": {"threads": threads, **_training_summary(run),
                      "data": f"synthetic domain {recipe.domain.name!r} only ({recipe.domain.train_pairs} pairs, seed "
                              f"{recipe.domain.train_seed}); no real scan was used for training"},
