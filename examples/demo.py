@@ -97,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         thr = PRESETS[preset]
         methods = {name: wrapper.register, f"{name}+tta": wrapper,
                    "fpfh-ransac-1m": build_method("fpfh-ransac", preset=preset, seed=0)}
+        if wrapper.config.steps == 0:  # shipped without trained auxiliary heads: TTA is off, the row would repeat
+            del methods[f"{name}+tta"]
         pairs = _pairs(real, shifted, 1 if args.quick else args.shifted, use_real)
         print(f"\n== {name} (trained on synthetic {wrapper.recipe.domain.name}; "
               f"TTA: {wrapper.config.steps} {wrapper.config.optimizer} steps, lr {wrapper.config.lr:g}); "
