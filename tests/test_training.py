@@ -128,6 +128,42 @@ class TestRun:
         untimed = lambda path: [{k: v for k, v in r.items() if k != "seconds"} for r in read_csv(path)]  # noqa: E731
         assert untimed(tmp_path / "metrics.csv") == untimed(full_run.out_dir / "metrics.csv")
 
+    def test_a_finished_stage_extended_equals_an_uninterrupted_longer_run(self, tmp_path):
+        import dataclasses
+        import importlib.util
+        from pathlib import Path
+
+        spec = importlib.util.spec_from_file_location(
+            "extend_run", Path(__file__).resolve().parents[1] / "tools" / "extend_run.py")
+        tool = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(tool)
+        short = SMOKE.replace(joint=dataclasses.replace(SMOKE.joint, steps=0),
+                              meta=dataclasses.replace(SMOKE.meta, steps=0))
+        longer = short.replace(primary=dataclasses.replace(short.primary, steps=5))
+        longer.save(tmp_path / "longer.json")
+        run_recipe(short, tmp_path / "run", progress=False)
+        assert tool.main([str(tmp_path / "run"), str(tmp_path / "longer.json")]) == 0
+        expected = run_recipe(longer, tmp_path / "reference", progress=False).wrapper.state_dict()
+        extended, recipe = load_trained(tmp_path / "run" / "final.pt")
+        assert recipe == longer
+        for k, v in extended.state_dict().items():
+            assert torch.equal(v, expected[k]), k
+        final = torch.load(tmp_path / "run" / "final.pt", weights_only=True)
+        assert final["extensions"] == [{"stage": "primary", "from_step": 3, "to_step": 5, "optimizer": "kept"}]
+        # A stage the run left empty can be added too, and equals the uninterrupted run of the longer recipe.
+        with_joint = longer.replace(joint=dataclasses.replace(SMOKE.joint, steps=2))
+        with_joint.save(tmp_path / "with_joint.json")
+        assert tool.main([str(tmp_path / "run"), str(tmp_path / "with_joint.json")]) == 0
+        expected = run_recipe(with_joint, tmp_path / "reference-joint", progress=False).wrapper.state_dict()
+        for k, v in load_trained(tmp_path / "run" / "final.pt")[0].state_dict().items():
+            assert torch.equal(v, expected[k]), k
+        # What the run has done cannot change (here: the seed), nor can steps be taken back.
+        longer.replace(seed=1).save(tmp_path / "other_seed.json")
+        with pytest.raises(SystemExit, match="refused"):
+            tool.main([str(tmp_path / "reference"), str(tmp_path / "other_seed.json")])
+        with pytest.raises(SystemExit, match="cannot undo"):
+            tool.main([str(tmp_path / "reference"), "smoke"])
+
     def test_max_seconds_stops_after_the_step_that_crosses_it(self, tmp_path):
         recipe = SMOKE.replace(domain={**SMOKE.to_dict()["domain"], "val_pairs": 0})
         result = run_recipe(recipe, tmp_path, progress=False, max_seconds=1e-9)

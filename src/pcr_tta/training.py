@@ -15,6 +15,8 @@
 * ``primary-end.pt`` / ``joint-end.pt`` / ``meta-end.pt``: the weights at the end of each stage, with that stage's
   validation (a later stage that goes wrong cannot destroy an earlier stage's result; :func:`load_trained` reads
   them);
+* ``checkpoint-primary-end.pt`` / ...: the full trainer state at the end of each trained stage (optimizer
+  included), so a stage can later be given more steps as if it had never ended (``tools/extend_run.py``);
 * ``final.pt``: after the last stage, the trained :class:`~pcr_tta.TTAWrapper` state dict with the recipe and the
   final validation (load it with :func:`load_trained`).
 
@@ -28,6 +30,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import shutil
 import os
 import time
 from dataclasses import dataclass, field
@@ -54,6 +57,8 @@ CHECKPOINT = "checkpoint.pt"
 FINAL = "final.pt"
 #: Weights at the end of each stage (``primary-end.pt``, ...), loadable with :func:`load_trained`.
 STAGE_END = "{stage}-end.pt"
+#: The full trainer state (optimizer included) at the end of a stage: what tools/extend_run.py continues from.
+STAGE_CHECKPOINT = "checkpoint-{stage}-end.pt"
 _BASE_COLUMNS = ["stage", "step", "global_step", "primary_loss", "aux_loss", "grad_norm", "pairs", "seconds"]
 _VAL_COLUMNS = ["stage", "step", "global_step", "recall", "median_re_deg", "median_te_m", "failed", "pairs",
                 "seconds"]
@@ -465,6 +470,8 @@ def run_recipe(
     data = _Data(recipe, out)
     rows: list[dict[str, Any]] = list(state["rows"]) if state else []
     val: list[dict[str, Any]] = list(state["validation"]) if state else []
+    # Stages given more steps after they ended (tools/extend_run.py); kept with the run and its weights.
+    extensions: list[dict[str, Any]] = list(state.get("extensions", [])) if state else []
     cursor_stage = state["cursor"]["stage"] if state else STAGES[0]
     columns = _columns(recipe)
     t_start = time.perf_counter()
@@ -474,7 +481,8 @@ def run_recipe(
     def save(trainer: MetaAuxTrainer, stage: str) -> None:
         full = trainer.state_dict()
         full.update(run_format=_RUN_FORMAT, recipe=recipe.to_dict(), cursor={"stage": stage, "step": trainer.step},
-                    rows=rows, validation=val, norm_recalibrated=True)
+                    rows=rows, validation=val, norm_recalibrated=True,
+                    extensions=extensions)
         with atomic_write(ckpt_path, "wb") as fh:
             torch.save(full, fh)
         _write_csv(out / "metrics.csv", columns, rows)
@@ -524,8 +532,10 @@ def run_recipe(
                         run_validation(stage, trainer.step)
                     save(trainer, stage)
                     if done:
+                        shutil.copyfile(ckpt_path, out / STAGE_CHECKPOINT.format(stage=stage))
                         # The stage's result survives whatever a later stage does to the weights.
-                        _save_weights(out / STAGE_END.format(stage=stage), recipe, wrapper, val[-1] if val else None)
+                        _save_weights(out / STAGE_END.format(stage=stage), recipe, wrapper, val[-1] if val else None,
+                                      extensions)
                 if stopped_by:
                     break
         finally:
@@ -537,14 +547,15 @@ def run_recipe(
     finished = stopped_by is None
     if finished:
         last = val[-1] if val else None
-        _save_weights(out / FINAL, recipe, wrapper, last)
+        _save_weights(out / FINAL, recipe, wrapper, last, extensions)
     return RunResult(finished=finished, stage=stage, step=trainer.step if trainer else 0,
                      steps_this_sitting=taken, stopped_by=stopped_by, validation=val, out_dir=out, wrapper=wrapper)
 
 
-def _save_weights(path: Path, recipe: TrainingRecipe, wrapper: TTAWrapper, validation: dict | None) -> None:
+def _save_weights(path: Path, recipe: TrainingRecipe, wrapper: TTAWrapper, validation: dict | None,
+                  extensions: list[dict[str, Any]] | None = None) -> None:
     state = {"run_format": _RUN_FORMAT, "recipe": recipe.to_dict(), "wrapper": wrapper.state_dict(),
-             "validation": validation}
+             "validation": validation, "extensions": list(extensions or [])}
     with atomic_write(path, "wb") as fh:
         torch.save(state, fh)
 
