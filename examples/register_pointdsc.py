@@ -16,7 +16,8 @@ O(N²) in memory), so each cloud is voxelised to at most ``--max-points`` points
 ``--voxel`` is given; a random subset caps what remains) and PointDSC sees at most ``--max-correspondences``
 correspondences. Small clouds (both within ``--max-points``) are used as they are.
 
-No pretrained weights ship with pcr-tta, so the script first trains PointDSC briefly (a step budget) on pairs cut
+The shipped FCGF + PointDSC models (``pcr_tta.pretrained``) need FCGF's voxel grid; this example shows the
+protocol with a toy descriptor on any pair, so the script first trains PointDSC briefly (a step budget) on pairs cut
 from the target cloud by random rigid motions, and says so (the source cloud and the ground truth are not used). The descriptor is a toy rotation-invariant encoder (an MLP over
 sorted distances to the nearest neighbours) standing in for FCGF; with FCGF weights use
 ``PointDSCAdapter.from_checkpoint(path, encoder=FCGFEncoder(...))`` instead. Expect modest accuracy on real scans
@@ -234,6 +235,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--train-steps", type=non_negative_int, default=250, help="supervised steps before registering")
     parser.add_argument("--steps", type=positive_int, default=5, help="TTA steps")
     parser.add_argument("--lr", type=positive_float, default=1e-4, help="TTA step size")
+    parser.add_argument("--norm", choices=["frozen", "batch"], default="frozen",
+                        help="BatchNorm statistics at test time: running averages (the wrapper's default) or the "
+                             "pair's own (what a model trained one pair per step saw; see docs/results.md)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=positive_int, default=1,
                         help="torch CPU threads (default 1: small tensors, and busy machines oversubscribe)")
@@ -271,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
           f"spacing {1000 * scale:.1f} mm)")
 
     model = build_model(scale, voxel, args.max_correspondences, g)
-    print(f"no pretrained weights: training PointDSC for {args.train_steps} steps on pairs cut from the target "
+    print(f"toy descriptor: training PointDSC for {args.train_steps} steps on pairs cut from the target "
           "cloud by random motions ...")
     t_train = time.perf_counter()
     steps = train(model, args.train_steps, tgt, scale, g)
@@ -290,7 +294,8 @@ def main(argv: list[str] | None = None) -> int:
         with torch.no_grad():
             base = model(src, tgt)
     else:
-        wrapper = TTAWrapper(model, aux_tasks=["correspondence"], steps=args.steps, lr=args.lr, seed=args.seed)
+        wrapper = TTAWrapper(model, aux_tasks=["correspondence"], steps=args.steps, lr=args.lr, seed=args.seed,
+                             norm=args.norm)
         base = wrapper.register(src, tgt)
     report("without TTA", base, T_gt, time.perf_counter() - t0)
     transforms["PointDSC"] = base.transform.detach().double()

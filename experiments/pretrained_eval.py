@@ -33,10 +33,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pcr_tta._atomic import atomic_write
 from pcr_tta.data.folder import FolderPairs
 from pcr_tta.data.synthetic import valid_pairs
-from pcr_tta.evaluation import score_method, summarize
-from pcr_tta.methods import build_method
+from pcr_tta.evaluation import bootstrap_interval, score_method, summarize
+from pcr_tta.methods import _wrapper_method, build_method
 from pcr_tta.metrics import PRESETS
 from pcr_tta.zoo import available, model_card, pretrained, weights_dir
 
@@ -48,11 +49,7 @@ REAL = {"indoor": ["3dmatch_redkitchen"], "outdoor": ["kitti_seq00"]}
 def bootstrap(success: np.ndarray, other: np.ndarray | None = None, *, resamples: int = 10_000,
               seed: int = 0) -> tuple[float, float]:
     """95 % percentile interval of the mean of ``success`` (or of ``success - other`` on the same pairs)."""
-    values = success.astype(float) - (other.astype(float) if other is not None else 0.0)
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(values), size=(resamples, len(values)))
-    means = values[idx].mean(axis=1)
-    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+    return bootstrap_interval(success, other, resamples=resamples, seed=seed)
 
 
 def _commit() -> str:
@@ -63,10 +60,7 @@ def _commit() -> str:
 
 
 def _model_method(wrapper, tta: bool):
-    def run(pair):
-        return wrapper(pair) if tta else wrapper.register(pair)
-
-    return run
+    return _wrapper_method(wrapper, tta, {}, "pretrained_eval")
 
 
 def evaluate_model(name: str, args: argparse.Namespace) -> dict:
@@ -81,6 +75,11 @@ def evaluate_model(name: str, args: argparse.Namespace) -> dict:
         "fpfh-ransac-1m": build_method("fpfh-ransac", preset=preset, seed=0),
         "fgr": build_method("fgr", preset=preset, seed=0),
     }
+    # The other norm policy on the same pairs: running BatchNorm statistics vs the pair's own (what training used,
+    # one pair per batch); its paired difference says what the default's policy is worth.
+    other_norm = "frozen" if wrapper.norm == "batch" else "batch"
+    other = f"{name} (norm={other_norm})"
+    methods[other] = _model_method(pretrained(name, directory=args.directory, norm=other_norm), False)
     pairs, skipped = valid_pairs(recipe.domain.config(), args.pairs, args.seed)
     t0 = time.perf_counter()
     scores = {m: score_method(m, fn, pairs, thr, progress=not args.no_progress, total=len(pairs))
@@ -108,6 +107,9 @@ def evaluate_model(name: str, args: argparse.Namespace) -> dict:
         "recall_at_least_ransac": bool(ok[name].mean() >= ransac.mean()),
         "time_at_most_one_fifth": bool(sec[name] <= sec["fpfh-ransac-1m"] / 5),
     }
+    bar["norm_policy"] = wrapper.norm
+    bar["default_minus_other_norm"] = float(ok[name].mean() - ok[other].mean())
+    bar["default_minus_other_norm_ci"] = list(bootstrap(ok[name], ok[other], seed=3))
     if args.tta_pairs:
         k = len(scores[f"{name}+tta"])
         bar["tta_minus_plain"] = float(ok[f"{name}+tta"].mean() - ok[name][:k].mean())
@@ -192,6 +194,10 @@ def render(results: list[dict]) -> str:
                     f"{b['time_ratio_to_ransac']:.2f}x RANSAC's. Bar (RR ≥ RANSAC at ≤ 1/5 of its time): "
                     f"recall {'met' if b['recall_at_least_ransac'] else 'NOT met'}, "
                     f"time {'met' if b['time_at_most_one_fifth'] else 'NOT met'}."]
+        if "default_minus_other_norm" in b:
+            lo, hi = b["default_minus_other_norm_ci"]
+            out.append(f"Default norm policy ({b['norm_policy']}) − the other (paired): "
+                       f"{100 * b['default_minus_other_norm']:+.1f} RR points, [{100 * lo:+.1f}, {100 * hi:+.1f}].")
         if "tta_minus_plain" in b:
             lo, hi = b["tta_minus_plain_ci"]
             out.append(f"TTA − no TTA (paired, first pairs): {100 * b['tta_minus_plain']:+.1f} RR points, "
@@ -244,7 +250,8 @@ def main(argv: list[str] | None = None) -> int:
             card["evaluation"] = {"command": command, "commit": r["meta"]["commit"], "date": r["meta"]["date"],
                                   "synthetic": r["synthetic"], "bar": r["bar"], "real": r["real"],
                                   "weights_sha256": r["sha256"], "details": f"docs/{out.stem}.md"}
-            (weights_dir() / f"{n}.json").write_text(json.dumps(card, indent=2, sort_keys=True, default=float) + "\n")
+            with atomic_write(weights_dir() / f"{n}.json", "w") as fh:
+                fh.write(json.dumps(card, indent=2, sort_keys=True, default=float) + "\n")
     # The page shows every model evaluated so far whose weights are still the shipped ones.
     results = []
     for path in sorted(folder.glob("*.json")):

@@ -35,3 +35,31 @@ class TestSummarize:
         header, _, row = table.splitlines()
         assert "RE med" in header and "TE med" in header and "failed" in header
         assert row.split()[:3] == ["m", "2", "1"]
+
+
+class TestBootstrapInterval:
+    def test_interval_brackets_the_mean_and_is_seeded(self):
+        from pcr_tta.evaluation import bootstrap_interval
+
+        values = [1] * 70 + [0] * 30
+        lo, hi = bootstrap_interval(values)
+        assert lo < 0.7 < hi and 0.5 < lo and hi < 0.85
+        assert bootstrap_interval(values) == (lo, hi)
+
+    def test_paired_difference_of_identical_outcomes_is_exactly_zero(self):
+        from pcr_tta.evaluation import bootstrap_interval
+
+        a = [1, 0, 1, 1, 0, 1]
+        assert bootstrap_interval(a, a) == (0.0, 0.0)
+        # Paired: the same pairs resampled for both, so a constant +1 difference has no spread at all.
+        assert bootstrap_interval([1] * 6, [0] * 6) == (1.0, 1.0)
+
+    def test_bad_input_is_named(self):
+        from pcr_tta.evaluation import bootstrap_interval
+
+        with pytest.raises(ValueError, match="non-empty"):
+            bootstrap_interval([])
+        with pytest.raises(ValueError, match="same length"):
+            bootstrap_interval([1, 0], [1])
+        with pytest.raises(ValueError, match="level"):
+            bootstrap_interval([1, 0], level=1.5)

@@ -69,6 +69,34 @@ class TestExportAndLoad:
         with pytest.raises(ValueError, match="unknown test-time setting.*bogus"):
             pretrained("tiny", directory=out, bogus=1)
 
+    def test_norm_accept_and_divergence_guard_are_settings_too(self, exported):
+        _, out = exported
+        loaded = pretrained("tiny", directory=out, norm="batch", accept="inlier_ratio", divergence_ratio=10.0)
+        assert (loaded.norm, loaded.accept, loaded.divergence_ratio) == ("batch", "inlier_ratio", 10.0)
+        with pytest.raises(ValueError, match="norm must be 'frozen' or 'batch'"):
+            pretrained("tiny", directory=out, norm="instance")
+        with pytest.raises(ValueError, match="accept must be"):
+            pretrained("tiny", directory=out, accept="always")
+        with pytest.raises(ValueError, match="divergence_ratio"):
+            pretrained("tiny", directory=out, divergence_ratio=0.5)
+
+    def test_the_cards_test_time_settings_replace_the_recipes_and_the_caller_has_the_last_word(
+            self, exported, tmp_path):
+        import shutil
+
+        run, out = exported
+        for f in out.iterdir():
+            shutil.copy(f, tmp_path / f.name)
+        card = json.loads((tmp_path / "tiny.json").read_text())
+        card["test_time"] = {"settings": {"norm": "batch", "lr": 1e-3, "optimizer": "adam"}, "chosen_by": "test"}
+        (tmp_path / "tiny.json").write_text(json.dumps(card))
+        loaded = pretrained("tiny", directory=tmp_path)
+        assert (loaded.norm, loaded.config.lr, loaded.config.optimizer) == ("batch", 1e-3, "adam")
+        assert pretrained("tiny", directory=tmp_path, lr=5e-4, norm="frozen").config.lr == 5e-4
+        # A re-export keeps the chosen settings (the weights changed, the choice is still on record).
+        export_pretrained(run, "tiny", tmp_path, threads=1)
+        assert model_card("tiny", directory=tmp_path)["test_time"]["settings"]["norm"] == "batch"
+
     def test_unknown_name_lists_what_exists(self, exported):
         _, out = exported
         with pytest.raises(ValueError, match=r"no pretrained model 'nope'; available: \['tiny'\]"):
@@ -136,6 +164,15 @@ class TestShipped:
             ok += bool(rotation_error(T, pair.T_target_source) < thr.rotation_deg
                        and translation_error(T, pair.T_target_source) < thr.translation_m)
         assert ok >= 2, f"{name} registered {ok} of 3 held-out {recipe.domain.name} pairs"
+
+    @pytest.mark.parametrize("name", SHIPPED)
+    def test_confidences_are_calibrated_under_the_default_norm_policy(self, name):
+        # Trained one pair per batch, the PointDSC head's BatchNorm needs per-pair statistics: with running
+        # averages its logits come out offset by hundreds (sigmoid saturates, every loss on them explodes).
+        wrapper = pretrained(name)
+        pair = valid_pairs(wrapper.recipe.domain.config(), 1, seed=2)[0][0]
+        logits = wrapper.register(pair).inlier_logits
+        assert float(logits.abs().median()) < 50.0, (wrapper.norm, float(logits.abs().median()))
 
     def test_method_refuses_a_checkpoint(self):
         with pytest.raises(ValueError, match="takes no checkpoint"):

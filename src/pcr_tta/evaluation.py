@@ -13,9 +13,45 @@ from tqdm.auto import tqdm
 from .metrics import INDOOR, RecallThresholds, rotation_error, translation_error
 from .types import RegistrationPair, RegistrationResult
 
-__all__ = ["PairScore", "Summary", "score_method", "summarize", "format_table"]
+__all__ = ["PairScore", "Summary", "bootstrap_interval", "score_method", "summarize", "format_table"]
 
 Method = Callable[[RegistrationPair], RegistrationResult]
+
+
+def bootstrap_interval(values: Sequence[float] | Sequence[bool], other: Sequence[float] | Sequence[bool] | None = None,
+                       *, level: float = 0.95, resamples: int = 10_000, seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean of ``values`` over pairs, or of the *paired* difference
+    ``values - other`` (the same pairs resampled for both, e.g. TTA vs no TTA on one model).
+
+    Args:
+        values: ``(n,)`` per-pair outcomes (success as bool/0-1, or errors).
+        other: ``(n,)`` the second method's outcomes on the same pairs, in the same order.
+        level: coverage (0.95: the 2.5 and 97.5 percentiles).
+        resamples: bootstrap resamples.
+        seed: seed of the resampling (``numpy.random.default_rng``).
+
+    Returns:
+        ``(low, high)``, in the units of ``values``.
+
+    Raises:
+        ValueError: no values, ``other`` of another length, or ``level`` outside (0, 1).
+    """
+    import numpy as np
+
+    a = np.asarray(values, dtype=float)
+    if a.ndim != 1 or a.size == 0:
+        raise ValueError(f"values must be a non-empty 1-D sequence, got shape {a.shape}")
+    if other is not None:
+        b = np.asarray(other, dtype=float)
+        if b.shape != a.shape:
+            raise ValueError(f"paired outcomes must have the same length: {a.shape} vs {b.shape}")
+        a = a - b
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    rng = np.random.default_rng(seed)
+    means = a[rng.integers(0, a.size, size=(resamples, a.size))].mean(axis=1)
+    tail = 100 * (1 - level) / 2
+    return float(np.percentile(means, tail)), float(np.percentile(means, 100 - tail))
 
 
 @dataclass

@@ -458,10 +458,11 @@ def _real(name: str, backbone: str, indoor: bool, description: str) -> TrainingR
         description=description,
         domain=domain,
         model=ModelSpec(backbone=backbone, head=head, max_correspondences=2000, descriptor_weight=1.0, **model),
-        # Outdoor clouds are ~1.6x larger after voxelisation (6.3 s vs 4.2 s per step measured side by side), so
-        # the outdoor primary stage has fewer steps to end in the same sitting (500: its run had to be cut short).
-        primary=StageSpec(steps=1000 if indoor else 500, lr=1e-3, batch_size=2, val_every=250 if indoor else 200,
-                          checkpoint_every=25, cpu_budget_hours=1.0 if indoor else 1.1, grad_clip=10.0),
+        # Outdoor clouds are ~1.6x larger after voxelisation (6.3 s vs 4.2 s per step measured side by side).
+        # The shipped outdoor run did 500 steps, still improving (validation RR 62.5 % at 400, 84.4 % at 500), and
+        # was extended to 1000 (tools/extend_run.py: steps 501-1000 with a fresh Adam; its model card says so).
+        primary=StageSpec(steps=1000, lr=1e-3, batch_size=2, val_every=250 if indoor else 200,
+                          checkpoint_every=25, cpu_budget_hours=1.0 if indoor else 2.2, grad_clip=10.0),
         # No meta stage, for now: in the first outdoor run it diverged from its first step (outer gradient norms
         # 1e7-1e17, L_pri 11-8000 against 1.1 before it). Outdoor also skips the joint stage: there it cut
         # validation RR from 90.6 % to 59.4 % (the indoor run showed why: the auxiliary passes had moved the
@@ -471,7 +472,11 @@ def _real(name: str, backbone: str, indoor: bool, description: str) -> TrainingR
                         cpu_budget_hours=0.25 if indoor else 0.0, aux_weight=1.0),
         meta=StageSpec(steps=0, lr=1e-4, batch_size=2, val_every=0, checkpoint_every=4,
                        cpu_budget_hours=0.0, inner_steps=5, inner_lr=2.5e-5, first_order=False, aux_weight=1.0),
-        tta=TTASpec(steps=5 if indoor else 0, lr=2.5e-5, optimizer="sgd", adapt=("auto",), norm="frozen",
+        # norm="batch": trained one pair per batch, the BatchNorm layers expect the pair's own statistics; with
+        # running averages PointDSC's logits come out offset by hundreds, and every loss on them (L_pri in the
+        # meta stage's outer step, the correspondence task at test time) explodes. Only the meta stage and test
+        # time read this; the shipped models were trained before the change and get it from their cards.
+        tta=TTASpec(steps=5 if indoor else 0, lr=2.5e-5, optimizer="sgd", adapt=("auto",), norm="batch",
                     aux_points=1024),
         seed=0,
     )

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import subprocess
 import time
@@ -86,8 +87,10 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
             ``"pointdsc-outdoor"``: KITTI-like LiDAR sweeps, 30 cm voxels).
         device: where the wrapper lives.
         directory: read the files from here instead of the package (for exported, not yet shipped models).
-        **overrides: :class:`~pcr_tta.InnerLoopConfig` settings to change on the returned wrapper (e.g. ``steps=0``
-            for plain inference, ``lr=1e-4``); the defaults are the ones the model was meta-trained with.
+        **overrides: test-time settings to change on the returned wrapper: :class:`~pcr_tta.InnerLoopConfig`
+            fields (e.g. ``steps=0`` for plain inference, ``lr=1e-4``) and ``norm`` / ``accept`` /
+            ``divergence_ratio`` (see :class:`~pcr_tta.TTAWrapper`). The defaults are the card's ``test_time``
+            settings where it has them (chosen on the validation split after training), else the recipe's.
 
     Returns:
         The :class:`~pcr_tta.TTAWrapper`; its recipe is ``wrapper.recipe`` and its card ``wrapper.model_card``.
@@ -116,21 +119,48 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
     weights = {k: (v.to(reference[k].dtype) if k in reference and v.is_floating_point() else v)
                for k, v in state["state_dict"].items()}
     wrapper.load_state_dict(weights, strict=True)
-    with_settings(wrapper, overrides, f"pretrained({name!r})")
+    # The card's test-time settings (chosen on the validation split after training, see its "test_time" entry)
+    # replace the recipe's; the caller's overrides come last.
+    shipped = dict((card.get("test_time") or {}).get("settings") or {})
+    with_settings(wrapper, {**shipped, **overrides}, f"pretrained({name!r})")
     wrapper.recipe = recipe
     wrapper.model_card = card
     return wrapper.to(device).eval()
 
 
+#: Wrapper attributes (not :class:`~pcr_tta.InnerLoopConfig` fields) that :func:`with_settings` may change.
+WRAPPER_SETTINGS = ("norm", "accept", "divergence_ratio")
+
+
+def _check_wrapper_setting(key: str, value: Any, what: str) -> None:
+    if key == "norm" and value not in ("frozen", "batch"):
+        raise ValueError(f"norm must be 'frozen' or 'batch' for {what}, got {value!r}")
+    if key == "accept" and not (value is None or callable(value) or value in ("loss_decreased", "inlier_ratio")):
+        raise ValueError(f"accept must be None, 'loss_decreased', 'inlier_ratio' or a callable for {what}, got {value!r}")
+    if key == "divergence_ratio" and value is not None and not (
+            isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 1):
+        raise ValueError(f"divergence_ratio must be None or a finite number > 1 for {what}, got {value!r}")
+
+
 def with_settings(wrapper, overrides: dict[str, Any], what: str):
-    """Replace :class:`~pcr_tta.InnerLoopConfig` settings of ``wrapper`` (validated); ``ValueError`` naming
-    ``what`` for a setting that does not exist."""
+    """Replace test-time settings of ``wrapper`` (validated): :class:`~pcr_tta.InnerLoopConfig` fields (``steps``,
+    ``lr``, ``optimizer``, ``grad_clip``, ...) and the wrapper's ``norm`` / ``accept`` / ``divergence_ratio``.
+    ``ValueError`` naming ``what`` for a setting that does not exist or an invalid value."""
     if overrides:
-        known = {f.name for f in dataclasses.fields(wrapper.config)}
-        unknown = sorted(set(overrides) - known)
+        config_keys = {f.name for f in dataclasses.fields(wrapper.config)}
+        unknown = sorted(set(overrides) - config_keys - set(WRAPPER_SETTINGS))
         if unknown:
-            raise ValueError(f"unknown test-time setting(s) {unknown} for {what}; valid: {sorted(known)}")
-        wrapper.config = dataclasses.replace(wrapper.config, **overrides)
+            raise ValueError(f"unknown test-time setting(s) {unknown} for {what}; valid: "
+                             f"{sorted(config_keys | set(WRAPPER_SETTINGS))}")
+        for key in WRAPPER_SETTINGS:
+            if key in overrides:
+                _check_wrapper_setting(key, overrides[key], what)
+        config = {k: v for k, v in overrides.items() if k in config_keys}
+        if config:
+            wrapper.config = dataclasses.replace(wrapper.config, **config)
+        for key in WRAPPER_SETTINGS:
+            if key in overrides:
+                setattr(wrapper, key, overrides[key])
     return wrapper
 
 
@@ -180,6 +210,7 @@ def export_pretrained(run_dir: str | os.PathLike, name: str, out_dir: str | os.P
 
     run = Path(run_dir)
     wrapper, recipe = load_trained(run / FINAL)
+    extensions = torch.load(run / FINAL, map_location="cpu", weights_only=True).get("extensions", [])
     state = {k: (v.detach().to(torch.float16) if v.is_floating_point() else v.detach())
              for k, v in wrapper.state_dict().items()}
     out = Path(out_dir) if out_dir is not None else weights_dir()
@@ -203,10 +234,14 @@ def export_pretrained(run_dir: str | os.PathLike, name: str, out_dir: str | os.P
         "bytes": weights_path.stat().st_size,
         "sha256": file_sha256(weights_path),
         "training": {"threads": threads, **_training_summary(run),
+                     # Stages given more steps after they ended, with a fresh optimizer (tools/extend_run.py).
+                     "extensions": extensions,
                      "data": f"synthetic domain {recipe.domain.name!r} only ({recipe.domain.train_pairs} pairs, seed "
                              f"{recipe.domain.train_seed}); no real scan was used for training"},
         # Filled by experiments/pretrained_eval.py; kept across re-exports until it runs again.
         "evaluation": old.get("evaluation"),
+        # Test-time settings chosen after training (pretrained() applies them over the recipe's); kept likewise.
+        "test_time": old.get("test_time"),
     }
     with atomic_write(card_path, "w") as fh:
         fh.write(json.dumps(card, indent=2, sort_keys=True) + "\n")
