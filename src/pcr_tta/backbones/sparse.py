@@ -145,7 +145,8 @@ def unique_coordinates(coords: Tensor) -> tuple[Tensor, Tensor]:
     # let a garbage extent through the key-space check (distinct voxels would then share keys).
     dims = [int(h) - int(l) + 1 for h, l in zip(coords.max(dim=0).values.tolist(), lo.tolist())]
     if math.prod(dims) >= _MAX_KEY_SPACE:
-        raise ValueError(f"coordinate extent {dims} voxels is too large to hash in int64; use a larger voxel size")
+        raise ValueError(f"coords span {dims} voxels, too large to hash in int64 (points too far apart for this "
+                         "voxel_size); use a larger voxel_size")
     keys = _linear_keys(coords - lo, dims)
     ukeys, inverse = torch.unique(keys, sorted=True, return_inverse=True)
     return _decode_keys(ukeys, dims) + lo, inverse
