@@ -5,10 +5,14 @@
 
 Each positional argument is ``LABEL:key=value,...``: :class:`~pcr_tta.InnerLoopConfig` settings (``steps``, ``lr``,
 ``optimizer``, ``grad_clip``) and wrapper settings (``norm`` = frozen | batch, ``accept`` = loss_decreased |
-inlier_ratio | none, ``adapt`` = auto | all | a parameter group). Every setting runs on every pair (one model, the
+inlier_ratio | none, ``adapt`` = auto | all | a parameter group) and ``from`` = a folder holding ``MODEL.pt`` /
+``MODEL.json`` (an exported, not shipped, version of the model). Every setting runs on every pair (one model, the
 same pairs, the same seed), so the differences are paired: the table gives each setting's registration recall with
 a 95 % bootstrap interval and its difference to the first setting with the paired interval, the median RE / TE over
 successful pairs, seconds per pair and how often the fallback fired.
+
+``--merge A.json B.json ...`` prints one table from earlier runs' ``--json`` records on the same pairs (e.g. two
+models evaluated by two processes side by side), paired against the first setting of the first file.
 
 Choose settings on the validation split (``--seed`` = the recipe's ``domain.val_seed``, 1) and report them on the
 test split (``experiments/pretrained_eval.py``, seed 2): choosing on the test pairs would flatter the result.
@@ -44,7 +48,7 @@ def parse_setting(text: str) -> tuple[str, dict[str, object], dict[str, object]]
         key, _, value = item.partition("=")
         if key in _CONFIG_KEYS:
             config[key] = None if value == "none" else _CONFIG_KEYS[key](value)
-        elif key in ("norm", "accept", "adapt"):
+        elif key in ("norm", "accept", "adapt", "from"):
             wrapper[key] = None if value == "none" else value
         else:
             raise SystemExit(f"unknown setting {key!r} in {text!r}")
@@ -53,13 +57,46 @@ def parse_setting(text: str) -> tuple[str, dict[str, object], dict[str, object]]
 
 def build(model: str, config: dict, attrs: dict):
     torch.manual_seed(0)
-    w = pcr_tta.pretrained(model, **config)
+    attrs = dict(attrs)
+    w = pcr_tta.pretrained(model, directory=attrs.pop("from", None), **config)
     for key, value in attrs.items():
         if key == "adapt":
             w.adapt_names = w._resolve(value)
         else:
             setattr(w, key, value)
     return w
+
+
+def print_table(records: dict[str, list[dict]]) -> None:
+    """Markdown table: RR with its interval, the paired difference to the first setting, medians, s/pair."""
+    base = next(iter(records))
+    base_ok = np.array([r["success"] for r in records[base]])
+    print(f"| setting | RR % [95 %] | minus {base} [paired 95 %] | RE med ° | TE med cm | s/pair | fallback |")
+    print("|---|---|---|---|---|---|---|")
+    for label, rec in records.items():
+        if [r["pair"] for r in rec] != [r["pair"] for r in records[base]]:
+            raise SystemExit(f"{label!r} was not run on the same pairs as {base!r}")
+        ok = np.array([r["success"] for r in rec])
+        lo, hi = bootstrap_interval(ok)
+        dlo, dhi = bootstrap_interval(ok, base_ok, seed=1)
+        good = [r for r in rec if r["success"]]
+        re_med = statistics.median(r["re"] for r in good) if good else float("nan")
+        te_med = statistics.median(r["te"] for r in good) if good else float("nan")
+        print(f"| {label} | {100 * ok.mean():.1f} [{100 * lo:.1f}, {100 * hi:.1f}] | "
+              f"{100 * (ok.mean() - base_ok.mean()):+.1f} [{100 * dlo:+.1f}, {100 * dhi:+.1f}] | {re_med:.2f} | "
+              f"{100 * te_med:.1f} | {statistics.median(r['seconds'] for r in rec):.2f} | "
+              f"{sum(r['fallback'] for r in rec)} |")
+
+
+def merge(paths: list[str]) -> int:
+    records: dict[str, list[dict]] = {}
+    for path in paths:
+        run = json.loads(Path(path).read_text())
+        for label, rec in run["records"].items():
+            records[label if label not in records else f"{label} ({Path(path).stem})"] = rec
+        print(f"{path}: {run['model']} on {run['domain']} seed {run['seed']}, settings {run['settings']}")
+    print_table(records)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -71,7 +108,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1, help="split seed (1: validation; 2: the test split)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=Path, default=None, help="write per-pair records here")
+    ap.add_argument("--merge", action="store_true", help="the positional arguments are --json files to merge")
     args = ap.parse_args(argv)
+    if args.merge:
+        return merge(args.settings)
     torch.set_num_threads(args.threads)
     card = pcr_tta.zoo.model_card(args.model)
     domain = args.domain or card["recipe"]["domain"]["name"]
@@ -97,24 +137,9 @@ def main(argv: list[str] | None = None) -> int:
             ok = bool(re < thr.rotation_deg and te < thr.translation_m)
             records[label].append({"pair": pair.name, "re": re, "te": te, "success": ok,
                                    "seconds": time.perf_counter() - tick, "fallback": fell_back})
-    base = settings[0][0]
-    base_ok = np.array([r["success"] for r in records[base]])
     print(f"\n{args.model} on {len(pairs)} {domain} pairs (seed {args.seed}, {skipped} seeds skipped), "
           f"thresholds {thr}, {time.perf_counter() - t0:.0f} s")
-    print(f"| setting | RR % [95 %] | minus {base} [paired 95 %] | RE med ° | TE med cm | s/pair | fallback |")
-    print("|---|---|---|---|---|---|---|")
-    for label, _, _ in settings:
-        rec = records[label]
-        ok = np.array([r["success"] for r in rec])
-        lo, hi = bootstrap_interval(ok)
-        dlo, dhi = bootstrap_interval(ok, base_ok, seed=1)
-        good = [r for r in rec if r["success"]]
-        re_med = statistics.median(r["re"] for r in good) if good else float("nan")
-        te_med = statistics.median(r["te"] for r in good) if good else float("nan")
-        print(f"| {label} | {100 * ok.mean():.1f} [{100 * lo:.1f}, {100 * hi:.1f}] | "
-              f"{100 * (ok.mean() - base_ok.mean()):+.1f} [{100 * dlo:+.1f}, {100 * dhi:+.1f}] | {re_med:.2f} | "
-              f"{100 * te_med:.1f} | {statistics.median(r['seconds'] for r in rec):.2f} | "
-              f"{sum(r['fallback'] for r in rec)} |")
+    print_table(records)
     if args.json:
         args.json.write_text(json.dumps({"model": args.model, "domain": domain, "seed": args.seed,
                                          "settings": args.settings, "records": records}, indent=1))

@@ -463,19 +463,22 @@ def _real(name: str, backbone: str, indoor: bool, description: str) -> TrainingR
         # was extended to 1000 (tools/extend_run.py: steps 501-1000 with a fresh Adam; its model card says so).
         primary=StageSpec(steps=1000, lr=1e-3, batch_size=2, val_every=250 if indoor else 200,
                           checkpoint_every=25, cpu_budget_hours=1.0 if indoor else 2.2, grad_clip=10.0),
-        # No meta stage, for now: in the first outdoor run it diverged from its first step (outer gradient norms
-        # 1e7-1e17, L_pri 11-8000 against 1.1 before it). Outdoor also skips the joint stage: there it cut
+        # The meta stage diverged in the first outdoor run (outer gradient norms 1e7-1e17) under tta.norm="frozen";
+        # see the norm comment below. Outdoor skips the joint stage: there it cut
         # validation RR from 90.6 % to 59.4 % (the indoor run showed why: the auxiliary passes had moved the
         # BatchNorm statistics, which run_recipe now re-estimates after the stage; the outdoor joint stage has not
         # been rerun since). Without trained auxiliary heads the outdoor model runs with TTA off (tta.steps = 0).
         joint=StageSpec(steps=60 if indoor else 0, lr=1e-3, batch_size=4, val_every=0, checkpoint_every=10,
                         cpu_budget_hours=0.25 if indoor else 0.0, aux_weight=1.0),
-        meta=StageSpec(steps=0, lr=1e-4, batch_size=2, val_every=0, checkpoint_every=4,
-                       cpu_budget_hours=0.0, inner_steps=5, inner_lr=2.5e-5, first_order=False, aux_weight=1.0),
+        # Indoor: 40 second-order meta-auxiliary steps (Algorithm 1, the paper's α = 2.5e-5), 969 s measured under
+        # tta.norm="batch" (outer gradient norms median 1.5). Outdoor has no trained auxiliary heads to meta-train.
+        meta=StageSpec(steps=40 if indoor else 0, lr=1e-4, batch_size=2, val_every=0, checkpoint_every=4,
+                       cpu_budget_hours=0.3 if indoor else 0.0, inner_steps=5, inner_lr=2.5e-5, first_order=False,
+                       aux_weight=1.0),
         # norm="batch": trained one pair per batch, the BatchNorm layers expect the pair's own statistics; with
         # running averages PointDSC's logits come out offset by hundreds, and every loss on them (L_pri in the
         # meta stage's outer step, the correspondence task at test time) explodes. Only the meta stage and test
-        # time read this; the shipped models were trained before the change and get it from their cards.
+        # time read this (the shipped outdoor model predates the change and gets it from its card).
         tta=TTASpec(steps=5 if indoor else 0, lr=2.5e-5, optimizer="sgd", adapt=("auto",), norm="batch",
                     aux_points=1024),
         seed=0,
