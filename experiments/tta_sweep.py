@@ -58,12 +58,10 @@ def parse_setting(text: str) -> tuple[str, dict[str, object], dict[str, object]]
 def build(model: str, config: dict, attrs: dict):
     torch.manual_seed(0)
     attrs = dict(attrs)
-    w = pcr_tta.pretrained(model, directory=attrs.pop("from", None), **config)
-    for key, value in attrs.items():
-        if key == "adapt":
-            w.adapt_names = w._resolve(value)
-        else:
-            setattr(w, key, value)
+    directory, adapt = attrs.pop("from", None), attrs.pop("adapt", None)
+    w = pcr_tta.pretrained(model, directory=directory, **config, **attrs)  # norm / accept: validated there
+    if adapt is not None:
+        w.adapt_names = w._resolve(adapt)
     return w
 
 
