@@ -101,9 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    wrapper = pcr_tta.pretrained(args.model)
-    if args.norm:
-        wrapper.norm = args.norm
+    wrapper = pcr_tta.pretrained(args.model, **({"norm": args.norm} if args.norm else {}))
     card = pcr_tta.zoo.model_card(args.model)
     domain = args.domain or card["recipe"]["domain"]["name"]
     cfg = wrapper.config

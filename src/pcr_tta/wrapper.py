@@ -40,6 +40,24 @@ AcceptRule = Union[None, Literal["loss_decreased", "inlier_ratio"], AcceptFn]
 PointsLike = Union[Tensor, np.ndarray]
 
 
+def _check_norm_policy(norm: Any) -> None:
+    """``ValueError`` unless ``norm`` is a :data:`NormPolicy`."""
+    if norm not in ("frozen", "batch"):
+        raise ValueError(f"norm must be 'frozen' or 'batch', got {norm!r}")
+
+
+def _check_accept_rule(accept: Any) -> None:
+    """``ValueError`` unless ``accept`` is an :data:`AcceptRule`."""
+    if not (accept is None or callable(accept) or accept in ("loss_decreased", "inlier_ratio")):
+        raise ValueError(f"accept must be None, 'loss_decreased', 'inlier_ratio' or a callable, got {accept!r}")
+
+
+def _check_divergence_ratio(ratio: Any) -> None:
+    """``ValueError`` unless ``ratio`` is ``None`` or a finite number > 1."""
+    if ratio is not None and not (isinstance(ratio, (int, float)) and math.isfinite(ratio) and ratio > 1):
+        raise ValueError(f"divergence_ratio must be None or a finite number > 1, got {ratio!r}")
+
+
 @dataclass
 class TTADiagnostics:
     """What happened while adapting one pair.
@@ -167,10 +185,8 @@ class TTAWrapper(nn.Module):
             raise TypeError(
                 f"model must be a pcr_tta.RegistrationModel (encode/match/reject/procrustes), got {type(model).__name__}"
             )
-        if norm not in ("frozen", "batch"):
-            raise ValueError(f"norm must be 'frozen' or 'batch', got {norm!r}")
-        if not (accept is None or callable(accept) or accept in ("loss_decreased", "inlier_ratio")):
-            raise ValueError(f"accept must be None, 'loss_decreased', 'inlier_ratio' or a callable, got {accept!r}")
+        _check_norm_policy(norm)
+        _check_accept_rule(accept)
         if resample not in ("call", "step"):
             raise ValueError(f"resample must be 'call' or 'step', got {resample!r}")
         if aux_points is not None and (isinstance(aux_points, bool) or not isinstance(aux_points, int) or aux_points < 3):
@@ -186,10 +202,7 @@ class TTAWrapper(nn.Module):
                 "task_options must map task names to keyword dicts, e.g. {'correspondence': {'max_translation': 0.3}}"
                 f", got {task_options!r}"
             )
-        if divergence_ratio is not None and not (
-            isinstance(divergence_ratio, (int, float)) and math.isfinite(divergence_ratio) and divergence_ratio > 1
-        ):
-            raise ValueError(f"divergence_ratio must be None or a finite number > 1, got {divergence_ratio!r}")
+        _check_divergence_ratio(divergence_ratio)
         if not isinstance(reuse_encodings, bool):
             raise TypeError(f"reuse_encodings must be a bool, got {type(reuse_encodings).__name__}")
         if isinstance(aux_tasks, (str, AuxiliaryTask)) or not isinstance(aux_tasks, Iterable):

@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import subprocess
 import time
@@ -132,16 +131,6 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
 WRAPPER_SETTINGS = ("norm", "accept", "divergence_ratio")
 
 
-def _check_wrapper_setting(key: str, value: Any, what: str) -> None:
-    if key == "norm" and value not in ("frozen", "batch"):
-        raise ValueError(f"norm must be 'frozen' or 'batch' for {what}, got {value!r}")
-    if key == "accept" and not (value is None or callable(value) or value in ("loss_decreased", "inlier_ratio")):
-        raise ValueError(f"accept must be None, 'loss_decreased', 'inlier_ratio' or a callable for {what}, got {value!r}")
-    if key == "divergence_ratio" and value is not None and not (
-            isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 1):
-        raise ValueError(f"divergence_ratio must be None or a finite number > 1 for {what}, got {value!r}")
-
-
 def with_settings(wrapper, overrides: dict[str, Any], what: str):
     """Replace test-time settings of ``wrapper`` (validated): :class:`~pcr_tta.InnerLoopConfig` fields (``steps``,
     ``lr``, ``optimizer``, ``grad_clip``, ...) and the wrapper's ``norm`` / ``accept`` / ``divergence_ratio``.
@@ -152,9 +141,16 @@ def with_settings(wrapper, overrides: dict[str, Any], what: str):
         if unknown:
             raise ValueError(f"unknown test-time setting(s) {unknown} for {what}; valid: "
                              f"{sorted(config_keys | set(WRAPPER_SETTINGS))}")
+        from .wrapper import _check_accept_rule, _check_divergence_ratio, _check_norm_policy
+
+        checks = {"norm": _check_norm_policy, "accept": _check_accept_rule,
+                  "divergence_ratio": _check_divergence_ratio}
         for key in WRAPPER_SETTINGS:
             if key in overrides:
-                _check_wrapper_setting(key, overrides[key], what)
+                try:
+                    checks[key](overrides[key])
+                except ValueError as exc:
+                    raise ValueError(f"{what}: {exc}") from None
         config = {k: v for k, v in overrides.items() if k in config_keys}
         if config:
             wrapper.config = dataclasses.replace(wrapper.config, **config)
@@ -234,7 +230,7 @@ def export_pretrained(run_dir: str | os.PathLike, name: str, out_dir: str | os.P
         "bytes": weights_path.stat().st_size,
         "sha256": file_sha256(weights_path),
         "training": {"threads": threads, **_training_summary(run),
-                     # Stages given more steps after they ended, with a fresh optimizer (tools/extend_run.py).
+                     # Stages given more steps after they ended, optimizer kept or fresh (tools/extend_run.py).
                      "extensions": extensions,
                      "data": f"synthetic domain {recipe.domain.name!r} only ({recipe.domain.train_pairs} pairs, seed "
                              f"{recipe.domain.train_seed}); no real scan was used for training"},
