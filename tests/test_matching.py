@@ -20,6 +20,23 @@ class TestNearestNeighbors:
         i2, d2 = nearest_neighbors(a, b)
         assert torch.equal(i1, i2) and torch.allclose(d1, d2, atol=1e-6)
 
+    @pytest.mark.parametrize("m", [5, 3000, 40000])  # 40000 reference rows: blocks of 32 query rows
+    def test_descriptor_form_equals_brute_force(self, m):
+        """``exact=False`` (matrix-product scores, blocked) picks the brute-force neighbours of unit-norm
+        descriptors and returns their exact distances."""
+        g = torch.Generator().manual_seed(3)
+        a = torch.nn.functional.normalize(torch.randn(150, 32, generator=g), dim=1)
+        b = torch.nn.functional.normalize(torch.randn(m, 32, generator=g), dim=1)
+        i, d = nearest_neighbors(a, b, exact=False)
+        ref = torch.cdist(a.double(), b.double())
+        assert i.dtype == torch.int64 and i.shape == (150,) and d.shape == (150,)
+        assert torch.equal(i, ref.argmin(dim=1))
+        assert torch.allclose(d.double(), ref.min(dim=1).values, atol=1e-5)
+
+    def test_descriptor_form_empty_query(self):
+        i, d = nearest_neighbors(torch.zeros(0, 4), torch.randn(3, 4), exact=False)
+        assert i.shape == (0,) and d.shape == (0,)
+
 
 class TestMatchFeatures:
     def test_mutual_recovers_permutation(self):

@@ -21,23 +21,33 @@ def nearest_neighbors(
 ) -> tuple[Tensor, Tensor]:
     """For each row of ``query`` ``(N, C)`` the index and Euclidean distance of its nearest row in ``reference``.
 
-    Runs in chunks of ``chunk`` query rows so memory stays ``O(chunk * M)``. ``exact=True`` (use for coordinates)
-    avoids the matrix-product distance form that loses precision far from the origin; descriptors, which are
-    unit-norm, can use the faster ``exact=False``.
+    Runs in chunks of at most ``chunk`` query rows so memory stays ``O(chunk * M)``. ``exact=True`` (use for
+    coordinates) avoids the matrix-product distance form that loses precision far from the origin; descriptors,
+    which are unit-norm, can use the faster ``exact=False``: the neighbour maximises ``q·r − |r|²/2`` (one
+    ``addmm`` per chunk, no square roots over the ``(chunk, M)`` block), and only the chosen pairs' distances are
+    computed, exactly.
 
     Returns:
         ``(index (N,) int64, distance (N,))``.
     """
-    idx, dist = [], []
-    for start in range(0, query.shape[0], chunk):
-        q = query[start : start + chunk]
-        d = pairwise_distances(q, reference) if exact else torch.cdist(q, reference)  # (chunk, M)
-        v, i = d.min(dim=1)
-        idx.append(i)
-        dist.append(v)
-    if not idx:
+    if query.shape[0] == 0:
         return query.new_zeros(0, dtype=torch.long), query.new_zeros(0)
-    return torch.cat(idx), torch.cat(dist)
+    if exact:
+        idx, dist = [], []
+        for start in range(0, query.shape[0], chunk):
+            v, i = pairwise_distances(query[start : start + chunk], reference).min(dim=1)  # over (chunk, M)
+            idx.append(i)
+            dist.append(v)
+        return torch.cat(idx), torch.cat(dist)
+    # The scores block is written once and reduced once: memory-bound for descriptor widths (C ~ 32), so rows
+    # are capped to keep it near cache size (~4 MB); 2.6x faster than cdist + min for 11k x 11k, C = 32, 2 threads
+    # (benchmarks/bench_matching.py).
+    rows = max(32, min(chunk, (1 << 20) // max(reference.shape[0], 1)))
+    neg_half_r2 = (-0.5 * (reference * reference).sum(1)).unsqueeze(0)  # (1, M)
+    reference_t = reference.T.contiguous()  # (C, M)
+    idx = torch.cat([torch.addmm(neg_half_r2, query[start : start + rows], reference_t).argmax(dim=1)
+                     for start in range(0, query.shape[0], rows)])
+    return idx, (query - reference[idx]).norm(dim=1)
 
 
 @torch.no_grad()
