@@ -1,0 +1,515 @@
+"""Where does test-time adaptation pay? Every condition of docs/results.md, run and rendered by this one script.
+
+    python experiments/results.py list                         # the conditions and their methods
+    python experiments/results.py run                          # every condition, 300 test pairs each (hours)
+    python experiments/results.py run indoor indoor-noisy --pairs 300 --threads 1
+    python experiments/results.py render                       # docs/results.md + plots from the records
+
+``run`` scores each condition's methods pair by pair (the methods of one pair run back to back, so seconds are
+compared under the same load) and writes per-pair records to ``docs/results/records/<condition>.json`` after
+every few pairs; an interrupted run resumes where it stopped (records of other weights or settings are refused:
+``--fresh`` starts over). ``render`` writes ``docs/results.md`` from the records alone: per condition,
+registration recall (RR) with a 95 % percentile bootstrap interval over pairs (10 000 resamples), the *paired*
+difference of every method to the plain model on the same pairs, median RE / TE over successful pairs, median
+seconds per pair, how often the TTA guard rejected the adapted weights; a headline table; per-condition bars with
+intervals and recall-vs-threshold curves (``docs/results/*.png``). Conditions not yet run are listed with their
+command, never silently dropped.
+
+Test pairs come from seed 2 (training used seed 0, validation seed 1: other scenes). Cross-domain conditions feed a
+model the other domain's scans rescaled to its own scale (outdoor streets / 6 for the 5 cm indoor model, indoor
+rooms x 6 for the 30 cm outdoor model), because both models are trained at a fixed voxel size: the scenes and the
+sensor change, the scale does not; the estimated translation is scaled back before it is scored with the test
+domain's thresholds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from pcr_tta._atomic import atomic_write
+from pcr_tta.data.folder import FolderPairs
+from pcr_tta.data.synthetic import PairGenerationError, SyntheticPairs, get_domain, shift
+from pcr_tta.evaluation import bootstrap_interval
+from pcr_tta.methods import build_method
+from pcr_tta.metrics import PRESETS, rotation_error, translation_error
+from pcr_tta.types import RegistrationPair, RegistrationResult
+from pcr_tta.zoo import model_card, pretrained
+
+ROOT = Path(__file__).resolve().parents[1]
+RECORDS = ROOT / "docs" / "results" / "records"
+FIGURES = ROOT / "docs" / "results"
+PAGE = ROOT / "docs" / "results.md"
+SHARED = ROOT.parent / "shared" / "data" / "pairs"
+TEST_SEED = 2
+SAVE_EVERY = 5
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One test condition: a shipped model, the pairs it is tested on, the methods compared on them.
+
+    ``domain`` is a synthetic domain name (or ``"real:<folder>"`` for the pairs of ``../shared/data/pairs``);
+    ``knobs`` shift it (:func:`pcr_tta.data.synthetic.shift`); ``scale`` multiplies both clouds before the model
+    sees them (cross-domain conditions); ``thresholds`` is the test domain's recall preset. Methods: ``plain``,
+    ``tta``, ``tta[key=value,...]`` (test-time settings of :func:`pcr_tta.pretrained`, e.g. ``steps=10``),
+    ``plain[norm=frozen]``, and the classical ``fpfh-ransac`` / ``fgr`` (run on the unscaled clouds with the test
+    domain's preset).
+    """
+
+    name: str
+    title: str
+    model: str
+    domain: str
+    thresholds: str
+    methods: tuple[str, ...]
+    knobs: dict[str, Any] = field(default_factory=dict)
+    scale: float = 1.0
+    question: str = ""
+
+    def domain_config(self):
+        base = get_domain(self.domain)
+        return shift(base, **self.knobs) if self.knobs else base
+
+    @property
+    def real(self) -> bool:
+        return self.domain.startswith("real:")
+
+
+INDOOR, OUTDOOR = "pointdsc-indoor", "pointdsc-outdoor"
+_CLASSICAL = ("fpfh-ransac", "fgr")
+
+#: The conditions, in the order of the page. Indoor ones carry TTA (the outdoor model ships without trained
+#: auxiliary heads, so it has no TTA rows).
+CONDITIONS: dict[str, Condition] = {c.name: c for c in [
+    Condition("indoor", "In-domain, indoor (RGB-D rooms, 30-90 % overlap)", INDOOR, "indoor-varied", "indoor",
+              ("plain", "tta", "plain[norm=frozen]", *_CLASSICAL),
+              question="Does TTA help where the model was trained? Which norm policy? Against classical methods."),
+    Condition("outdoor", "In-domain, outdoor (64-ring LiDAR streets)", OUTDOOR, "outdoor-varied", "outdoor",
+              ("plain", "plain[norm=frozen]", *_CLASSICAL),
+              question="The outdoor model against classical methods (no TTA: no auxiliary heads)."),
+    Condition("indoor-noisy", "Sensor shift, indoor: depth noise 4.5 mm + 5 % outliers", INDOOR, "indoor-varied",
+              "indoor", ("plain", "tta"), knobs={"noise_std": 0.0045, "outlier_ratio": 0.05},
+              question="Does TTA recover accuracy lost to a noisier sensor?"),
+    Condition("indoor-sparse", "Sensor shift, indoor: a 4x coarser depth image (80 x 60)", INDOOR, "indoor-varied",
+              "indoor", ("plain", "tta"), knobs={"image_width": 80, "image_height": 60},
+              question="Lower density than training."),
+    Condition("indoor-lomatch", "Low overlap, indoor (10-30 %, the 3DLoMatch analogue)", INDOOR, "indoor-lomatch",
+              "indoor", ("plain", "tta"), question="Does TTA help at low overlap (the paper's largest gain)?"),
+    Condition("indoor-to-outdoor", "Cross-domain: the indoor model on LiDAR streets (scaled 1/6)", INDOOR,
+              "outdoor-varied", "outdoor", ("plain", "tta"), scale=1 / 6,
+              question="Scenes and sensor the indoor model never saw (the paper's 3DMatch -> KITTI)."),
+    Condition("outdoor-lidar32", "Sensor shift, outdoor: 32-ring LiDAR, 3 cm noise", OUTDOOR, "outdoor-lidar32",
+              "outdoor", ("plain",), question="How far the outdoor model carries to a sparser LiDAR."),
+    Condition("outdoor-lomatch", "Low overlap, outdoor (10-35 %, 20-40 m apart)", OUTDOOR, "outdoor-lomatch",
+              "outdoor", ("plain",), question="The outdoor model at low overlap."),
+    Condition("outdoor-to-indoor", "Cross-domain: the outdoor model on RGB-D rooms (scaled x6)", OUTDOOR,
+              "indoor-varied", "indoor", ("plain",), scale=6.0,
+              question="The outdoor model on scenes and a sensor it never saw."),
+    Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
+              ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
+              question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4)."),
+    Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
+              ("plain", "tta", *_CLASSICAL), question="Reality check."),
+    Condition("real-kitti", "Real scans: KITTI (sequence 00)", OUTDOOR, "real:kitti_seq00", "outdoor",
+              ("plain", *_CLASSICAL), question="Reality check."),
+]}
+
+
+# ------------------------------------------------------------------------------------------------ methods
+def parse_method(spec: str) -> tuple[str, dict[str, Any]]:
+    """``"tta[steps=10,lr=1e-4]"`` -> ``("tta", {"steps": 10, "lr": 1e-4})`` (values parsed as JSON, else text)."""
+    kind, _, body = spec.partition("[")
+    options: dict[str, Any] = {}
+    for item in filter(None, body.rstrip("]").split(",")):
+        key, _, value = item.partition("=")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
+    return kind, options
+
+
+def _scaled(pair: RegistrationPair, scale: float) -> RegistrationPair:
+    return RegistrationPair(pair.source * scale, pair.target * scale, None, dict(pair.meta))
+
+
+def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], RegistrationResult]:
+    """A callable ``pair (no ground truth) -> result`` whose transform is in the pair's own units."""
+    kind, options = parse_method(spec)
+    if kind in _CLASSICAL:
+        return build_method(kind, preset=condition.thresholds, seed=0, **options)
+    if kind not in ("plain", "tta"):
+        raise SystemExit(f"unknown method {spec!r} in condition {condition.name!r}")
+    wrapper = pretrained(condition.model, **options)
+    if kind == "tta" and wrapper.config.steps == 0:
+        raise SystemExit(f"{spec!r}: {condition.model} has TTA off")
+    scale = condition.scale
+
+    def run(pair: RegistrationPair) -> RegistrationResult:
+        p = _scaled(pair, scale) if scale != 1.0 else pair
+        result = wrapper(p) if kind == "tta" else wrapper.register(p)
+        if scale != 1.0:
+            T = result.transform.clone()
+            T[:3, 3] /= scale
+            result = dataclasses.replace(result, transform=T)
+        return result
+
+    return run
+
+
+# ------------------------------------------------------------------------------------------------ running
+def _commit() -> str:
+    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT)
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                           text=True, cwd=ROOT).stdout.strip()
+    return (out.stdout.strip() or "unknown") + ("+dirty" if dirty else "")
+
+
+def _pairs(condition: Condition, n: int):
+    """``(index, pair)`` for the condition's first ``n`` test pairs (generated lazily; failed seeds skipped)."""
+    if condition.real:
+        folder = SHARED / condition.domain.split(":", 1)[1]
+        if not folder.is_dir():
+            return
+        real = FolderPairs(folder)
+        for i in range(min(n, len(real))):
+            yield i, real[i]
+        return
+    pool = SyntheticPairs(condition.domain_config(), 2 * n + 16, seed=TEST_SEED)
+    found = 0
+    for i in range(len(pool)):
+        if found == n:
+            return
+        try:
+            pair = pool[i]
+        except PairGenerationError:
+            continue
+        found += 1
+        yield i, pair
+
+
+def _score(fn, pair: RegistrationPair, thr) -> dict[str, Any]:
+    tick = time.perf_counter()
+    fallback = ""
+    try:
+        result = fn(pair.without_ground_truth())
+        T = result.transform.detach().double().cpu()
+        re = float(rotation_error(T, pair.T_target_source.double()))
+        te = float(translation_error(T, pair.T_target_source.double()))
+        diag = result.extras.get("tta")
+        if diag is not None and not diag.accepted:
+            fallback = diag.fallback_reason or "rejected"
+        error = ""
+    except Exception as exc:  # noqa: BLE001 - a failed registration is a failed pair, recorded with its reason
+        re = te = math.nan
+        error = f"{type(exc).__name__}: {exc}"[:200]
+    return {"re": re, "te": te, "success": bool(re < thr.rotation_deg and te < thr.translation_m),
+            "seconds": time.perf_counter() - tick, "fallback": fallback, "error": error}
+
+
+def _identity(condition: Condition, pairs: int) -> dict[str, Any]:
+    card = model_card(condition.model)
+    return {"condition": condition.name, "model": condition.model, "sha256": card["sha256"],
+            "test_time": (card.get("test_time") or {}).get("settings", {}), "domain": condition.domain,
+            "knobs": condition.knobs, "scale": condition.scale, "thresholds": condition.thresholds,
+            "seed": TEST_SEED, "methods": list(condition.methods), "pairs_requested": pairs}
+
+
+def run_condition(condition: Condition, pairs: int, *, fresh: bool = False, progress: bool = True) -> Path:
+    RECORDS.mkdir(parents=True, exist_ok=True)
+    path = RECORDS / f"{condition.name}.json"
+    ident = _identity(condition, pairs)
+    state: dict[str, Any] = {**ident, "records": {m: [] for m in condition.methods}, "seconds": 0.0, "runs": []}
+    if path.exists() and not fresh:
+        old = json.loads(path.read_text())
+        same = {k: old.get(k) for k in ident if k != "pairs_requested"} == {k: v for k, v in ident.items()
+                                                                          if k != "pairs_requested"}
+        if not same:
+            raise SystemExit(f"{path} holds records of other weights or settings; rerun with --fresh")
+        state = {**old, "pairs_requested": max(pairs, old.get("pairs_requested", 0))}
+    done = {r["index"] for r in state["records"][condition.methods[0]]}
+    methods = {m: build(condition, m) for m in condition.methods}
+    thr = PRESETS[condition.thresholds]
+    run_info = {"command": "python experiments/results.py " + " ".join(sys.argv[1:]), "commit": _commit(),
+                "date": time.strftime("%Y-%m-%d"), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+                "torch": torch.__version__, "threads": torch.get_num_threads()}
+    t0, since_save, before = time.perf_counter(), 0, float(state.get("seconds", 0.0))
+
+    def save() -> None:
+        state["seconds"] = before + time.perf_counter() - t0
+        with atomic_write(path, "w") as fh:
+            fh.write(json.dumps(state, indent=0, default=float) + "\n")
+
+    state["runs"] = state.get("runs", []) + [run_info]
+    bar = tqdm(_pairs(condition, pairs), total=pairs, desc=condition.name, disable=not progress, dynamic_ncols=True)
+    for index, pair in bar:
+        if index in done:
+            continue
+        for m, fn in methods.items():
+            rec = _score(fn, pair, thr)
+            rec.update(index=index, pair=pair.name, overlap=pair.meta.get("overlap"))
+            state["records"][m].append(rec)
+        since_save += 1
+        if since_save >= SAVE_EVERY:
+            save()
+            since_save = 0
+        ok = {m: np.mean([r["success"] for r in state["records"][m]]) for m in condition.methods[:2]}
+        bar.set_postfix({m: f"{100 * v:.1f}" for m, v in ok.items()})
+    save()
+    return path
+
+
+# ------------------------------------------------------------------------------------------------ rendering
+def _summary(records: list[dict], base: list[dict] | None) -> dict[str, Any]:
+    ok = np.array([r["success"] for r in records], dtype=float)
+    lo, hi = bootstrap_interval(ok)
+    out = {"pairs": len(records), "rr": ok.mean(), "ci": (lo, hi)}
+    if base is not None:
+        b = np.array([r["success"] for r in base], dtype=float)
+        out["diff"] = ok.mean() - b.mean()
+        out["diff_ci"] = bootstrap_interval(ok, b, seed=1)
+        out["wins"] = int(((ok == 1) & (b == 0)).sum())
+        out["losses"] = int(((ok == 0) & (b == 1)).sum())
+    good = [r for r in records if r["success"]]
+    out["re"] = statistics.median(r["re"] for r in good) if good else math.nan
+    out["te"] = statistics.median(r["te"] for r in good) if good else math.nan
+    out["seconds"] = statistics.median(r["seconds"] for r in records) if records else math.nan
+    out["fallback"] = sum(bool(r["fallback"]) for r in records)
+    out["errors"] = sum(bool(r.get("error")) for r in records)
+    return out
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def _interval(ci) -> str:
+    return f"[{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]"
+
+
+def _reading(d: dict) -> str:
+    lo, hi = d["diff_ci"]
+    if lo > 0:
+        return "helps (interval above 0)"
+    if hi < 0:
+        return "hurts (interval below 0)"
+    return "no measurable effect (interval contains 0)"
+
+
+def _common(state: dict) -> tuple[list[str], dict[str, list[dict]]]:
+    """The methods' records restricted to the pairs every method finished (a run may stop between methods)."""
+    methods = state["methods"]
+    idx = set.intersection(*({r["index"] for r in state["records"][m]} for m in methods))
+    return methods, {m: sorted((r for r in state["records"][m] if r["index"] in idx), key=lambda r: r["index"])
+                     for m in methods}
+
+
+def _plot_curves(name: str, thr, records: dict[str, list[dict]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(8.5, 3.2))
+    for m, rec in records.items():
+        re = np.array([r["re"] if math.isfinite(r["re"]) else 180.0 for r in rec])
+        te = np.array([r["te"] if math.isfinite(r["te"]) else 1e9 for r in rec])
+        g_re = np.linspace(0, 3 * thr.rotation_deg, 301)
+        g_te = np.linspace(0, 3 * thr.translation_m, 301)
+        axes[0].plot(g_re, [((re < g) & (te < thr.translation_m)).mean() for g in g_re], label=m)
+        axes[1].plot(100 * g_te, [((te < g) & (re < thr.rotation_deg)).mean() for g in g_te], label=m)
+    axes[0].axvline(thr.rotation_deg, color="grey", ls=":", lw=1)
+    axes[1].axvline(100 * thr.translation_m, color="grey", ls=":", lw=1)
+    axes[0].set_xlabel(f"RE threshold (deg), TE < {100 * thr.translation_m:g} cm")
+    axes[1].set_xlabel(f"TE threshold (cm), RE < {thr.rotation_deg:g} deg")
+    axes[0].set_ylabel("registration recall")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7)
+    fig.suptitle(name, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _plot_bars(rows: list[tuple[str, dict[str, dict]]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = ("plain", "tta", "fpfh-ransac")
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(rows)), 3.4))
+    width = 0.27
+    for k, m in enumerate(shown):
+        xs, ys, err = [], [], []
+        for i, (_, summ) in enumerate(rows):
+            if m in summ:
+                s = summ[m]
+                xs.append(i + (k - 1) * width)
+                ys.append(100 * s["rr"])
+                err.append([100 * (s["rr"] - s["ci"][0]), 100 * (s["ci"][1] - s["rr"])])
+        if xs:
+            ax.bar(xs, ys, width, yerr=np.array(err).T, capsize=2, label=m)
+    ax.set_xticks(range(len(rows)))
+    ax.set_xticklabels([name for name, _ in rows], rotation=25, ha="right", fontsize=8)
+    ax.set_ylabel("registration recall (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def render() -> str:
+    states = {}
+    for name in CONDITIONS:
+        path = RECORDS / f"{name}.json"
+        if path.exists():
+            states[name] = json.loads(path.read_text())
+    out = ["# Results", "",
+           "Generated by `python experiments/results.py render` from the per-pair records in "
+           "[`docs/results/records/`](results/records/), which `python experiments/results.py run` writes; do not "
+           "edit by hand. Each section gives the command, commit, date, machine and seconds of its run. "
+           "RR: registration recall with the test domain's thresholds (indoor RE < 15° and TE < 30 cm, outdoor "
+           "RE < 5° and TE < 60 cm); [lo, hi]: 95 % percentile bootstrap interval over pairs (10 000 resamples); "
+           "\"− plain\": the paired difference to the plain model on the same pairs, with its paired interval, and "
+           "the pairs it gains / loses; RE / TE: medians over successful pairs; s/pair: median wall seconds per pair "
+           "(one torch thread, two processes side by side on a 2-core machine: noisy, compare within a table); "
+           "guard: pairs where the TTA acceptance rule kept the unadapted weights. Synthetic test pairs use seed "
+           f"{TEST_SEED}; training used seed 0 and validation seed 1, so the scenes differ.", "",
+           "The shipped models are `pointdsc-indoor` (FCGF + PointDSC, joint + 40 meta-auxiliary steps, TTA: 5 SGD "
+           "steps at α = 2.5e-5 on the three auxiliary tasks, `norm=\"batch\"`) and `pointdsc-outdoor` (primary "
+           "training only; no auxiliary heads, so no TTA rows); see [training.md](training.md) and "
+           "[pretrained.md](pretrained.md). The investigation that fixed the norm policy and the earlier, toy-model "
+           "results are in [results-earlier.md](results-earlier.md).", ""]
+    # Headline.
+    head = ["## Headline", "",
+            "| condition | model | pairs | plain RR % [95 %] | TTA RR % | TTA − plain [paired 95 %] | reading | "
+            "FPFH+RANSAC RR % | s/pair plain / TTA |", "|---|---|---|---|---|---|---|---|---|"]
+    bars: list[tuple[str, dict[str, dict]]] = []
+    sections: list[str] = []
+    missing = []
+    for name, cond in CONDITIONS.items():
+        if name not in states:
+            missing.append(cond)
+            continue
+        state = states[name]
+        methods, recs = _common(state)
+        if not recs[methods[0]]:
+            missing.append(cond)
+            continue
+        base = recs["plain"] if "plain" in recs else None
+        summ = {m: _summary(recs[m], None if m == "plain" else base) for m in methods}
+        bars.append((name, summ))
+        p = summ["plain"]
+        t = summ.get("tta")
+        r = summ.get("fpfh-ransac")
+        tta_rr = _pct(t["rr"]) if t else "—"
+        tta_diff = f"{100 * t['diff']:+.1f} {_interval(t['diff_ci'])}" if t else "—"
+        tta_s = f"{t['seconds']:.2f}" if t else "—"
+        head.append(f"| [{name}](#{name}) | {cond.model} | {p['pairs']} | {_pct(p['rr'])} [{_pct(p['ci'][0])}, "
+                    f"{_pct(p['ci'][1])}] | {tta_rr} | {tta_diff} | {_reading(t) if t else 'TTA off'} | "
+                    f"{_pct(r['rr']) if r else '—'} | {p['seconds']:.2f} / {tta_s} |")
+        runs = state.get("runs", [])
+        first, last = (runs[0], runs[-1]) if runs else ({}, {})
+        sec = [f"## {name}", "", f"**{cond.title}.** {cond.question}", "",
+               f"Model `{cond.model}` (sha256 `{state['sha256'][:12]}`, test-time settings {state['test_time']}); "
+               f"pairs: " + (f"the real pairs of `../shared/data/pairs/{cond.domain.split(':', 1)[1]}`"
+                             if cond.real else
+                             f"`{cond.domain}`" + (f" shifted by {cond.knobs}" if cond.knobs else "")
+                             + f", seed {TEST_SEED}") + (f"; clouds scaled by {cond.scale:g} for the model"
+                                                        if cond.scale != 1 else "") + ".", "",
+               f"`{last.get('command', '?')}` at commit `{last.get('commit', '?')}` on {last.get('date', '?')} "
+               f"({last.get('machine', '?')}, torch {last.get('torch', '?')}, {last.get('threads', '?')} thread(s))"
+               + (f"; first run `{first.get('command')}` at `{first.get('commit')}`" if len(runs) > 1 else "")
+               + f"; {state.get('seconds', 0):.0f} s in all.", "",
+               "| method | pairs | RR % | 95 % | − plain [paired 95 %] | gained / lost | RE med ° | TE med cm | "
+               "s/pair | guard | errors |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for m in methods:
+            s = summ[m]
+            diff = (f"{100 * s['diff']:+.1f} {_interval(s['diff_ci'])}", f"{s['wins']} / {s['losses']}") \
+                if "diff" in s else ("—", "—")
+            sec.append(f"| {m} | {s['pairs']} | {_pct(s['rr'])} | [{_pct(s['ci'][0])}, {_pct(s['ci'][1])}] | "
+                       f"{diff[0]} | {diff[1]} | {s['re']:.2f} | {100 * s['te']:.1f} | {s['seconds']:.2f} | "
+                       f"{s['fallback'] if m.startswith('tta') else '—'} | {s['errors']} |")
+        if cond.real:
+            sec += ["", "| pair | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+            for i, rec in enumerate(recs[methods[0]]):
+                cells = [f"{'ok' if recs[m][i]['success'] else 'fail'} {recs[m][i]['re']:.2f}° "
+                         f"{100 * recs[m][i]['te']:.1f} cm" for m in methods]
+                sec.append(f"| {rec['pair'].split('/')[-1]} | " + " | ".join(cells) + " |")
+        else:
+            FIGURES.mkdir(parents=True, exist_ok=True)
+            _plot_curves(f"{name}: {cond.title}", PRESETS[cond.thresholds], recs, FIGURES / f"{name}.png")
+            sec += ["", f"![recall against threshold, {name}](results/{name}.png)"]
+        if len(recs[methods[0]]) < state["pairs_requested"]:
+            sec += ["", f"Partial: {len(recs[methods[0]])} of {state['pairs_requested']} requested pairs done; "
+                        f"`python experiments/results.py run {name} --pairs {state['pairs_requested']}` resumes."]
+        sections += sec + [""]
+    out += head + [""]
+    if bars:
+        FIGURES.mkdir(parents=True, exist_ok=True)
+        _plot_bars([b for b in bars if not CONDITIONS[b[0]].real], FIGURES / "recall.png")
+        out += ["![registration recall per condition, 95 % intervals](results/recall.png)", ""]
+    out += sections
+    if missing:
+        out += ["## Not run yet", "", "These conditions are defined in `experiments/results.py` but have no records "
+                "on this page's run:", ""]
+        for c in missing:
+            out.append(f"- `{c.name}` ({c.title}): `python experiments/results.py run {c.name}`")
+        out.append("")
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("list", help="the conditions")
+    r = sub.add_parser("run", help="run conditions (all by default), resuming from their records")
+    r.add_argument("conditions", nargs="*", default=None)
+    r.add_argument("--pairs", type=int, default=300, help="test pairs per synthetic condition")
+    r.add_argument("--threads", type=int, default=1)
+    r.add_argument("--fresh", action="store_true", help="discard existing records of these conditions")
+    r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--no-render", action="store_true")
+    sub.add_parser("render", help="write docs/results.md from the records")
+    args = ap.parse_args(argv)
+    if args.cmd == "list":
+        for c in CONDITIONS.values():
+            print(f"{c.name:20s} {c.model:17s} {c.domain:24s} x{c.scale:<6.3g} {', '.join(c.methods)}")
+        return 0
+    if args.cmd == "run":
+        torch.set_num_threads(args.threads)
+        names = args.conditions or list(CONDITIONS)
+        unknown = sorted(set(names) - set(CONDITIONS))
+        if unknown:
+            raise SystemExit(f"unknown condition(s) {unknown}; known: {', '.join(CONDITIONS)}")
+        for n in names:
+            run_condition(CONDITIONS[n], args.pairs, fresh=args.fresh, progress=not args.no_progress)
+        if args.no_render:
+            return 0
+    PAGE.write_text(render())
+    print(f"wrote {PAGE}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
