@@ -1,0 +1,109 @@
+"""``experiments/results.py``, the script behind docs/results.md: its conditions are well formed, a run writes
+per-pair records that resume, and the page is rendered from the records alone (numbers recomputed, not stored).
+
+The script is imported from ``experiments/``; runs here use two small pairs and a classical method so they take
+seconds. The real runs (300 pairs per condition) take hours and are recorded in ``docs/results/records``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+
+
+@pytest.fixture
+def results(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(EXPERIMENTS))
+    mod = importlib.import_module("results")
+    monkeypatch.setattr(mod, "RECORDS", tmp_path / "records")
+    monkeypatch.setattr(mod, "FIGURES", tmp_path)
+    monkeypatch.setattr(mod, "PAGE", tmp_path / "results.md")
+    return mod
+
+
+def test_every_condition_is_well_formed(results):
+    from pcr_tta.metrics import PRESETS
+    from pcr_tta.zoo import available
+
+    for name, c in results.CONDITIONS.items():
+        assert c.name == name and c.thresholds in PRESETS and c.methods[0] == "plain"
+        assert c.model in available()
+        if not c.real:
+            c.domain_config()  # the shift validates its knobs
+        for spec in c.methods:
+            kind, options = results.parse_method(spec)
+            assert kind in ("plain", "tta", "fpfh-ransac", "fgr"), spec
+
+
+def test_parse_method(results):
+    assert results.parse_method("tta") == ("tta", {})
+    assert results.parse_method("tta[steps=10,lr=2.5e-4,optimizer=adam]") == (
+        "tta", {"steps": 10, "lr": 2.5e-4, "optimizer": "adam"})
+
+
+def _tiny(results, **kw):
+    base = dict(name="tiny", title="tiny", model="pointdsc-indoor", domain="object", thresholds="indoor",
+                methods=("plain", "fgr"))
+    return results.Condition(**{**base, **kw})
+
+
+def test_run_writes_records_resumes_and_renders(results, monkeypatch):
+    cond = _tiny(results)
+    monkeypatch.setitem(results.CONDITIONS, "tiny", cond)
+    path = results.run_condition(cond, 1, progress=False)
+    state = json.loads(path.read_text())
+    assert [len(state["records"][m]) for m in cond.methods] == [1, 1]
+    rec = state["records"]["plain"][0]
+    assert set(rec) >= {"index", "pair", "re", "te", "success", "seconds", "fallback", "error"}
+    # Resuming with more pairs keeps the first pair's records and adds only the new one.
+    results.run_condition(cond, 2, progress=False)
+    state2 = json.loads(path.read_text())
+    assert state2["records"]["plain"][0] == rec and len(state2["records"]["fgr"]) == 2
+    assert len(state2["runs"]) == 2
+    page = results.render()
+    assert "## tiny" in page and "| plain | 2 |" in page and "| fgr | 2 |" in page
+    ok = np.array([r["success"] for r in state2["records"]["fgr"]], float)
+    base = np.array([r["success"] for r in state2["records"]["plain"]], float)
+    assert f"{100 * (ok.mean() - base.mean()):+.1f} [" in page  # the paired difference, recomputed
+    assert (results.FIGURES / "tiny.png").is_file() and (results.FIGURES / "recall.png").is_file()
+    # Records of other settings are refused instead of being mixed in.
+    with pytest.raises(SystemExit, match="--fresh"):
+        results.run_condition(dataclasses.replace(cond, methods=("plain", "tta")), 2, progress=False)
+
+
+def test_scaled_method_reports_translation_in_the_pairs_units(results, monkeypatch):
+    """Cross-domain conditions rescale the clouds for the model and must scale its translation back."""
+    import torch
+
+    from pcr_tta.data.synthetic import make_pair
+    from pcr_tta.types import RegistrationResult
+
+    class CentroidModel:  # translation = centroid difference: scales with the clouds, like a real estimate
+        config = type("C", (), {"steps": 0})()
+
+        def register(self, pair):
+            T = torch.eye(4, dtype=torch.float64)
+            T[:3, 3] = (pair.target.mean(0) - pair.source.mean(0)).double()
+            return RegistrationResult(transform=T, correspondences=torch.zeros(0, 2, dtype=torch.long),
+                                      inlier_logits=torch.zeros(0))
+
+    monkeypatch.setattr(results, "pretrained", lambda *a, **k: CentroidModel())
+    pair = make_pair("object", 3).without_ground_truth()
+    one = results.build(_tiny(results), "plain")(pair).transform
+    scaled = results.build(_tiny(results, scale=6.0), "plain")(pair).transform
+    assert float(one[:3, 3].norm()) > 1e-3
+    assert torch.allclose(scaled, one, atol=1e-5)
+
+
+def test_unrun_conditions_are_listed_with_their_command(results):
+    page = results.render()
+    assert "## Not run yet" in page
+    for name in results.CONDITIONS:
+        assert f"python experiments/results.py run {name}" in page
