@@ -67,7 +67,8 @@ class Condition:
     ``domain`` is a synthetic domain name (or ``"real:<folder>"`` for the pairs of ``../shared/data/pairs``);
     ``knobs`` shift it (:func:`pcr_tta.data.synthetic.shift`); ``scale`` multiplies both clouds before the model
     sees them (cross-domain conditions); ``thresholds`` is the test domain's recall preset. Methods: ``plain``,
-    ``tta``, ``tta[key=value,...]`` (test-time settings of :func:`pcr_tta.pretrained`, e.g. ``steps=10``),
+    ``tta``, ``tta[key=value,...]`` (test-time settings of :func:`pcr_tta.pretrained`, e.g. ``steps=10``; ``adapt=GROUP``;
+    ``tasks=a+b``: only these auxiliary tasks, see :func:`keep_tasks`),
     ``plain[norm=frozen]``, and the classical ``fpfh-ransac`` / ``fgr`` (run on the unscaled clouds with the test
     domain's preset).
     """
@@ -124,6 +125,11 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4)."),
+    Condition("indoor-ablation", "Ablation, indoor: which tasks and which parameters adapt", INDOOR, "indoor-varied",
+              "indoor", ("plain", "tta", "tta[tasks=reconstruction]", "tta[tasks=byol]", "tta[tasks=correspondence]",
+                         "tta[adapt=norm]", "tta[adapt=all]"),
+              question="Test-time task subsets (the model was trained with all three) and parameter groups (norm "
+                       "affine only, TENT-like; the whole encoder, as the paper)."),
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-kitti", "Real scans: KITTI (sequence 00)", OUTDOOR, "real:kitti_seq00", "outdoor",
@@ -149,6 +155,22 @@ def _scaled(pair: RegistrationPair, scale: float) -> RegistrationPair:
     return RegistrationPair(pair.source * scale, pair.target * scale, None, dict(pair.meta))
 
 
+def keep_tasks(wrapper, names: list[str]) -> None:
+    """Drop the other auxiliary tasks at test time; the kept ones keep their learned weights λ (not renormalised,
+    so each kept task's step is what it contributes in the full objective). A test-time ablation: the model was
+    still trained with all three tasks."""
+    from pcr_tta.auxiliary import LossBalancer
+
+    unknown = sorted(set(names) - set(wrapper.aux_tasks))
+    if unknown:
+        raise SystemExit(f"unknown task(s) {unknown}; the model has {list(wrapper.aux_tasks)}")
+    lam = dict(zip(wrapper.balancer.names, wrapper.balancer.weights().tolist()))
+    for name in list(wrapper.aux_tasks):
+        if name not in names:
+            del wrapper.aux_tasks[name]
+    wrapper.balancer = LossBalancer(list(wrapper.aux_tasks), {n: lam[n] for n in wrapper.aux_tasks})
+
+
 def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], RegistrationResult]:
     """A callable ``pair (no ground truth) -> result`` whose transform is in the pair's own units."""
     kind, options = parse_method(spec)
@@ -156,9 +178,15 @@ def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], Regis
         return build_method(kind, preset=condition.thresholds, seed=0, **options)
     if kind not in ("plain", "tta"):
         raise SystemExit(f"unknown method {spec!r} in condition {condition.name!r}")
+    options = dict(options)
+    adapt, tasks = options.pop("adapt", None), options.pop("tasks", None)
     wrapper = pretrained(condition.model, **options)
     if kind == "tta" and wrapper.config.steps == 0:
         raise SystemExit(f"{spec!r}: {condition.model} has TTA off")
+    if tasks is not None:
+        keep_tasks(wrapper, tasks.split("+"))
+    if adapt is not None or tasks is not None:
+        wrapper.adapt_names = wrapper._resolve(adapt or list(wrapper.recipe.tta.adapt))
     scale = condition.scale
 
     def run(pair: RegistrationPair) -> RegistrationResult:
@@ -170,6 +198,7 @@ def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], Regis
             result = dataclasses.replace(result, transform=T)
         return result
 
+    run.wrapper = wrapper  # type: ignore[attr-defined]
     return run
 
 

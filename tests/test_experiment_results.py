@@ -102,6 +102,20 @@ def test_scaled_method_reports_translation_in_the_pairs_units(results, monkeypat
     assert torch.allclose(scaled, one, atol=1e-5)
 
 
+def test_task_subset_keeps_the_learned_weights_and_adapts_only_what_is_left(results):
+    full = results.build(_tiny(results), "tta").wrapper
+    lam = dict(zip(full.balancer.names, full.balancer.weights().tolist()))
+    w = results.build(_tiny(results), "tta[tasks=reconstruction]").wrapper
+    assert list(w.aux_tasks) == ["reconstruction"] and not w.balancer.learnable
+    assert w.balancer.weights().tolist() == pytest.approx([lam["reconstruction"]])
+    assert not any(n.startswith(("aux_tasks.byol", "aux_tasks.correspondence")) for n in w.adapt_names)
+    assert any(n.startswith("aux_tasks.reconstruction") for n in w.adapt_names)
+    norm = results.build(_tiny(results), "tta[adapt=norm]").wrapper
+    assert norm.adapt_names == norm.parameter_groups()["norm"]
+    with pytest.raises(SystemExit, match="unknown task"):
+        results.build(_tiny(results), "tta[tasks=colour]")
+
+
 def test_unrun_conditions_are_listed_with_their_command(results):
     page = results.render()
     assert "## Not run yet" in page
