@@ -130,6 +130,13 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                          "tta[adapt=norm]", "tta[adapt=all]"),
               question="Test-time task subsets (the model was trained with all three) and parameter groups (norm "
                        "affine only, TENT-like; the whole encoder, as the paper)."),
+    Condition("indoor-beyond", "Beyond the paper, indoor: a TENT-style objective", INDOOR, "indoor-varied",
+              "indoor", ("plain", "tta", "tta[tasks=entropy,adapt=norm]",
+                         "tta[tasks=entropy,adapt=norm,optimizer=adam,lr=1e-3]",
+                         "tta[tasks=entropy,optimizer=adam,lr=1e-3]"),
+              question="The entropy of the rejector's inlier confidences on the pair's own correspondences, "
+                       "minimised over the norm affine parameters (TENT) or the default groups, at the paper's α "
+                       "and at TENT's Adam 1e-3."),
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-kitti", "Real scans: KITTI (sequence 00)", OUTDOOR, "real:kitti_seq00", "outdoor",
@@ -156,19 +163,28 @@ def _scaled(pair: RegistrationPair, scale: float) -> RegistrationPair:
 
 
 def keep_tasks(wrapper, names: list[str]) -> None:
-    """Drop the other auxiliary tasks at test time; the kept ones keep their learned weights λ (not renormalised,
-    so each kept task's step is what it contributes in the full objective). A test-time ablation: the model was
-    still trained with all three tasks."""
-    from pcr_tta.auxiliary import LossBalancer
+    """Adapt with only these auxiliary tasks at test time. Tasks the model has keep their learned weights λ (not
+    renormalised, so each kept task's step is what it contributes in the full objective; a test-time ablation: the
+    model was trained with all three). A parameter-free task it lacks (``entropy``, the TENT-style objective) is
+    added with weight 1."""
+    from pcr_tta.auxiliary import LossBalancer, available_tasks, build_task
 
-    unknown = sorted(set(names) - set(wrapper.aux_tasks))
+    unknown = sorted(set(names) - set(wrapper.aux_tasks) - set(available_tasks()))
     if unknown:
-        raise SystemExit(f"unknown task(s) {unknown}; the model has {list(wrapper.aux_tasks)}")
+        raise SystemExit(f"unknown task(s) {unknown}; the model has {list(wrapper.aux_tasks)}, registered: "
+                         f"{available_tasks()}")
     lam = dict(zip(wrapper.balancer.names, wrapper.balancer.weights().tolist()))
     for name in list(wrapper.aux_tasks):
         if name not in names:
             del wrapper.aux_tasks[name]
-    wrapper.balancer = LossBalancer(list(wrapper.aux_tasks), {n: lam[n] for n in wrapper.aux_tasks})
+    for name in names:
+        if name not in wrapper.aux_tasks:
+            task = build_task(name)
+            if any(True for _ in task.parameters()):
+                raise SystemExit(f"task {name!r} has a head the model never trained; only parameter-free tasks "
+                                 "can be added at test time")
+            wrapper.aux_tasks[name] = task
+    wrapper.balancer = LossBalancer(list(wrapper.aux_tasks), {n: lam.get(n, 1.0) for n in wrapper.aux_tasks})
 
 
 def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], RegistrationResult]:

@@ -5,6 +5,7 @@ from .base import AuxContext, AuxiliaryTask, available_tasks, build_task, regist
 from .byol import BYOL, ViewAugmentation, normalized_mse
 from .correspondence import CorrespondenceClassification
 from .encodings import EncodingCache, cache_level
+from .entropy import InlierEntropy, binary_entropy_with_logits
 from .reconstruction import Reconstruction
 
 __all__ = [
@@ -13,10 +14,12 @@ __all__ = [
     "BYOL",
     "CorrespondenceClassification",
     "EncodingCache",
+    "InlierEntropy",
     "LossBalancer",
     "Reconstruction",
     "ViewAugmentation",
     "available_tasks",
+    "binary_entropy_with_logits",
     "build_task",
     "cache_level",
     "normalized_mse",
