@@ -23,6 +23,7 @@ MODULES = [
     "pcr_tta.geometry",
     "pcr_tta.matching",
     "pcr_tta.metrics",
+    "pcr_tta.multiway",
     "pcr_tta.protocol",
     "pcr_tta.recipes",
     "pcr_tta.trainer",

@@ -18,7 +18,7 @@ SECTIONS = [
     ("Training recipes", "pcr_tta.recipes", ["TrainingRecipe", "get_recipe"]),
     ("Training runs", "pcr_tta.training", ["run_recipe", "RunResult", "load_trained"]),
     ("Auxiliary tasks", "pcr_tta.auxiliary", ["AuxiliaryTask", "AuxContext", "Reconstruction", "BYOL",
-                                             "CorrespondenceClassification", "LossBalancer", "register_task",
+                                             "CorrespondenceClassification", "InlierEntropy", "LossBalancer", "register_task",
                                              "build_task", "available_tasks", "EncodingCache", "cache_level"]),
     ("Shared inner loop", "pcr_tta.functional", ["inner_loop", "InnerLoopConfig", "InnerLoopResult", "call_method"]),
     ("Geometry", "pcr_tta.geometry", ["apply_transform", "inverse_transform", "compose_transforms", "make_transform",
@@ -29,6 +29,9 @@ SECTIONS = [
     ("Matching", "pcr_tta.matching", ["match_features", "nearest_neighbors", "mutual_nearest_neighbors"]),
     ("Reference model", "pcr_tta.models.reference", ["ReferenceModel", "ReferenceConfig"]),
     ("Evaluation", "pcr_tta.evaluation", ["score_method", "summarize", "format_table"]),
+    ("Multiway registration", "pcr_tta.multiway", ["synthetic_trajectory", "Trajectory", "multiway_register",
+                                                   "MultiwayResult", "MultiwayEdge", "absolute_trajectory_error",
+                                                   "TrajectoryError"]),
 ]
 
 

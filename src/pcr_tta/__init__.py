@@ -31,6 +31,8 @@ from .geometry import (
 from .matching import match_features
 from .metrics import INDOOR, OUTDOOR, RecallThresholds, registration_recall, rotation_error, translation_error
 from .models.reference import ReferenceConfig, ReferenceModel
+from .multiway import (MultiwayEdge, MultiwayResult, Trajectory, TrajectoryError, absolute_trajectory_error,
+                       multiway_register, synthetic_trajectory)
 from .protocol import RegistrationModel, inlier_labels
 from .trainer import MetaAuxTrainer, TrainerConfig
 from .types import GroundTruthAccessError, RegistrationPair, RegistrationResult
@@ -53,6 +55,8 @@ __all__ = [
     "InsufficientPointsError",
     "LossBalancer",
     "MetaAuxTrainer",
+    "MultiwayEdge",
+    "MultiwayResult",
     "NonFiniteLossError",
     "OUTDOOR",
     "ProcrustesResult",
@@ -66,7 +70,10 @@ __all__ = [
     "TTADiagnostics",
     "TTAWrapper",
     "TrainerConfig",
+    "Trajectory",
+    "TrajectoryError",
     "__version__",
+    "absolute_trajectory_error",
     "apply_transform",
     "available_tasks",
     "build_task",
@@ -77,6 +84,7 @@ __all__ = [
     "inverse_transform",
     "make_transform",
     "match_features",
+    "multiway_register",
     "pretrained",
     "random_rotation",
     "random_transform",
@@ -84,6 +92,7 @@ __all__ = [
     "register_task",
     "registration_recall",
     "rotation_error",
+    "synthetic_trajectory",
     "translation_error",
     "weighted_procrustes",
 ]

@@ -1,4 +1,5 @@
-"""The ``pcr-tta`` command line: ``eval`` (benchmark methods on pairs), ``register`` (two files), ``demo``.
+"""The ``pcr-tta`` command line: ``eval`` (benchmark methods on pairs), ``register`` (two files), ``multiway``
+(a sequence of fragments and its pose graph), ``demo``.
 
 See ``docs/cli.md``. Transforms printed or written are ``T_target_source`` (4x4, ``y = R x + t``): they map the
 source cloud into the target's frame.
@@ -844,6 +845,204 @@ def _register_png(source: Any, target: Any, T: Any, path: str, label: str) -> No
         plt.close(fig)
 
 
+def _natural_key(path: Path) -> list[Any]:
+    # frag_2 before frag_10, as a person numbering fragments means it.
+    import re
+
+    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", path.name)]
+
+
+def _cloud_files(items: Sequence[str]) -> list[Path]:
+    """The fragment files of ``pcr-tta multiway``: one folder (its point cloud files in natural name order) or
+    the files themselves, in trajectory order."""
+    from .io import POINT_EXTENSIONS
+
+    if len(items) == 1 and Path(items[0]).is_dir():
+        folder = Path(items[0])
+        files = sorted((f for f in folder.iterdir() if f.is_file() and f.suffix.lower() in POINT_EXTENSIONS),
+                       key=_natural_key)
+        if len(files) < 2:
+            raise CLIError(f"folder {items[0]!r} holds {len(files)} point cloud file(s) "
+                           f"({', '.join(POINT_EXTENSIONS)}); multiway registration needs at least 2")
+        return files
+    for item in items:
+        if Path(item).is_dir():
+            raise CLIError(f"{item!r} is a folder; give one folder, or a list of files")
+        if not Path(item).is_file():
+            raise CLIError(f"{item!r}: no such file")
+    if len(items) < 2:
+        raise CLIError("multiway registration needs at least 2 fragments; give a folder or two or more files")
+    return [Path(item) for item in items]
+
+
+def _matrix(T: Any) -> list[list[float]]:
+    return [[float(v) for v in row] for row in T.tolist()]
+
+
+def _cmd_multiway(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    import time
+
+    import torch
+
+    from .data.synthetic import DOMAINS, PairGenerationError
+    from .metrics import rotation_error, translation_error
+    from .methods import method_voxel_size
+    from .multiway import absolute_trajectory_error, multiway_register, synthetic_trajectory
+
+    if args.threads < 1:
+        raise CLIError("--threads must be >= 1")
+    if args.seed < 0:
+        raise CLIError(f"--seed must be >= 0, got {args.seed}")
+    if args.max_iterations is not None and args.max_iterations < 1:
+        raise CLIError("--max-iterations must be >= 1")
+    if args.max_loop_gap is not None and args.max_loop_gap < 2:
+        raise CLIError(f"--max-loop-gap must be >= 2 (1 is the odometry), got {args.max_loop_gap}")
+    if not (math.isfinite(args.min_overlap) and 0.0 <= args.min_overlap <= 1.0):
+        raise CLIError(f"--min-overlap must lie in [0, 1], got {args.min_overlap}")
+    for name in ("model_voxel_size", "graph_voxel_size"):
+        _positive(args, name)
+    if args.out:
+        out = Path(args.out)
+        if out.is_dir():
+            raise CLIError(f"--out {args.out!r} is a folder; give a JSON file name")
+        if not out.parent.is_dir():
+            raise CLIError(f"--out {args.out!r}: folder {str(out.parent)!r} does not exist")
+    if (args.synthetic is None) == (not args.clouds):
+        raise CLIError("give either --synthetic FRAGMENTS or a folder / list of point cloud files"
+                       + (", not both" if args.clouds else ""))
+    trajectory = None
+    started = time.perf_counter()
+    if args.synthetic is not None:
+        if args.synthetic < 2:
+            raise CLIError(f"--synthetic must be >= 2 fragments, got {args.synthetic}")
+        if args.domain not in DOMAINS:
+            raise CLIError(f"unknown --domain {args.domain!r}; known domains: {', '.join(sorted(DOMAINS))}")
+        if args.preset is None:
+            args.preset = "outdoor" if DOMAINS[args.domain].scene == "outdoor" else "indoor"
+        try:
+            trajectory = synthetic_trajectory(args.domain, args.synthetic, args.seed)
+        except (ValueError, PairGenerationError) as exc:
+            raise CLIError(f"--synthetic {args.synthetic} --domain {args.domain}: {exc}") from None
+        fragments = trajectory.fragments
+        names = [f"{args.domain}-{args.seed}:{k}" for k in range(len(fragments))]
+        prefix = f"{args.domain}-{args.seed}"
+        origin = f"synthetic {args.domain}, seed {args.seed}, generated in {time.perf_counter() - started:.2f} s"
+    else:
+        from .io import read_points
+
+        files = _cloud_files(args.clouds)
+        try:
+            fragments = [read_points(f) for f in files]
+        except (OSError, ValueError) as exc:
+            raise CLIError(str(exc)) from None
+        names = [str(f) for f in files]
+        prefix = "fragments"
+        origin = f"{len(files)} files" + (f" from {args.clouds[0]}" if len(args.clouds) == 1 else "")
+        if args.preset is None:
+            args.preset = "indoor"
+    if args.method is None:
+        from .zoo import available as shipped
+
+        args.method = f"pointdsc-{args.preset}"
+        if args.method not in shipped():
+            print(f"note: no shipped {args.method} model in this version; using fpfh-ransac-icp", file=sys.stderr)
+            args.method = "fpfh-ransac-icp"
+    label, method, tta = _labels([args.method], "on" if args.tta else "off")[0]
+    _check_checkpoint(args.checkpoint)
+    _check_checkpoint(getattr(args, "fcgf_checkpoint", None), "--fcgf-checkpoint")
+    args.no_voxelize = False
+    options, _ = _method_options(method, tta, args)
+    if not is_classical(method):
+        _set_threads(args.threads)
+    fn = _build(_Setting(label, method, tta, options, {}), args.preset)
+    voxel = args.graph_voxel_size if args.graph_voxel_size is not None else method_voxel_size(args.preset)
+    n = len(fragments)
+    print(f"multiway: {n} fragments ({origin}); method {label}; edges {args.edges}; pose graph voxel {voxel:g} m")
+    try:
+        result = multiway_register(fragments, fn, edges=args.edges, voxel_size=voxel, min_overlap=args.min_overlap,
+                                   max_loop_gap=args.max_loop_gap, name=prefix, progress=not args.no_progress)
+    except RuntimeError as exc:
+        raise CLIError(f"{label}: {exc}") from None
+
+    gt = None if trajectory is None else torch.linalg.inv(trajectory.T_world_fragment[0]) @ trajectory.T_world_fragment
+    header = f"{'edge':<8}{'kind':<10}{'status':<10}{'overlap':>8}"
+    if gt is not None:
+        header += f"{'true':>7}{'RE (deg)':>10}{'TE (cm)':>9}"
+    print(header + f"{'weight':>8}{'s':>7}")
+    edge_docs = []
+    for e in result.edges:
+        doc: dict[str, Any] = {"source": e.source, "target": e.target, "kind": e.kind, "status": e.status,
+                               "overlap": _finite(e.overlap), "confidence": _finite(e.confidence),
+                               "seconds": e.seconds, "error": e.error,
+                               "T_target_source": None if e.T_target_source is None else _matrix(e.T_target_source)}
+        line = f"{f'{e.source}-{e.target}':<8}{e.kind:<10}{e.status:<10}{e.overlap:>8.2f}"
+        if gt is not None:
+            assert trajectory is not None
+            true = float(trajectory.overlap[e.source, e.target])
+            doc["true_overlap"] = true
+            line += f"{true:>7.2f}"
+            if e.T_target_source is not None:
+                T_gt = torch.linalg.inv(gt[e.target]) @ gt[e.source]
+                re = float(rotation_error(e.T_target_source, T_gt))
+                te = float(translation_error(e.T_target_source, T_gt))
+                doc.update(rotation_error=re, translation_error=te)
+                line += f"{re:>10.2f}{100 * te:>9.1f}"
+            else:
+                line += f"{'-':>10}{'-':>9}"
+        weight = "-" if math.isnan(e.confidence) else f"{e.confidence:.2f}"
+        print(line + f"{weight:>8}{e.seconds:>7.2f}" + (f"  {e.error}" if e.error else ""))
+        edge_docs.append(doc)
+    counts = {s: sum(1 for e in result.edges if e.kind == "loop" and e.status == s)
+              for s in ("kept", "pruned", "rejected", "failed")}
+    print(f"loop closures: {counts['kept']} kept, {counts['pruned']} pruned by the optimisation, "
+          f"{counts['rejected']} rejected (estimated overlap < {args.min_overlap:g}), {counts['failed']} failed")
+    doc_ate: dict[str, Any] = {}
+    if gt is not None:
+        for key, poses in (("odometry", result.T_world_fragment_odometry), ("optimised", result.T_world_fragment)):
+            ate = absolute_trajectory_error(poses, gt)
+            doc_ate[key] = {"translation_rmse": ate.translation_rmse, "rotation_mean_deg": ate.rotation_mean_deg,
+                            "translation_errors": ate.translation_errors.tolist(),
+                            "rotation_errors_deg": ate.rotation_errors.tolist()}
+        print(f"ATE (aligned by fragment 0, over {n} fragments): odometry only RMSE "
+              f"{100 * doc_ate['odometry']['translation_rmse']:.1f} cm, mean RE "
+              f"{doc_ate['odometry']['rotation_mean_deg']:.2f} deg; optimised RMSE "
+              f"{100 * doc_ate['optimised']['translation_rmse']:.1f} cm, mean RE "
+              f"{doc_ate['optimised']['rotation_mean_deg']:.2f} deg")
+    else:
+        print("T_world_fragment (optimised; maps each fragment into fragment 0's frame, y = R x + t, metres):")
+        for name, T in zip(names, result.T_world_fragment):
+            print(name)
+            for row in T.tolist():
+                print(" ".join(f"{v: .8f}" for v in row))
+    registration = sum(e.seconds for e in result.edges)
+    print(f"time: {registration:.1f} s registering {len(result.edges)} pairs, {result.optimization_seconds:.2f} s "
+          f"optimising, {result.seconds:.1f} s in all")
+    if args.out:
+        from . import __version__
+
+        doc = {
+            "pcr_tta_version": __version__,
+            "convention": "T_world_fragment maps fragment points into the world frame, which is fragment 0's "
+                          "(y = R x + t, metres); an edge's T_target_source maps its source fragment into its "
+                          "target fragment's frame",
+            "config": {k: v for k, v in vars(args).items() if k != "func"},
+            "fragments": names,
+            "method": label,
+            "pose_graph_voxel_size": voxel,
+            "T_world_fragment": [_matrix(T) for T in result.T_world_fragment],
+            "T_world_fragment_odometry": [_matrix(T) for T in result.T_world_fragment_odometry],
+            "T_world_fragment_gt": None if gt is None else [_matrix(T) for T in gt],
+            "edges": edge_docs,
+            "ate": doc_ate or None,
+            "units": {"rotation_error": "deg", "translation_error": "m", "translation_rmse": "m",
+                      "rotation_mean_deg": "deg", "seconds": "s"},
+            "seconds": {"total": result.seconds, "optimization": result.optimization_seconds},
+        }
+        _write_text(Path(args.out), json.dumps(doc, indent=1, default=str) + "\n")
+        print(f"wrote {args.out}")
+    return 0
+
+
 def _cmd_demo(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     print("The demo lives in examples/demo.py; from a source checkout run:\n\n    make demo\n\n"
           "or try the CLI directly:\n\n    pcr-tta eval --method fpfh-ransac --data object --pairs 5 "
@@ -870,8 +1069,9 @@ def _add_method_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argparse parser of ``pcr-tta`` (subcommands ``eval``, ``register``, ``demo``)."""
+    """The argparse parser of ``pcr-tta`` (subcommands ``eval``, ``register``, ``multiway``, ``demo``, ``train``)."""
     from .data.synthetic import DOMAINS
+    from .multiway import EDGE_RULES
 
     parser = argparse.ArgumentParser(prog="pcr-tta", description="Point cloud registration with test-time "
                                      "adaptation: evaluation and registration tools.")
@@ -927,6 +1127,44 @@ def build_parser() -> argparse.ArgumentParser:
     _add_method_options(rg)
     rg.add_argument("--png", help="write a before/after top-view scatter (x-y plane) to this PNG")
     rg.set_defaults(func=_cmd_register)
+
+    mw = sub.add_parser("multiway", help="register a sequence of fragments and optimise their pose graph",
+                        description="Multiway registration (the scene-reconstruction experiment): register "
+                        "consecutive fragments (odometry) and other pairs (loop closures) with --method, then "
+                        "optimise the Open3D pose graph, which prunes inconsistent loop closures. With --synthetic "
+                        "the ground truth is known and per-edge RE/TE and the trajectory's ATE are printed.")
+    mw.add_argument("clouds", nargs="*",
+                    help="a folder of point cloud files (.npy/.npz/.ply/.pcd/.bin, natural name order) or the "
+                         "files in trajectory order")
+    mw.add_argument("--synthetic", type=int, metavar="FRAGMENTS",
+                    help="register a synthetic trajectory of this many fragments (pcr_tta.multiway."
+                         "synthetic_trajectory, of --domain and --seed) instead of files")
+    mw.add_argument("--domain", default="indoor-varied",
+                    help=f"synthetic domain of --synthetic (default indoor-varied): {', '.join(sorted(DOMAINS))}")
+    mw.add_argument("--method", default=None,
+                    help=f"method name: {methods} (default: the shipped model of --preset, pointdsc-indoor or "
+                         "pointdsc-outdoor, or fpfh-ransac-icp where that model is not shipped)")
+    mw.add_argument("--tta", action="store_true", help="adapt to each pair (learned methods)")
+    mw.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                    help="classical voxel size and distances, and the pose graph's voxel (indoor 5 cm, outdoor "
+                         "30 cm); default: outdoor for an outdoor --domain, else indoor")
+    _add_method_options(mw)
+    mw.add_argument("--max-iterations", type=int,
+                    help="override the RANSAC iteration cap of fpfh-ransac* methods (default 1M, 4M for -4m)")
+    mw.add_argument("--edges", choices=EDGE_RULES, default="consecutive+loops",
+                    help="consecutive pairs only, or also every other pair as a loop-closure candidate (default)")
+    mw.add_argument("--max-loop-gap", type=int,
+                    help="loop-closure candidates only between fragments at most this far apart in the sequence")
+    mw.add_argument("--min-overlap", type=float, default=0.3,
+                    help="a loop closure joins the pose graph when its estimated overlap is at least this "
+                         "(default 0.3)")
+    mw.add_argument("--graph-voxel-size", type=float,
+                    help="voxel of the pose graph's information matrices, metres (default: the preset's voxel); "
+                         "the correspondence distance is 1.5 voxels")
+    mw.add_argument("--out", help="write poses (optimised, odometry-only, ground truth), edges and errors to this "
+                                  "JSON file")
+    mw.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    mw.set_defaults(func=_cmd_multiway)
 
     dm = sub.add_parser("demo", help="how to run the demo")
     dm.set_defaults(func=_cmd_demo)

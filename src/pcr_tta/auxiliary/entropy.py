@@ -40,6 +40,9 @@ class InlierEntropy(AuxiliaryTask):
 
     name = "entropy"
 
+    def __init__(self) -> None:
+        super().__init__()
+
     def prepare(self, model, source: Tensor, target: Tensor, ctx: AuxContext) -> tuple[Tensor, Tensor, Tensor]:
         """``(source, target, corr (K, 2))``: the clouds and their feature-space matches under the current weights."""
         with torch.no_grad():
