@@ -2,6 +2,7 @@
 
     python experiments/results.py list                         # the conditions and their methods
     python experiments/results.py run                          # every condition, 300 test pairs each (hours)
+    python experiments/results.py run multiway-indoor --trajectories 10   # pose graphs, with / without TTA
     python experiments/results.py run indoor indoor-noisy --pairs 300 --threads 1
     python experiments/results.py render                       # docs/results.md + plots from the records
 
@@ -141,6 +142,34 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-kitti", "Real scans: KITTI (sequence 00)", OUTDOOR, "real:kitti_seq00", "outdoor",
               ("plain", *_CLASSICAL), question="Reality check."),
+]}
+
+
+@dataclass(frozen=True)
+class MultiwayCondition:
+    """Multiway registration (the paper's scene-reconstruction experiment): ``trajectories`` synthetic fragment
+    sequences (:func:`pcr_tta.multiway.synthetic_trajectory`, seeds ``TEST_SEED * 1000 + k``), every pair
+    registered by each method, Open3D pose-graph optimisation, absolute trajectory error against ground truth."""
+
+    name: str
+    title: str
+    model: str
+    domain: str
+    thresholds: str
+    methods: tuple[str, ...]
+    trajectories: int = 10
+    fragments: int = 6
+    voxel_size: float = 0.05
+    question: str = ""
+    knobs: dict[str, Any] = field(default_factory=dict)
+    scale: float = 1.0
+    real: bool = False
+
+
+MULTIWAY: dict[str, MultiwayCondition] = {c.name: c for c in [
+    MultiwayCondition("multiway-indoor", "Multiway registration, indoor (6 fragments per room, all pairs)", INDOOR,
+                      "indoor-varied", "indoor", ("plain", "tta", "fpfh-ransac"),
+                      question="Does TTA make pose graphs better (absolute trajectory error after optimisation)?"),
 ]}
 
 
@@ -318,6 +347,109 @@ def run_condition(condition: Condition, pairs: int, *, fresh: bool = False, prog
         bar.set_postfix({m: f"{100 * v:.1f}" for m, v in ok.items()})
     save()
     return path
+
+
+def run_multiway(condition: MultiwayCondition, trajectories: int, *, fresh: bool = False,
+                 progress: bool = True) -> Path:
+    from pcr_tta.multiway import absolute_trajectory_error, multiway_register, synthetic_trajectory
+
+    RECORDS.mkdir(parents=True, exist_ok=True)
+    path = RECORDS / f"{condition.name}.json"
+    card = model_card(condition.model)
+    ident = {"condition": condition.name, "model": condition.model, "sha256": card["sha256"],
+             "test_time": (card.get("test_time") or {}).get("settings", {}), "domain": condition.domain,
+             "fragments": condition.fragments, "voxel_size": condition.voxel_size, "methods": list(condition.methods)}
+    state: dict[str, Any] = {**ident, "trajectories": [], "seconds": 0.0, "runs": []}
+    if path.exists() and not fresh:
+        old = json.loads(path.read_text())
+        if {k: old.get(k) for k in ident} != ident:
+            raise SystemExit(f"{path} holds records of other weights or settings; rerun with --fresh")
+        state = old
+    state["requested"] = max(trajectories, state.get("requested", 0))
+    state["runs"] = state.get("runs", []) + [{"command": "python experiments/results.py " + " ".join(sys.argv[1:]),
+                                              "commit": _commit(), "date": time.strftime("%Y-%m-%d"),
+                                              "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+                                              "torch": torch.__version__, "threads": torch.get_num_threads()}]
+    done = {t["seed"] for t in state["trajectories"]}
+    methods = {m: build(condition, m) for m in condition.methods}  # type: ignore[arg-type]
+    t0, before = time.perf_counter(), float(state.get("seconds", 0.0))
+    for k in tqdm(range(trajectories), desc=condition.name, disable=not progress, dynamic_ncols=True):
+        seed = TEST_SEED * 1000 + k
+        if seed in done:
+            continue
+        traj = synthetic_trajectory(condition.domain, fragments=condition.fragments, seed=seed)
+        row: dict[str, Any] = {"seed": seed, "methods": {}}
+        for m, fn in methods.items():
+            try:
+                res = multiway_register(traj.fragments, fn, voxel_size=condition.voxel_size, name=f"traj{seed}")
+                opt = absolute_trajectory_error(res.T_world_fragment, traj.T_world_fragment)
+                odo = absolute_trajectory_error(res.T_world_fragment_odometry, traj.T_world_fragment)
+                edges = []
+                for e in res.edges:
+                    if e.T_target_source is None:
+                        re = te = math.nan
+                    else:
+                        gt = traj.T_target_source(e.source, e.target).double()
+                        re = float(rotation_error(e.T_target_source.double(), gt))
+                        te = float(translation_error(e.T_target_source.double(), gt))
+                    edges.append({"edge": [e.source, e.target], "kind": e.kind, "status": e.status, "re": re,
+                                  "te": te})
+                row["methods"][m] = {"ate_m": opt.translation_rmse, "rot_deg": opt.rotation_mean_deg,
+                                     "ate_odometry_m": odo.translation_rmse, "rot_odometry_deg": odo.rotation_mean_deg,
+                                     "kept": len(res.loop_closures), "pruned": len(res.pruned),
+                                     "seconds": res.seconds, "edges": edges, "error": ""}
+            except Exception as exc:  # noqa: BLE001 - recorded, the trajectory counts as failed for this method
+                row["methods"][m] = {"ate_m": math.nan, "error": f"{type(exc).__name__}: {exc}"[:200]}
+        state["trajectories"].append(row)
+        state["seconds"] = before + time.perf_counter() - t0
+        with atomic_write(path, "w") as fh:
+            fh.write(json.dumps(state, indent=0, default=float) + "\n")
+    return path
+
+
+def render_multiway(condition: MultiwayCondition, state: dict) -> list[str]:
+    rows = [t for t in state["trajectories"] if all(m in t["methods"] for m in condition.methods)]
+    last = (state.get("runs") or [{}])[-1]
+    thr = PRESETS[condition.thresholds]
+    out = [f"## {condition.name}", "", f"**{condition.title}.** {condition.question}", "",
+           f"{len(rows)} trajectories of {condition.fragments} fragments of `{condition.domain}` (seeds "
+           f"{TEST_SEED * 1000}…), every pair registered, Open3D pose-graph optimisation (loop closures may be "
+           f"pruned), pose-graph voxel {condition.voxel_size:g} m; ATE: RMSE of the fragment positions after aligning "
+           "the first pose, and the mean rotation error ([multiway.md](multiway.md)). "
+           f"`{last.get('command', '?')}` at commit `{last.get('commit', '?')}` on {last.get('date', '?')}; "
+           f"{state.get('seconds', 0):.0f} s in all.", "",
+           "| method | trajectories | ATE optimised cm, mean [95 %] | − plain cm [paired 95 %] | ATE odometry only cm | "
+           "rotation ° (opt / odo) | loop closures kept / pruned | edges registered (RE / TE thresholds) | "
+           "s/trajectory | failed |", "|---|---|---|---|---|---|---|---|---|---|"]
+    base = None
+    for m in condition.methods:
+        recs = [t["methods"][m] for t in rows]
+        good = [r for r in recs if not r.get("error")]
+        ate = np.array([r["ate_m"] for r in good])
+        if not len(ate):
+            out.append(f"| {m} | 0 | — | — | — | — | — | — | — | {len(recs)} |")
+            continue
+        lo, hi = bootstrap_interval(ate)
+        diff = "—"
+        if base is None:
+            base = {t["seed"]: t["methods"][m] for t in rows}
+        elif m != condition.methods[0]:
+            pairs = [(t["methods"][m]["ate_m"], base[t["seed"]]["ate_m"]) for t in rows
+                     if not t["methods"][m].get("error") and not base[t["seed"]].get("error")]
+            a, b = np.array(pairs).T
+            dlo, dhi = bootstrap_interval(a, b, seed=1)
+            diff = f"{100 * (a.mean() - b.mean()):+.1f} [{100 * dlo:+.1f}, {100 * dhi:+.1f}]"
+        edges = [e for r in good for e in r["edges"]]
+        ok = sum(e["re"] < thr.rotation_deg and e["te"] < thr.translation_m for e in edges)
+        out.append(f"| {m} | {len(good)} | {100 * ate.mean():.1f} [{100 * lo:.1f}, {100 * hi:.1f}] | {diff} | "
+                   f"{100 * np.mean([r['ate_odometry_m'] for r in good]):.1f} | "
+                   f"{np.mean([r['rot_deg'] for r in good]):.2f} / {np.mean([r['rot_odometry_deg'] for r in good]):.2f} | "
+                   f"{sum(r['kept'] for r in good)} / {sum(r['pruned'] for r in good)} | "
+                   f"{ok} of {len(edges)} | {np.median([r['seconds'] for r in good]):.1f} | {len(recs) - len(good)} |")
+    if len(rows) < state.get("requested", 0):
+        out += ["", f"Partial: {len(rows)} of {state['requested']} trajectories done; "
+                    f"`python experiments/results.py run {condition.name}` resumes."]
+    return out + [""]
 
 
 # ------------------------------------------------------------------------------------------------ rendering
@@ -515,6 +647,13 @@ def render() -> str:
         _plot_bars([b for b in bars if not CONDITIONS[b[0]].real], FIGURES / "recall.png")
         out += ["![registration recall per condition, 95 % intervals](results/recall.png)", ""]
     out += sections
+    for name, mcond in MULTIWAY.items():
+        path = RECORDS / f"{name}.json"
+        state = json.loads(path.read_text()) if path.exists() else None
+        if state and state["trajectories"]:
+            out += render_multiway(mcond, state)
+        else:
+            missing.append(mcond)
     if missing:
         out += ["## Not run yet", "", "These conditions are defined in `experiments/results.py` but have no records "
                 "on this page's run:", ""]
@@ -531,6 +670,7 @@ def main(argv: list[str] | None = None) -> int:
     r = sub.add_parser("run", help="run conditions (all by default), resuming from their records")
     r.add_argument("conditions", nargs="*", default=None)
     r.add_argument("--pairs", type=int, default=300, help="test pairs per synthetic condition")
+    r.add_argument("--trajectories", type=int, default=10, help="trajectories per multiway condition")
     r.add_argument("--threads", type=int, default=1)
     r.add_argument("--fresh", action="store_true", help="discard existing records of these conditions")
     r.add_argument("--no-progress", action="store_true")
@@ -538,17 +678,20 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("render", help="write docs/results.md from the records")
     args = ap.parse_args(argv)
     if args.cmd == "list":
-        for c in CONDITIONS.values():
+        for c in [*CONDITIONS.values(), *MULTIWAY.values()]:
             print(f"{c.name:20s} {c.model:17s} {c.domain:24s} x{c.scale:<6.3g} {', '.join(c.methods)}")
         return 0
     if args.cmd == "run":
         torch.set_num_threads(args.threads)
-        names = args.conditions or list(CONDITIONS)
-        unknown = sorted(set(names) - set(CONDITIONS))
+        names = args.conditions or [*CONDITIONS, *MULTIWAY]
+        unknown = sorted(set(names) - set(CONDITIONS) - set(MULTIWAY))
         if unknown:
-            raise SystemExit(f"unknown condition(s) {unknown}; known: {', '.join(CONDITIONS)}")
+            raise SystemExit(f"unknown condition(s) {unknown}; known: {', '.join([*CONDITIONS, *MULTIWAY])}")
         for n in names:
-            run_condition(CONDITIONS[n], args.pairs, fresh=args.fresh, progress=not args.no_progress)
+            if n in MULTIWAY:
+                run_multiway(MULTIWAY[n], args.trajectories, fresh=args.fresh, progress=not args.no_progress)
+            else:
+                run_condition(CONDITIONS[n], args.pairs, fresh=args.fresh, progress=not args.no_progress)
         if args.no_render:
             return 0
     PAGE.write_text(render())

@@ -116,8 +116,24 @@ def test_task_subset_keeps_the_learned_weights_and_adapts_only_what_is_left(resu
         results.build(_tiny(results), "tta[tasks=colour]")
 
 
+def test_multiway_records_and_render(results, monkeypatch):
+    cond = results.MultiwayCondition("mw", "tiny multiway", "pointdsc-indoor", "indoor-varied", "indoor",
+                                     ("plain", "fgr"), trajectories=1, fragments=3)
+    monkeypatch.setitem(results.MULTIWAY, "mw", cond)
+    path = results.run_multiway(cond, 1, progress=False)
+    state = json.loads(path.read_text())
+    (traj,) = state["trajectories"]
+    for m in ("plain", "fgr"):
+        rec = traj["methods"][m]
+        assert rec["error"] == "" and rec["ate_m"] >= 0 and len(rec["edges"]) == 3  # 3 fragments: all 3 pairs
+    page = results.render()
+    assert "## mw" in page and "| plain | 1 |" in page and "| fgr | 1 |" in page
+    ate = 100 * (traj["methods"]["fgr"]["ate_m"] - traj["methods"]["plain"]["ate_m"])
+    assert f"{ate:+.1f} [" in page  # the paired difference of one trajectory, recomputed
+
+
 def test_unrun_conditions_are_listed_with_their_command(results):
     page = results.render()
     assert "## Not run yet" in page
-    for name in results.CONDITIONS:
+    for name in [*results.CONDITIONS, *results.MULTIWAY]:
         assert f"python experiments/results.py run {name}" in page
