@@ -69,7 +69,7 @@ class Condition:
     ``knobs`` shift it (:func:`pcr_tta.data.synthetic.shift`); ``scale`` multiplies both clouds before the model
     sees them (cross-domain conditions); ``thresholds`` is the test domain's recall preset. Methods: ``plain``,
     ``tta``, ``tta[key=value,...]`` (test-time settings of :func:`pcr_tta.pretrained`, e.g. ``steps=10``; ``adapt=GROUP``;
-    ``tasks=a+b``: only these auxiliary tasks, see :func:`keep_tasks`),
+    ``tasks=a+b``: only these auxiliary tasks, see :func:`keep_tasks`; ``lambda=uniform``: fixed equal task weights),
     ``plain[norm=frozen]``, and the classical ``fpfh-ransac`` / ``fgr`` (run on the unscaled clouds with the test
     domain's preset).
     """
@@ -128,16 +128,18 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4)."),
     Condition("indoor-ablation", "Ablation, indoor: which tasks and which parameters adapt", INDOOR, "indoor-varied",
               "indoor", ("plain", "tta", "tta[tasks=reconstruction]", "tta[tasks=byol]", "tta[tasks=correspondence]",
-                         "tta[adapt=norm]", "tta[adapt=all]"),
-              question="Test-time task subsets (the model was trained with all three) and parameter groups (norm "
-                       "affine only, TENT-like; the whole encoder, as the paper)."),
+                         "tta[lambda=uniform]", "tta[adapt=norm]", "tta[adapt=all]"),
+              question="Test-time task subsets (the model was trained with all three), uniform instead of the learned "
+                       "λ, and parameter groups (norm affine only; the whole encoder, as the paper)."),
     Condition("indoor-beyond", "Beyond the paper, indoor: a TENT-style objective", INDOOR, "indoor-varied",
               "indoor", ("plain", "tta", "tta[tasks=entropy,adapt=norm]",
                          "tta[tasks=entropy,adapt=norm,optimizer=adam,lr=1e-3]",
-                         "tta[tasks=entropy,optimizer=adam,lr=1e-3]"),
+                         "tta[tasks=entropy,optimizer=adam,lr=1e-3]", "tta[accept=inlier_ratio]",
+                         "tta[accept=loss_decreased]"),
               question="The entropy of the rejector's inlier confidences on the pair's own correspondences, "
                        "minimised over the norm affine parameters (TENT) or the default groups, at the paper's α "
-                       "and at TENT's Adam 1e-3."),
+                       "and at TENT's Adam 1e-3; and Point-TTA with an acceptance rule (keep the adapted weights "
+                       "only if the inlier ratio rose / the auxiliary loss fell)."),
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-kitti", "Real scans: KITTI (sequence 00)", OUTDOOR, "real:kitti_seq00", "outdoor",
@@ -224,12 +226,19 @@ def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], Regis
     if kind not in ("plain", "tta"):
         raise SystemExit(f"unknown method {spec!r} in condition {condition.name!r}")
     options = dict(options)
-    adapt, tasks = options.pop("adapt", None), options.pop("tasks", None)
+    adapt, tasks, lam = options.pop("adapt", None), options.pop("tasks", None), options.pop("lambda", None)
     wrapper = pretrained(condition.model, **options)
     if kind == "tta" and wrapper.config.steps == 0:
         raise SystemExit(f"{spec!r}: {condition.model} has TTA off")
     if tasks is not None:
         keep_tasks(wrapper, tasks.split("+"))
+    if lam is not None:
+        if lam != "uniform":
+            raise SystemExit(f"{spec!r}: lambda must be 'uniform' (the learned weights are the default)")
+        from pcr_tta.auxiliary import LossBalancer
+
+        names = list(wrapper.aux_tasks)
+        wrapper.balancer = LossBalancer(names, {n: 1.0 / len(names) for n in names})
     if adapt is not None or tasks is not None:
         wrapper.adapt_names = wrapper._resolve(adapt or list(wrapper.recipe.tta.adapt))
     scale = condition.scale
@@ -576,7 +585,12 @@ def render() -> str:
            "steps at α = 2.5e-5 on the three auxiliary tasks, `norm=\"batch\"`) and `pointdsc-outdoor` (primary "
            "training only; no auxiliary heads, so no TTA rows); see [training.md](training.md) and "
            "[pretrained.md](pretrained.md). The investigation that fixed the norm policy and the earlier, toy-model "
-           "results are in [results-earlier.md](results-earlier.md).", ""]
+           "results are in [results-earlier.md](results-earlier.md).", "",
+           "Limits, stated once: every row depends on **one training run per model** (training seed 0; a second "
+           "and third seed were not trained here, each costs hours of CPU), so the intervals cover the test pairs, "
+           "not training randomness. The task and parameter-group ablations are *test-time* ablations of the model "
+           "trained with all three tasks, not retrainings. Cross-domain conditions rescale the clouds to the "
+           "model's scale (see the script's docstring). Seconds are comparable within a table only.", ""]
     # Headline.
     head = ["## Headline", "",
             "| condition | model | pairs | plain RR % [95 %] | TTA RR % | TTA − plain [paired 95 %] | reading | "

@@ -110,6 +110,8 @@ def test_task_subset_keeps_the_learned_weights_and_adapts_only_what_is_left(resu
     assert w.balancer.weights().tolist() == pytest.approx([lam["reconstruction"]])
     assert not any(n.startswith(("aux_tasks.byol", "aux_tasks.correspondence")) for n in w.adapt_names)
     assert any(n.startswith("aux_tasks.reconstruction") for n in w.adapt_names)
+    uniform = results.build(_tiny(results), "tta[lambda=uniform]").wrapper
+    assert uniform.balancer.weights().tolist() == pytest.approx([1 / 3] * 3) and not uniform.balancer.learnable
     norm = results.build(_tiny(results), "tta[adapt=norm]").wrapper
     assert norm.adapt_names == norm.parameter_groups()["norm"]
     with pytest.raises(SystemExit, match="unknown task"):
