@@ -651,7 +651,7 @@ def render() -> str:
             FIGURES.mkdir(parents=True, exist_ok=True)
             _plot_curves(f"{name}: {cond.title}", PRESETS[cond.thresholds], recs, FIGURES / f"{name}.png")
             sec += ["", f"![recall against threshold, {name}](results/{name}.png)"]
-        if len(recs[methods[0]]) < state["pairs_requested"]:
+        if not cond.real and len(recs[methods[0]]) < state["pairs_requested"]:
             sec += ["", f"Partial: {len(recs[methods[0]])} of {state['pairs_requested']} requested pairs done; "
                         f"`python experiments/results.py run {name} --pairs {state['pairs_requested']}` resumes."]
         sections += sec + [""]
