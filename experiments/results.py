@@ -557,7 +557,7 @@ def _plot_bars(rows: list[tuple[str, dict[str, dict]]], path: Path) -> None:
     ax.set_xticklabels([name for name, _ in rows], rotation=25, ha="right", fontsize=8)
     ax.set_ylabel("registration recall (%)")
     ax.set_ylim(0, 105)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, ncol=len(shown), loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
