@@ -498,6 +498,65 @@ def _reading(d: dict) -> str:
     return "no measurable effect (interval contains 0)"
 
 
+def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str, list[dict]]]) -> list[str]:
+    """The headline in sentences, computed from the same summaries as the tables (nothing typed in by hand).
+
+    ``summaries[condition][method]`` are :func:`_summary` outputs against ``plain``; ``records`` the per-pair
+    records they came from (variants are compared with the default ``tta`` on the same pairs here)."""
+    tta = {c: s["tta"] for c, s in summaries.items() if "tta" in s and "plain" in s and not CONDITIONS[c].real}
+    real = {c: s["tta"] for c, s in summaries.items() if "tta" in s and "plain" in s and CONDITIONS[c].real}
+    if not tta:
+        return []
+    verdict: dict[str, list[str]] = {"helps": [], "hurts": [], "no measurable effect": []}
+    for c, t in tta.items():
+        verdict[_reading(t).split(" (")[0]].append(c)
+    lines = ["### What the tables say", "",
+             "Generated from the records, like every number on this page. The default is `tta` (Point-TTA as "
+             "shipped); a condition counts as \"helps\" or \"hurts\" only when the paired 95 % interval of "
+             "TTA − plain excludes 0.", ""]
+    lines.append(f"- **TTA against plain**, {len(tta)} synthetic condition(s): helps in {len(verdict['helps'])}"
+                 + (f" ({', '.join(verdict['helps'])})" if verdict["helps"] else "")
+                 + f", hurts in {len(verdict['hurts'])}" + (f" ({', '.join(verdict['hurts'])})" if verdict["hurts"] else "")
+                 + f", no measurable effect in {len(verdict['no measurable effect'])}"
+                 + (f" ({', '.join(verdict['no measurable effect'])})" if verdict["no measurable effect"] else "")
+                 + ".")
+    best = max(tta, key=lambda c: tta[c]["diff"])
+    worst = min(tta, key=lambda c: tta[c]["diff"])
+    lines.append(f"- Largest paired difference {100 * tta[best]['diff']:+.1f} points {_interval(tta[best]['diff_ci'])} "
+                 f"({best}), smallest {100 * tta[worst]['diff']:+.1f} {_interval(tta[worst]['diff_ci'])} ({worst}); "
+                 f"pairs gained / lost over all conditions: {sum(t['wins'] for t in tta.values())} / "
+                 f"{sum(t['losses'] for t in tta.values())} of {sum(t['pairs'] for t in tta.values())}.")
+    ratios = sorted(t["seconds"] / summaries[c]["plain"]["seconds"] for c, t in tta.items()
+                    if summaries[c]["plain"]["seconds"] > 0)
+    if ratios:
+        lines.append(f"- Cost: TTA's median seconds per pair are {statistics.median(ratios):.1f}x plain's "
+                     f"({ratios[0]:.1f}x to {ratios[-1]:.1f}x across conditions).")
+    for c, t in real.items():
+        lines.append(f"- Real pairs ({c}, a reality check too small to tell): plain {_pct(summaries[c]['plain']['rr'])} %, "
+                     f"TTA {_pct(t['rr'])} %, {t['wins']} gained / {t['losses']} lost of {t['pairs']}.")
+    lines.append(f"- Guard (divergence / non-finite checks of the default): kept the unadapted weights on "
+                 f"{sum(t['fallback'] for t in tta.values())} of {sum(t['pairs'] for t in tta.values())} pairs.")
+    variants = [(c, m) for c, s in summaries.items() for m in s if m.startswith("tta[") and "tta" in s]
+    if variants:
+        scored = []
+        for c, m in variants:
+            d = _summary(records[c][m], records[c]["tta"])
+            scored.append((d["diff"], d["diff_ci"], c, m))
+        scored.sort(key=lambda x: -x[0])
+        better = [x for x in scored if x[1][0] > 0]
+        worse = [x for x in scored if x[1][1] < 0]
+        d, ci, c, m = scored[0]
+        lines.append(f"- **Variants against the default** (same pairs, {len(scored)} variant(s) in "
+                     f"{len({x[2] for x in scored})} condition(s)): the best is `{m}` in {c}, "
+                     f"{100 * d:+.1f} points {_interval(ci)} against `tta`; "
+                     + (f"{len(better)} beat the default beyond noise ("
+                        + ", ".join(f"`{x[3]}` in {x[2]}" for x in better) + ")" if better
+                        else "none beats the default beyond noise")
+                     + (f"; {len(worse)} are worse beyond noise ("
+                        + ", ".join(f"`{x[3]}` in {x[2]}" for x in worse) + ")" if worse else "") + ".")
+    return lines + [""]
+
+
 def _common(state: dict) -> tuple[list[str], dict[str, list[dict]]]:
     """The methods' records restricted to the pairs every method finished (a run may stop between methods)."""
     methods = state["methods"]
@@ -598,6 +657,8 @@ def render() -> str:
     bars: list[tuple[str, dict[str, dict]]] = []
     sections: list[str] = []
     missing = []
+    all_summ: dict[str, dict[str, dict]] = {}
+    all_recs: dict[str, dict[str, list[dict]]] = {}
     for name, cond in CONDITIONS.items():
         if name not in states:
             missing.append(cond)
@@ -610,6 +671,7 @@ def render() -> str:
         base = recs["plain"] if "plain" in recs else None
         summ = {m: _summary(recs[m], None if m == "plain" else base) for m in methods}
         bars.append((name, summ))
+        all_summ[name], all_recs[name] = summ, recs
         p = summ["plain"]
         t = summ.get("tta")
         r = summ.get("fpfh-ransac")
@@ -655,7 +717,7 @@ def render() -> str:
             sec += ["", f"Partial: {len(recs[methods[0]])} of {state['pairs_requested']} requested pairs done; "
                         f"`python experiments/results.py run {name} --pairs {state['pairs_requested']}` resumes."]
         sections += sec + [""]
-    out += head + [""]
+    out += head + [""] + findings(all_summ, all_recs)
     if bars:
         FIGURES.mkdir(parents=True, exist_ok=True)
         _plot_bars([b for b in bars if not CONDITIONS[b[0]].real], FIGURES / "recall.png")

@@ -139,3 +139,33 @@ def test_unrun_conditions_are_listed_with_their_command(results):
     assert "## Not run yet" in page
     for name in [*results.CONDITIONS, *results.MULTIWAY]:
         assert f"python experiments/results.py run {name}" in page
+
+
+def _records(successes, seconds=1.0, fallback=""):
+    return [{"index": i, "success": bool(s), "re": 1.0, "te": 0.01, "seconds": seconds, "fallback": fallback}
+            for i, s in enumerate(successes)]
+
+
+def test_findings_count_conditions_by_the_paired_interval_and_compare_variants_with_the_default(results):
+    """The sentences under the headline are computed: a condition 'helps' only when the paired interval excludes
+    0, real pairs are reported apart, variants are compared with ``tta`` on the same pairs."""
+    n = 200
+    plain = [1] * 100 + [0] * 100
+    gains = plain[:100] + [1] * 40 + [0] * 60  # +20 points, never loses a pair: interval above 0
+    same = list(plain)
+    recs = {"indoor": {"plain": _records(plain), "tta": _records(gains, 5.0),
+                       "tta[steps=1]": _records(same, 2.0)},
+            "indoor-noisy": {"plain": _records(plain), "tta": _records(same, 4.0, fallback="diverged")},
+            "real-3dmatch": {"plain": _records([1, 1, 0]), "tta": _records([1, 1, 1])}}
+    summ = {c: {m: results._summary(r, None if m == "plain" else v["plain"]) for m, r in v.items()}
+            for c, v in recs.items()}
+    text = "\n".join(results.findings(summ, recs))
+    assert "2 synthetic condition(s): helps in 1 (indoor), hurts in 0, no measurable effect in 1 (indoor-noisy)" in text
+    assert "+20.0 points" in text and f"of {2 * n}" in text
+    assert "4.5x plain's (4.0x to 5.0x" in text
+    assert f"kept the unadapted weights on {n} of {2 * n} pairs" in text
+    assert "real-3dmatch" in text and "1 gained / 0 lost of 3" in text
+    # steps=1 matches plain, so it is 20 points below the default on these pairs, beyond noise
+    assert "`tta[steps=1]` in indoor, -20.0 points" in text and "none beats the default beyond noise" in text
+    assert "1 are worse beyond noise" in text
+    assert results.findings({"outdoor": {"plain": summ["indoor"]["plain"]}}, {}) == []
