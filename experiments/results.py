@@ -140,6 +140,12 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                        "minimised over the norm affine parameters (TENT) or the default groups, at the paper's α "
                        "and at TENT's Adam 1e-3; and Point-TTA with an acceptance rule (keep the adapted weights "
                        "only if the inlier ratio rose / the auxiliary loss fell)."),
+    Condition("indoor-early-exit", "Beyond the paper, indoor: early exit when the model is already confident",
+              INDOOR, "indoor-varied", "indoor", ("plain", "tta", "tta[early_exit=0.054]"),
+              question="Skip adaptation when the unadapted inlier ratio is at least τ = 0.054, chosen on the "
+                       "validation split by `python experiments/early_exit_threshold.py` (the smallest τ whose "
+                       "exiting validation pairs register ≥ 95 % of the time without TTA; 21 of 100 exit). The same "
+                       "recall at a lower cost? Exits count in the guard column."),
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-kitti", "Real scans: KITTI (sequence 00)", OUTDOOR, "real:kitti_seq00", "outdoor",

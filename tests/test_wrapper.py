@@ -176,6 +176,40 @@ class TestFallback:
         assert torch.equal(out.transform, w.register(pair).transform)
 
 
+class TestEarlyExit:
+    """``early_exit=τ``: a pair whose unadapted inlier ratio is at least τ is not adapted."""
+
+    def test_confident_pair_is_not_adapted_and_costs_one_plain_registration(self, model, pair):
+        ratio = TTAWrapper(model, steps=0).register(pair).inlier_ratio
+        w = TTAWrapper(model, steps=3, lr=1e-2, early_exit=ratio)  # the pair is exactly at the threshold: exits
+        out = w(pair)
+        diag = out.extras["tta"]
+        assert diag.early_exit and not diag.accepted and diag.losses == [] and diag.adapt_seconds == 0.0
+        assert "early exit" in diag.fallback_reason and set(diag.phases) == {"register_base"}
+        assert torch.equal(out.transform, w.register(pair).transform)
+
+    def test_unconfident_pair_is_adapted_as_without_the_rule(self, model, pair):
+        ratio = TTAWrapper(model, steps=0).register(pair).inlier_ratio
+        assert ratio < 1.0  # else no threshold above it exists in [0, 1]
+        w = TTAWrapper(model, steps=2, lr=1e-2)  # one wrapper: a second one would draw other task heads
+        plain = w(pair)
+        w.early_exit = min(1.0, ratio + 1e-6)
+        gated = w(pair)
+        diag = gated.extras["tta"]
+        assert not diag.early_exit and diag.accepted and len(diag.losses) == 2
+        assert "register_base" in diag.phases
+        assert torch.equal(gated.transform, plain.transform)
+
+    def test_zero_steps_ignores_the_rule(self, model, pair):
+        out = TTAWrapper(model, steps=0, early_exit=0.0)(pair)
+        assert not out.extras["tta"].early_exit and out.extras["tta"].accepted
+
+    @pytest.mark.parametrize("bad", [-0.1, 1.5, float("nan"), True, "0.5"])
+    def test_threshold_must_be_an_inlier_ratio(self, model, bad):
+        with pytest.raises(ValueError, match="early_exit must be None or an inlier ratio"):
+            TTAWrapper(model, early_exit=bad)
+
+
 class TestBadInput:
     @pytest.mark.parametrize(
         "source, message",

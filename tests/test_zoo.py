@@ -79,6 +79,9 @@ class TestExportAndLoad:
             pretrained("tiny", directory=out, accept="always")
         with pytest.raises(ValueError, match="divergence_ratio"):
             pretrained("tiny", directory=out, divergence_ratio=0.5)
+        assert pretrained("tiny", directory=out, early_exit=0.4).early_exit == 0.4
+        with pytest.raises(ValueError, match="early_exit"):
+            pretrained("tiny", directory=out, early_exit=2.0)
 
     def test_the_cards_test_time_settings_replace_the_recipes_and_the_caller_has_the_last_word(
             self, exported, tmp_path):

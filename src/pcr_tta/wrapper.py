@@ -52,6 +52,14 @@ def _check_accept_rule(accept: Any) -> None:
         raise ValueError(f"accept must be None, 'loss_decreased', 'inlier_ratio' or a callable, got {accept!r}")
 
 
+def _check_early_exit(threshold: Any) -> None:
+    """``ValueError`` unless ``threshold`` is ``None`` or a number in ``[0, 1]``."""
+    if threshold is not None and not (
+        isinstance(threshold, (int, float)) and not isinstance(threshold, bool) and 0.0 <= threshold <= 1.0
+    ):
+        raise ValueError(f"early_exit must be None or an inlier ratio in [0, 1], got {threshold!r}")
+
+
 def _check_divergence_ratio(ratio: Any) -> None:
     """``ValueError`` unless ``ratio`` is ``None`` or a finite number > 1."""
     if ratio is not None and not (isinstance(ratio, (int, float)) and math.isfinite(ratio) and ratio > 1):
@@ -70,6 +78,8 @@ class TTADiagnostics:
         finite: ``False`` if a loss, gradient or parameter became NaN/inf (the unadapted prediction is then used).
         accepted: whether the adapted prediction was used (``False``: fell back to the unadapted one).
         fallback_reason: why it fell back, or ``None``.
+        early_exit: ``True`` when adaptation was skipped because the unadapted model was already confident
+            (``early_exit`` threshold; then ``accepted`` is ``False`` and no step was taken).
         adapt_seconds: time spent adapting (preprocessing, plans and the inner loop).
         total_seconds: time of the whole call (adaptation + registration).
         cache_level: how much encoder work was reused across steps (see :mod:`pcr_tta.auxiliary.encodings`).
@@ -84,6 +94,7 @@ class TTADiagnostics:
     finite: bool = True
     accepted: bool = True
     fallback_reason: str | None = None
+    early_exit: bool = False
     adapt_seconds: float = 0.0
     total_seconds: float = 0.0
     cache_level: str = "none"
@@ -154,6 +165,10 @@ class TTAWrapper(nn.Module):
             everything, for debugging and for the benchmarks' equivalence checks).
         divergence_ratio: fall back to the unadapted prediction when a step's auxiliary loss exceeds this multiple
             of the initial one (``None``: no guard).
+        early_exit: skip adaptation when the unadapted registration's inlier ratio (the fraction of
+            correspondences its rejector calls inliers) is at least this, in ``[0, 1]``: the model is already
+            confident, so the pair costs one plain registration (``None``: always adapt). Cheaper pairs, and the
+            confident ones cannot be made worse; the unconfident ones are adapted as before.
 
     Note:
         A call temporarily switches module train/eval flags and restores them afterwards, so one wrapper must not
@@ -179,6 +194,7 @@ class TTAWrapper(nn.Module):
         aux_points: int | None = None,
         reuse_encodings: bool = True,
         divergence_ratio: float | None = 1e3,
+        early_exit: float | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(model, RegistrationModel):
@@ -203,6 +219,7 @@ class TTAWrapper(nn.Module):
                 f", got {task_options!r}"
             )
         _check_divergence_ratio(divergence_ratio)
+        _check_early_exit(early_exit)
         if not isinstance(reuse_encodings, bool):
             raise TypeError(f"reuse_encodings must be a bool, got {type(reuse_encodings).__name__}")
         if isinstance(aux_tasks, (str, AuxiliaryTask)) or not isinstance(aux_tasks, Iterable):
@@ -241,6 +258,7 @@ class TTAWrapper(nn.Module):
         self.aux_points = aux_points
         self.reuse_encodings = reuse_encodings
         self.divergence_ratio = divergence_ratio
+        self.early_exit = early_exit
         self.adapt_names = self._resolve(adapt)
 
     # ------------------------------------------------------------------------------------ parameter groups
@@ -539,7 +557,8 @@ class TTAWrapper(nn.Module):
 
         Returns a :class:`~pcr_tta.RegistrationResult` whose ``transform`` is ``T_target_source`` and whose
         ``extras["tta"]`` holds the :class:`TTADiagnostics`. The unadapted prediction is returned instead, and the
-        diagnostics say why, when: the loss, a gradient or a parameter became non-finite; the loss diverged
+        diagnostics say why, when: the unadapted model was already confident (``early_exit``, no step taken); the
+        loss, a gradient or a parameter became non-finite; the loss diverged
         (``divergence_ratio``); the adapted model failed to register the pair (any error) or gave a non-finite
         transform; or the acceptance rule rejects the adapted prediction.
         """
@@ -552,10 +571,24 @@ class TTAWrapper(nn.Module):
         t0 = time.perf_counter()
         self._check_generator(generator)
         src, tgt = self._inputs(source, target)
+        base: RegistrationResult | None = None
+        if self.early_exit is not None and self.config.steps > 0:
+            tick = time.perf_counter()
+            base = self._register(src, tgt, None)
+            seconds = time.perf_counter() - tick
+            if base.inlier_ratio >= self.early_exit:
+                diag = TTADiagnostics(steps=self.config.steps, accepted=False, early_exit=True,
+                                      phases={"register_base": seconds},
+                                      fallback_reason=f"early exit: unadapted inlier ratio {base.inlier_ratio:.3f} "
+                                                      f">= {self.early_exit:g}")
+                diag.total_seconds = time.perf_counter() - t0
+                base.extras["tta"] = diag
+                return base
         adaptation = self._adapt(src, tgt, generator)
         diag = adaptation.diagnostics
         phases = diag.phases
-        base: RegistrationResult | None = None
+        if base is not None:
+            phases["register_base"] = seconds
 
         def base_result() -> RegistrationResult:
             nonlocal base

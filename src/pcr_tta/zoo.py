@@ -128,12 +128,13 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
 
 
 #: Wrapper attributes (not :class:`~pcr_tta.InnerLoopConfig` fields) that :func:`with_settings` may change.
-WRAPPER_SETTINGS = ("norm", "accept", "divergence_ratio")
+WRAPPER_SETTINGS = ("norm", "accept", "divergence_ratio", "early_exit")
 
 
 def with_settings(wrapper, overrides: dict[str, Any], what: str):
     """Replace test-time settings of ``wrapper`` (validated): :class:`~pcr_tta.InnerLoopConfig` fields (``steps``,
-    ``lr``, ``optimizer``, ``grad_clip``, ...) and the wrapper's ``norm`` / ``accept`` / ``divergence_ratio``.
+    ``lr``, ``optimizer``, ``grad_clip``, ...) and the wrapper's ``norm`` / ``accept`` / ``divergence_ratio`` /
+    ``early_exit``.
     ``ValueError`` naming ``what`` for a setting that does not exist or an invalid value."""
     if overrides:
         config_keys = {f.name for f in dataclasses.fields(wrapper.config)}
@@ -141,10 +142,10 @@ def with_settings(wrapper, overrides: dict[str, Any], what: str):
         if unknown:
             raise ValueError(f"unknown test-time setting(s) {unknown} for {what}; valid: "
                              f"{sorted(config_keys | set(WRAPPER_SETTINGS))}")
-        from .wrapper import _check_accept_rule, _check_divergence_ratio, _check_norm_policy
+        from .wrapper import _check_accept_rule, _check_divergence_ratio, _check_early_exit, _check_norm_policy
 
         checks = {"norm": _check_norm_policy, "accept": _check_accept_rule,
-                  "divergence_ratio": _check_divergence_ratio}
+                  "divergence_ratio": _check_divergence_ratio, "early_exit": _check_early_exit}
         for key in WRAPPER_SETTINGS:
             if key in overrides:
                 try:
