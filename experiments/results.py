@@ -83,6 +83,9 @@ class Condition:
     knobs: dict[str, Any] = field(default_factory=dict)
     scale: float = 1.0
     question: str = ""
+    #: An ablation re-tests pairs of another condition (the first pairs of ``indoor``) with test-time variants;
+    #: it is left out of the TTA-against-plain counts so no pair counts twice.
+    ablation: bool = False
 
     def domain_config(self):
         base = get_domain(self.domain)
@@ -125,12 +128,12 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               question="The outdoor model on scenes and a sensor it never saw."),
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
-              question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4)."),
+              question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4).", ablation=True),
     Condition("indoor-ablation", "Ablation, indoor: which tasks and which parameters adapt", INDOOR, "indoor-varied",
               "indoor", ("plain", "tta", "tta[tasks=reconstruction]", "tta[tasks=byol]", "tta[tasks=correspondence]",
                          "tta[lambda=uniform]", "tta[adapt=norm]", "tta[adapt=all]"),
               question="Test-time task subsets (the model was trained with all three), uniform instead of the learned "
-                       "λ, and parameter groups (norm affine only; the whole encoder, as the paper)."),
+                       "λ, and parameter groups (norm affine only; the whole encoder, as the paper).", ablation=True),
     Condition("indoor-beyond", "Beyond the paper, indoor: a TENT-style objective", INDOOR, "indoor-varied",
               "indoor", ("plain", "tta", "tta[tasks=entropy,adapt=norm]",
                          "tta[tasks=entropy,adapt=norm,optimizer=adam,lr=1e-3]",
@@ -139,13 +142,13 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               question="The entropy of the rejector's inlier confidences on the pair's own correspondences, "
                        "minimised over the norm affine parameters (TENT) or the default groups, at the paper's α "
                        "and at TENT's Adam 1e-3; and Point-TTA with an acceptance rule (keep the adapted weights "
-                       "only if the inlier ratio rose / the auxiliary loss fell)."),
+                       "only if the inlier ratio rose / the auxiliary loss fell).", ablation=True),
     Condition("indoor-early-exit", "Beyond the paper, indoor: early exit when the model is already confident",
               INDOOR, "indoor-varied", "indoor", ("plain", "tta", "tta[early_exit=0.054]"),
               question="Skip adaptation when the unadapted inlier ratio is at least τ = 0.054, chosen on the "
                        "validation split by `python experiments/early_exit_threshold.py` (the smallest τ whose "
                        "exiting validation pairs register ≥ 95 % of the time without TTA; 21 of 100 exit). The same "
-                       "recall at a lower cost? Exits count in the guard column."),
+                       "recall at a lower cost? Exits count in the guard column.", ablation=True),
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-kitti", "Real scans: KITTI (sequence 00)", OUTDOOR, "real:kitti_seq00", "outdoor",
@@ -509,7 +512,8 @@ def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str,
 
     ``summaries[condition][method]`` are :func:`_summary` outputs against ``plain``; ``records`` the per-pair
     records they came from (variants are compared with the default ``tta`` on the same pairs here)."""
-    tta = {c: s["tta"] for c, s in summaries.items() if "tta" in s and "plain" in s and not CONDITIONS[c].real}
+    tta = {c: s["tta"] for c, s in summaries.items()
+           if "tta" in s and "plain" in s and not CONDITIONS[c].real and not CONDITIONS[c].ablation}
     real = {c: s["tta"] for c, s in summaries.items() if "tta" in s and "plain" in s and CONDITIONS[c].real}
     if not tta:
         return []
@@ -520,7 +524,8 @@ def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str,
              "Generated from the records, like every number on this page. The default is `tta` (Point-TTA as "
              "shipped); a condition counts as \"helps\" or \"hurts\" only when the paired 95 % interval of "
              "TTA − plain excludes 0.", ""]
-    lines.append(f"- **TTA against plain**, {len(tta)} synthetic condition(s): helps in {len(verdict['helps'])}"
+    lines.append(f"- **TTA against plain**, {len(tta)} synthetic condition(s) (ablations, which re-test `indoor`'s "
+                 f"pairs, apart): helps in {len(verdict['helps'])}"
                  + (f" ({', '.join(verdict['helps'])})" if verdict["helps"] else "")
                  + f", hurts in {len(verdict['hurts'])}" + (f" ({', '.join(verdict['hurts'])})" if verdict["hurts"] else "")
                  + f", no measurable effect in {len(verdict['no measurable effect'])}"
@@ -547,19 +552,20 @@ def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str,
         scored = []
         for c, m in variants:
             d = _summary(records[c][m], records[c]["tta"])
-            scored.append((d["diff"], d["diff_ci"], c, m))
-        scored.sort(key=lambda x: -x[0])
-        better = [x for x in scored if x[1][0] > 0]
-        worse = [x for x in scored if x[1][1] < 0]
-        d, ci, c, m = scored[0]
-        lines.append(f"- **Variants against the default** (same pairs, {len(scored)} variant(s) in "
-                     f"{len({x[2] for x in scored})} condition(s)): the best is `{m}` in {c}, "
-                     f"{100 * d:+.1f} points {_interval(ci)} against `tta`; "
-                     + (f"{len(better)} beat the default beyond noise ("
-                        + ", ".join(f"`{x[3]}` in {x[2]}" for x in better) + ")" if better
-                        else "none beats the default beyond noise")
-                     + (f"; {len(worse)} are worse beyond noise ("
-                        + ", ".join(f"`{x[3]}` in {x[2]}" for x in worse) + ")" if worse else "") + ".")
+            scored.append((d, c, m))
+        better = [(c, m) for d, c, m in scored if d["diff_ci"][0] > 0]
+        worse = [(c, m) for d, c, m in scored if d["diff_ci"][1] < 0]
+        lines += [f"- **Test-time variants against the default** `tta` on the same pairs: "
+                  + (f"{len(better)} beat it beyond noise (" + ", ".join(f"`{m}` in {c}" for c, m in better) + ")"
+                     if better else "none beats it beyond noise")
+                  + (f"; {len(worse)} are worse beyond noise (" + ", ".join(f"`{m}` in {c}" for c, m in worse) + ")"
+                     if worse else "; none is worse beyond noise") + ".", "",
+                  "| condition | variant | pairs | RR % | − tta [paired 95 %] | gained / lost vs tta | "
+                  "s/pair variant / tta | guard |", "|---|---|---|---|---|---|---|---|"]
+        for d, c, m in scored:
+            lines.append(f"| [{c}](#{c}) | `{m}` | {d['pairs']} | {_pct(d['rr'])} | {100 * d['diff']:+.1f} "
+                         f"{_interval(d['diff_ci'])} | {d['wins']} / {d['losses']} | {d['seconds']:.2f} / "
+                         f"{summaries[c]['tta']['seconds']:.2f} | {d['fallback']} |")
     return lines + [""]
 
 

@@ -160,12 +160,17 @@ def test_findings_count_conditions_by_the_paired_interval_and_compare_variants_w
     summ = {c: {m: results._summary(r, None if m == "plain" else v["plain"]) for m, r in v.items()}
             for c, v in recs.items()}
     text = "\n".join(results.findings(summ, recs))
-    assert "2 synthetic condition(s): helps in 1 (indoor), hurts in 0, no measurable effect in 1 (indoor-noisy)" in text
+    assert "2 synthetic condition(s) (ablations, which re-test `indoor`'s pairs, apart): helps in 1 (indoor), hurts in 0, " \
+        "no measurable effect in 1 (indoor-noisy)" in text
     assert "+20.0 points" in text and f"of {2 * n}" in text
     assert "4.5x plain's (4.0x to 5.0x" in text
     assert f"kept the unadapted weights on {n} of {2 * n} pairs" in text
     assert "real-3dmatch" in text and "1 gained / 0 lost of 3" in text
     # steps=1 matches plain, so it is 20 points below the default on these pairs, beyond noise
-    assert "`tta[steps=1]` in indoor, -20.0 points" in text and "none beats the default beyond noise" in text
-    assert "1 are worse beyond noise" in text
+    assert "none beats it beyond noise; 1 are worse beyond noise (`tta[steps=1]` in indoor)" in text
+    assert "| [indoor](#indoor) | `tta[steps=1]` | 200 | 50.0 | -20.0 [" in text and "| 0 / 40 | 2.00 / 5.00 | 0 |" in text
+    # an ablation condition re-tests indoor's pairs: not counted again
+    recs["indoor-steps"] = recs["indoor"]
+    summ["indoor-steps"] = summ["indoor"]
+    assert "2 synthetic condition(s)" in "\n".join(results.findings(summ, recs))
     assert results.findings({"outdoor": {"plain": summ["indoor"]["plain"]}}, {}) == []
