@@ -485,6 +485,7 @@ def _summary(records: list[dict], base: list[dict] | None) -> dict[str, Any]:
     out["re"] = statistics.median(r["re"] for r in good) if good else math.nan
     out["te"] = statistics.median(r["te"] for r in good) if good else math.nan
     out["seconds"] = statistics.median(r["seconds"] for r in records) if records else math.nan
+    out["seconds_mean"] = statistics.fmean(r["seconds"] for r in records) if records else math.nan
     out["fallback"] = sum(bool(r["fallback"]) for r in records)
     out["errors"] = sum(bool(r.get("error")) for r in records)
     return out
@@ -561,11 +562,12 @@ def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str,
                   + (f"; {len(worse)} are worse beyond noise (" + ", ".join(f"`{m}` in {c}" for c, m in worse) + ")"
                      if worse else "; none is worse beyond noise") + ".", "",
                   "| condition | variant | pairs | RR % | − tta [paired 95 %] | gained / lost vs tta | "
-                  "s/pair variant / tta | guard |", "|---|---|---|---|---|---|---|---|"]
+                  "s/pair variant / tta, median (mean) | guard |", "|---|---|---|---|---|---|---|---|"]
         for d, c, m in scored:
             lines.append(f"| [{c}](#{c}) | `{m}` | {d['pairs']} | {_pct(d['rr'])} | {100 * d['diff']:+.1f} "
-                         f"{_interval(d['diff_ci'])} | {d['wins']} / {d['losses']} | {d['seconds']:.2f} / "
-                         f"{summaries[c]['tta']['seconds']:.2f} | {d['fallback']} |")
+                         f"{_interval(d['diff_ci'])} | {d['wins']} / {d['losses']} | {d['seconds']:.2f} ({d['seconds_mean']:.2f}) / "
+                         f"{summaries[c]['tta']['seconds']:.2f} ({summaries[c]['tta']['seconds_mean']:.2f}) | "
+                         f"{d['fallback']} |")
     return lines + [""]
 
 

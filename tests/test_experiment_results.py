@@ -168,7 +168,7 @@ def test_findings_count_conditions_by_the_paired_interval_and_compare_variants_w
     assert "real-3dmatch" in text and "1 gained / 0 lost of 3" in text
     # steps=1 matches plain, so it is 20 points below the default on these pairs, beyond noise
     assert "none beats it beyond noise; 1 are worse beyond noise (`tta[steps=1]` in indoor)" in text
-    assert "| [indoor](#indoor) | `tta[steps=1]` | 200 | 50.0 | -20.0 [" in text and "| 0 / 40 | 2.00 / 5.00 | 0 |" in text
+    assert "| [indoor](#indoor) | `tta[steps=1]` | 200 | 50.0 | -20.0 [" in text and "| 0 / 40 | 2.00 (2.00) / 5.00 (5.00) | 0 |" in text
     # an ablation condition re-tests indoor's pairs: not counted again
     recs["indoor-steps"] = recs["indoor"]
     summ["indoor-steps"] = summ["indoor"]
