@@ -167,8 +167,9 @@ class TTAWrapper(nn.Module):
             of the initial one (``None``: no guard).
         early_exit: skip adaptation when the unadapted registration's inlier ratio (the fraction of
             correspondences its rejector calls inliers) is at least this, in ``[0, 1]``: the model is already
-            confident, so the pair costs one plain registration (``None``: always adapt). Cheaper pairs, and the
-            confident ones cannot be made worse; the unconfident ones are adapted as before.
+            confident, so the pair costs one plain registration (``None``: always adapt). Confident pairs cannot be
+            made worse; the others are adapted as before and pay for the check (one plain registration, reused as
+            the fallback and by ``accept``), so it saves time only when many pairs exit.
 
     Note:
         A call temporarily switches module train/eval flags and restores them afterwards, so one wrapper must not
