@@ -731,6 +731,11 @@ def render() -> str:
             sec += ["", f"Partial: {len(recs[methods[0]])} of {state['pairs_requested']} requested pairs done; "
                         f"`python experiments/results.py run {name} --pairs {state['pairs_requested']}` resumes."]
         sections += sec + [""]
+    short = [f"{n} ({all_summ[n][CONDITIONS[n].methods[0]]['pairs']})" for n in all_summ
+             if not CONDITIONS[n].real and all_summ[n][CONDITIONS[n].methods[0]]["pairs"] < 300]
+    if short:
+        head += ["", "Conditions with fewer than the 300 pairs the protocol asks for (the CPU time of the run that "
+                 "made this page; `run NAME --pairs 300` resumes them): " + ", ".join(short) + "."]
     out += head + [""] + findings(all_summ, all_recs)
     if bars:
         FIGURES.mkdir(parents=True, exist_ok=True)
