@@ -771,6 +771,26 @@ def _report_presets(preset: str, sources: dict[str, dict[str, Any]]) -> None:
                   f"{e['why']} suggests {e['wanted']!r}; use --preset auto for per-source presets", file=sys.stderr)
 
 
+def _one_method(args: argparse.Namespace) -> tuple[str, str, bool, Any]:
+    """The single method of ``register`` / ``multiway``: ``--method``, else the shipped model of ``--preset`` (else
+    FPFH + RANSAC + ICP), checked and built. Returns ``(label, method, tta, fn)``."""
+    if args.method is None:
+        from .zoo import available as shipped
+
+        args.method = f"pointdsc-{args.preset}"
+        if args.method not in shipped():
+            print(f"note: no shipped {args.method} model in this version; using fpfh-ransac-icp", file=sys.stderr)
+            args.method = "fpfh-ransac-icp"
+    label, method, tta = _labels([args.method], "on" if args.tta else "off")[0]
+    _check_checkpoint(args.checkpoint)
+    _check_checkpoint(getattr(args, "fcgf_checkpoint", None), "--fcgf-checkpoint")
+    args.no_voxelize = False
+    options, _ = _method_options(method, tta, args)
+    if not is_classical(method):
+        _set_threads(args.threads)
+    return label, method, tta, _build(_Setting(label, method, tta, options, {}), args.preset)
+
+
 def _cmd_register(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     from .io import read_points
     from .types import RegistrationPair
@@ -789,21 +809,7 @@ def _cmd_register(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
         source, target = read_points(args.source), read_points(args.target)
     except (OSError, ValueError) as exc:
         raise CLIError(str(exc)) from None
-    if args.method is None:
-        from .zoo import available as shipped
-
-        args.method = f"pointdsc-{args.preset}"
-        if args.method not in shipped():
-            print(f"note: no shipped {args.method} model in this version; using fpfh-ransac-icp", file=sys.stderr)
-            args.method = "fpfh-ransac-icp"
-    label, method, tta = _labels([args.method], "on" if args.tta else "off")[0]
-    _check_checkpoint(args.checkpoint)
-    _check_checkpoint(getattr(args, "fcgf_checkpoint", None), "--fcgf-checkpoint")
-    args.no_voxelize = False
-    options, _ = _method_options(method, tta, args)
-    if not is_classical(method):
-        _set_threads(args.threads)
-    fn = _build(_Setting(label, method, tta, options, {}), args.preset)
+    label, method, tta, fn = _one_method(args)
     try:
         result = fn(RegistrationPair(source, target, None, {"name": f"{Path(args.source).name}->"
                                                                     f"{Path(args.target).name}"}))
@@ -940,21 +946,7 @@ def _cmd_multiway(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
         origin = f"{len(files)} files" + (f" from {args.clouds[0]}" if len(args.clouds) == 1 else "")
         if args.preset is None:
             args.preset = "indoor"
-    if args.method is None:
-        from .zoo import available as shipped
-
-        args.method = f"pointdsc-{args.preset}"
-        if args.method not in shipped():
-            print(f"note: no shipped {args.method} model in this version; using fpfh-ransac-icp", file=sys.stderr)
-            args.method = "fpfh-ransac-icp"
-    label, method, tta = _labels([args.method], "on" if args.tta else "off")[0]
-    _check_checkpoint(args.checkpoint)
-    _check_checkpoint(getattr(args, "fcgf_checkpoint", None), "--fcgf-checkpoint")
-    args.no_voxelize = False
-    options, _ = _method_options(method, tta, args)
-    if not is_classical(method):
-        _set_threads(args.threads)
-    fn = _build(_Setting(label, method, tta, options, {}), args.preset)
+    label, method, tta, fn = _one_method(args)
     voxel = args.graph_voxel_size if args.graph_voxel_size is not None else method_voxel_size(args.preset)
     n = len(fragments)
     print(f"multiway: {n} fragments ({origin}); method {label}; edges {args.edges}; pose graph voxel {voxel:g} m")
