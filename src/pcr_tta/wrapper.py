@@ -573,13 +573,12 @@ class TTAWrapper(nn.Module):
         self._check_generator(generator)
         src, tgt = self._inputs(source, target)
         base: RegistrationResult | None = None
+        early: dict[str, float] = {}  # phases timed before the adaptation's diagnostics exist
         if self.early_exit is not None and self.config.steps > 0:
-            tick = time.perf_counter()
-            base = self._register(src, tgt, None)
-            seconds = time.perf_counter() - tick
+            with _timed(early, "register_base"):
+                base = self._register(src, tgt, None)
             if base.inlier_ratio >= self.early_exit:
-                diag = TTADiagnostics(steps=self.config.steps, accepted=False, early_exit=True,
-                                      phases={"register_base": seconds},
+                diag = TTADiagnostics(steps=self.config.steps, accepted=False, early_exit=True, phases=early,
                                       fallback_reason=f"early exit: unadapted inlier ratio {base.inlier_ratio:.3f} "
                                                       f">= {self.early_exit:g}")
                 diag.total_seconds = time.perf_counter() - t0
@@ -588,8 +587,7 @@ class TTAWrapper(nn.Module):
         adaptation = self._adapt(src, tgt, generator)
         diag = adaptation.diagnostics
         phases = diag.phases
-        if base is not None:
-            phases["register_base"] = seconds
+        phases.update(early)
 
         def base_result() -> RegistrationResult:
             nonlocal base
