@@ -499,13 +499,18 @@ def _interval(ci) -> str:
     return f"[{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]"
 
 
+def _verdict(ci) -> str:
+    """A paired interval ``(lo, hi)`` read as ``"helps"`` (above 0), ``"hurts"`` (below) or ``"no measurable effect"``."""
+    lo, hi = ci
+    return "helps" if lo > 0 else "hurts" if hi < 0 else "no measurable effect"
+
+
+_WHY = {"helps": "interval above 0", "hurts": "interval below 0", "no measurable effect": "interval contains 0"}
+
+
 def _reading(d: dict) -> str:
-    lo, hi = d["diff_ci"]
-    if lo > 0:
-        return "helps (interval above 0)"
-    if hi < 0:
-        return "hurts (interval below 0)"
-    return "no measurable effect (interval contains 0)"
+    v = _verdict(d["diff_ci"])
+    return f"{v} ({_WHY[v]})"
 
 
 def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str, list[dict]]]) -> list[str]:
@@ -520,17 +525,14 @@ def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str,
         return []
     verdict: dict[str, list[str]] = {"helps": [], "hurts": [], "no measurable effect": []}
     for c, t in tta.items():
-        verdict[_reading(t).split(" (")[0]].append(c)
+        verdict[_verdict(t["diff_ci"])].append(c)
     lines = ["### What the tables say", "",
              "Generated from the records, like every number on this page. The default is `tta` (Point-TTA as "
              "shipped); a condition counts as \"helps\" or \"hurts\" only when the paired 95 % interval of "
              "TTA − plain excludes 0.", ""]
     lines.append(f"- **TTA against plain**, {len(tta)} synthetic condition(s) (ablations, which re-test `indoor`'s "
-                 f"pairs, apart): helps in {len(verdict['helps'])}"
-                 + (f" ({', '.join(verdict['helps'])})" if verdict["helps"] else "")
-                 + f", hurts in {len(verdict['hurts'])}" + (f" ({', '.join(verdict['hurts'])})" if verdict["hurts"] else "")
-                 + f", no measurable effect in {len(verdict['no measurable effect'])}"
-                 + (f" ({', '.join(verdict['no measurable effect'])})" if verdict["no measurable effect"] else "")
+                 "pairs, apart): "
+                 + ", ".join(f"{k} in {len(v)}" + (f" ({', '.join(v)})" if v else "") for k, v in verdict.items())
                  + ".")
     best = max(tta, key=lambda c: tta[c]["diff"])
     worst = min(tta, key=lambda c: tta[c]["diff"])
@@ -554,8 +556,8 @@ def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str,
         for c, m in variants:
             d = _summary(records[c][m], records[c]["tta"])
             scored.append((d, c, m))
-        better = [(c, m) for d, c, m in scored if d["diff_ci"][0] > 0]
-        worse = [(c, m) for d, c, m in scored if d["diff_ci"][1] < 0]
+        better = [(c, m) for d, c, m in scored if _verdict(d["diff_ci"]) == "helps"]
+        worse = [(c, m) for d, c, m in scored if _verdict(d["diff_ci"]) == "hurts"]
         lines += [f"- **Test-time variants against the default** `tta` on the same pairs: "
                   + (f"{len(better)} beat it beyond noise (" + ", ".join(f"`{m}` in {c}" for c, m in better) + ")"
                      if better else "none beats it beyond noise")
