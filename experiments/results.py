@@ -86,6 +86,16 @@ class Condition:
     #: An ablation re-tests pairs of another condition (the first pairs of ``indoor``) with test-time variants;
     #: it is left out of the TTA-against-plain counts so no pair counts twice.
     ablation: bool = False
+    #: A retrained model (``experiments/train_seeds.py``): its folder of exported weights, relative to the
+    #: repository, and the training seed and stage it is. Such conditions re-test ``indoor``'s pairs too; they are
+    #: rendered in their own section (training seeds and components), not in the headline.
+    weights: str | None = None
+    training_seed: int | None = None
+    stage: str | None = None
+
+    @property
+    def directory(self) -> Path | None:
+        return ROOT / self.weights if self.weights else None
 
     def domain_config(self):
         base = get_domain(self.domain)
@@ -98,6 +108,13 @@ class Condition:
 
 INDOOR, OUTDOOR = "pointdsc-indoor", "pointdsc-outdoor"
 _CLASSICAL = ("fpfh-ransac", "fgr")
+#: Where experiments/train_seeds.py exports the retrained stages (not committed: rerun it to make them).
+SEED_WEIGHTS = "runs/seeds/weights"
+_STAGE_QUESTION = {
+    "primary": "Encoder + head after primary training only (no auxiliary training): the components' baseline.",
+    "joint": "After joint training (L_pri + L_aux), before meta-auxiliary training: the paper's \"joint\" rows.",
+    "meta": "After meta-auxiliary training, as the shipped model (seed 0): does TTA's effect hold across seeds?",
+}
 
 #: The conditions, in the order of the page. Indoor ones carry TTA (the outdoor model ships without trained
 #: auxiliary heads, so it has no TTA rows).
@@ -149,6 +166,11 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                        "validation split by `python experiments/early_exit_threshold.py` (the smallest τ whose "
                        "exiting validation pairs register ≥ 95 % of the time without TTA; 21 of 100 exit). The same "
                        "recall at a lower cost? Exits count in the guard column.", ablation=True),
+    *[Condition(f"indoor-seed{seed}" + ("" if stage == "meta" else f"-{stage}"),
+                f"Training seed {seed}, {stage} stage: the indoor recipe retrained", f"{INDOOR}-s{seed}-{stage}",
+                "indoor-varied", "indoor", ("plain",) if stage == "primary" else ("plain", "tta"),
+                question=_STAGE_QUESTION[stage], ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage=stage)
+      for seed in (1, 2) for stage in ("meta", "joint", "primary")],
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-kitti", "Real scans: KITTI (sequence 00)", OUTDOOR, "real:kitti_seq00", "outdoor",
@@ -175,6 +197,10 @@ class MultiwayCondition:
     knobs: dict[str, Any] = field(default_factory=dict)
     scale: float = 1.0
     real: bool = False
+
+    @property
+    def directory(self) -> Path | None:
+        return None  # the shipped model
 
 
 MULTIWAY: dict[str, MultiwayCondition] = {c.name: c for c in [
@@ -236,7 +262,7 @@ def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], Regis
         raise SystemExit(f"unknown method {spec!r} in condition {condition.name!r}")
     options = dict(options)
     adapt, tasks, lam = options.pop("adapt", None), options.pop("tasks", None), options.pop("lambda", None)
-    wrapper = pretrained(condition.model, **options)
+    wrapper = pretrained(condition.model, directory=condition.directory, **options)
     if kind == "tta" and wrapper.config.steps == 0:
         raise SystemExit(f"{spec!r}: {condition.model} has TTA off")
     if tasks is not None:
@@ -316,7 +342,10 @@ def _score(fn, pair: RegistrationPair, thr) -> dict[str, Any]:
 
 
 def _identity(condition: Condition, pairs: int) -> dict[str, Any]:
-    card = model_card(condition.model)
+    if condition.directory is not None and not (condition.directory / f"{condition.model}.json").is_file():
+        raise SystemExit(f"{condition.name}: no exported weights {condition.model} in {condition.directory}; train "
+                         f"and export them with `python experiments/train_seeds.py --seeds {condition.training_seed}`")
+    card = model_card(condition.model, condition.directory)
     return {"condition": condition.name, "model": condition.model, "sha256": card["sha256"],
             "test_time": (card.get("test_time") or {}).get("settings", {}), "domain": condition.domain,
             "knobs": condition.knobs, "scale": condition.scale, "thresholds": condition.thresholds,
@@ -573,6 +602,88 @@ def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str,
     return lines + [""]
 
 
+def _by_index(records: list[dict]) -> dict[int, bool]:
+    return {r["index"]: bool(r["success"]) for r in records}
+
+
+def seeds_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
+    """Training seeds and components: the shipped model (seed 0, from ``indoor``) and the retrained seeds' stages,
+    all on the pairs every one of them finished. Differences are paired over pairs; across seeds they are the
+    per-pair mean over seeds (each pair scored once per seed), so the interval still resamples pairs."""
+    retrained = [c for c in CONDITIONS.values() if c.training_seed is not None and c.name in records]
+    if not retrained or "indoor" not in records:
+        return []
+    # outcome[(seed, stage, method)] = {pair index: success}
+    outcome: dict[tuple[int, str, str], dict[int, bool]] = {
+        (0, "meta", m): _by_index(records["indoor"][m]) for m in ("plain", "tta") if m in records["indoor"]}
+    conds = {(0, "meta"): "indoor"}
+    for c in retrained:
+        conds[(c.training_seed, c.stage)] = c.name
+        for m in c.methods:
+            outcome[(c.training_seed, c.stage, m)] = _by_index(records[c.name][m])
+    common = sorted(set.intersection(*(set(v) for v in outcome.values())))
+    if not common:
+        return []
+
+    def vec(seed: int, stage: str, method: str) -> np.ndarray:
+        return np.array([outcome[(seed, stage, method)][i] for i in common], dtype=float)
+
+    seeds = sorted({k[0] for k in outcome})
+    lines = ["## Training seeds and components", "",
+             "The shipped indoor recipe trained again with other training seeds (`python experiments/train_seeds.py "
+             "--seeds 1 2`: weight initialisation, augmentation and the trainers' draws change; the training data "
+             "does not), every stage exported and tested on the same pairs as `indoor` "
+             "(`python experiments/results.py run indoor-seed1 indoor-seed1-joint indoor-seed1-primary ...`). "
+             f"Seed 0 is the shipped model; its intermediate stages were not kept. {len(common)} pairs: those every "
+             "row below finished. Stages: *primary* = encoder + head only (no auxiliary training), *joint* = after "
+             "L_pri + L_aux, *meta* = after meta-auxiliary training.", "",
+             "| training seed | stage | plain RR % [95 %] | TTA RR % | TTA − plain [paired 95 %] | gained / lost | "
+             "condition |", "|---|---|---|---|---|---|---|"]
+    for (seed, stage), name in sorted(conds.items(), key=lambda kv: (kv[0][0], ("primary", "joint", "meta").index(kv[0][1]))):
+        p = vec(seed, stage, "plain")
+        lo, hi = bootstrap_interval(p)
+        cells = ["—", "—", "—"]
+        if (seed, stage, "tta") in outcome:
+            t = vec(seed, stage, "tta")
+            cells = [_pct(t.mean()), f"{100 * (t.mean() - p.mean()):+.1f} {_interval(bootstrap_interval(t, p, seed=1))}",
+                     f"{int(((t == 1) & (p == 0)).sum())} / {int(((t == 0) & (p == 1)).sum())}"]
+        lines.append(f"| {seed}{' (shipped)' if seed == 0 else ''} | {stage} | {_pct(p.mean())} [{_pct(lo)}, {_pct(hi)}] | "
+                     + " | ".join(cells) + f" | [{name}](#{name}) |")
+    meta = [s for s in seeds if (s, "meta", "tta") in outcome]
+    if len(meta) > 1:
+        plain = [vec(s, "meta", "plain") for s in meta]
+        tta = [vec(s, "meta", "tta") for s in meta]
+        diffs = [100 * (t.mean() - p.mean()) for t, p in zip(tta, plain)]
+        pm, tm = np.mean(plain, axis=0), np.mean(tta, axis=0)
+        lines += ["", f"- **Across {len(meta)} training seeds** ({', '.join(map(str, meta))}; the meta-trained "
+                  f"models): plain RR {100 * pm.mean():.1f} % on average (seeds {', '.join(_pct(p.mean()) for p in plain)}), "
+                  f"TTA − plain per seed {', '.join(f'{d:+.1f}' for d in diffs)} points; averaged over the seeds "
+                  f"{100 * (tm.mean() - pm.mean()):+.1f} {_interval(bootstrap_interval(tm, pm, seed=1))} "
+                  f"({_verdict(bootstrap_interval(tm, pm, seed=1))}). The spread of plain RR between seeds, "
+                  f"{max(p.mean() for p in plain) * 100 - min(p.mean() for p in plain) * 100:.1f} points, is the "
+                  "training randomness that one seed's interval does not cover."]
+    full = [s for s in seeds if all((s, st, "plain") in outcome for st in ("primary", "joint", "meta"))]
+    if full:
+        rows = [("primary (no auxiliary training)", "primary", "plain"), ("joint, no TTA", "joint", "plain"),
+                ("joint + TTA", "joint", "tta"), ("meta-auxiliary, no TTA", "meta", "plain"),
+                ("meta-auxiliary + TTA", "meta", "tta")]
+        base = np.mean([vec(s, "primary", "plain") for s in full], axis=0)
+        lines += ["", f"**Components** (the paper's ablation), averaged over training seed(s) {', '.join(map(str, full))} "
+                  "(those with every stage), per pair, then over pairs:", "",
+                  "| component | RR % | − primary [paired 95 %] | reading |", "|---|---|---|---|"]
+        for label, stage, method in rows:
+            if not all((s, stage, method) in outcome for s in full):
+                continue
+            v = np.mean([vec(s, stage, method) for s in full], axis=0)
+            if stage == "primary":
+                lines.append(f"| {label} | {_pct(v.mean())} | — | — |")
+                continue
+            ci = bootstrap_interval(v, base, seed=1)
+            lines.append(f"| {label} | {_pct(v.mean())} | {100 * (v.mean() - base.mean()):+.1f} {_interval(ci)} | "
+                         f"{_verdict(ci)} |")
+    return lines + [""]
+
+
 def _common(state: dict) -> tuple[list[str], dict[str, list[dict]]]:
     """The methods' records restricted to the pairs every method finished (a run may stop between methods)."""
     methods = state["methods"]
@@ -639,6 +750,59 @@ def _plot_bars(rows: list[tuple[str, dict[str, dict]]], path: Path) -> None:
     plt.close(fig)
 
 
+def _condition_section(name: str, cond: Condition, state: dict, methods: list[str], summ: dict[str, dict],
+                       recs: dict[str, list[dict]]) -> list[str]:
+    """One condition's section: its command, per-method table, per-pair table (real) or curves (synthetic)."""
+    runs = state.get("runs", [])
+    first, last = (runs[0], runs[-1]) if runs else ({}, {})
+    sec = [f"## {name}", "", f"**{cond.title}.** {cond.question}", "",
+           f"Model `{cond.model}` (sha256 `{state['sha256'][:12]}`, test-time settings {state['test_time']}); "
+           f"pairs: " + (f"the real pairs of `../shared/data/pairs/{cond.domain.split(':', 1)[1]}`"
+                         if cond.real else
+                         f"`{cond.domain}`" + (f" shifted by {cond.knobs}" if cond.knobs else "")
+                         + f", seed {TEST_SEED}") + (f"; clouds scaled by {cond.scale:g} for the model"
+                                                    if cond.scale != 1 else "") + ".", "",
+           f"`{last.get('command', '?')}` at commit `{last.get('commit', '?')}` on {last.get('date', '?')} "
+           f"({last.get('machine', '?')}, torch {last.get('torch', '?')}, {last.get('threads', '?')} thread(s))"
+           + (f"; first run `{first.get('command')}` at `{first.get('commit')}`" if len(runs) > 1 else "")
+           + f"; {state.get('seconds', 0):.0f} s in all.", "",
+           "| method | pairs | RR % | 95 % | − plain [paired 95 %] | gained / lost | RE med ° | TE med cm | "
+           "s/pair | guard | errors |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for m in methods:
+        s = summ[m]
+        diff = (f"{100 * s['diff']:+.1f} {_interval(s['diff_ci'])}", f"{s['wins']} / {s['losses']}") \
+            if "diff" in s else ("—", "—")
+        sec.append(f"| {m} | {s['pairs']} | {_pct(s['rr'])} | [{_pct(s['ci'][0])}, {_pct(s['ci'][1])}] | "
+                   f"{diff[0]} | {diff[1]} | {s['re']:.2f} | {100 * s['te']:.1f} | {s['seconds']:.2f} | "
+                   f"{s['fallback'] if m.startswith('tta') else '—'} | {s['errors']} |")
+    if cond.real:
+        sec += ["", "| pair | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+        for i, rec in enumerate(recs[methods[0]]):
+            cells = [f"{'ok' if recs[m][i]['success'] else 'fail'} {recs[m][i]['re']:.2f}° "
+                     f"{100 * recs[m][i]['te']:.1f} cm" for m in methods]
+            sec.append(f"| {rec['pair'].split('/')[-1]} | " + " | ".join(cells) + " |")
+    elif cond.training_seed is None:  # retrained models are compared in the seeds section's table instead
+        FIGURES.mkdir(parents=True, exist_ok=True)
+        _plot_curves(f"{name}: {cond.title}", PRESETS[cond.thresholds], recs, FIGURES / f"{name}.png")
+        sec += ["", f"![recall against threshold, {name}](results/{name}.png)"]
+    if not cond.real and len(recs[methods[0]]) < state["pairs_requested"]:
+        sec += ["", f"Partial: {len(recs[methods[0]])} of {state['pairs_requested']} requested pairs done; "
+                    f"`python experiments/results.py run {name} --pairs {state['pairs_requested']}` resumes."]
+    return sec + [""]
+
+
+def _seed_limit(states: dict[str, dict]) -> str:
+    seeds = sorted({c.training_seed for n, c in CONDITIONS.items() if c.training_seed is not None and n in states})
+    if not seeds:
+        return ("every row depends on **one training run per model** (training seed 0; a second and third seed "
+                "were not trained here, each costs hours of CPU), so the intervals cover the test pairs, not training "
+                "randomness.")
+    return ("every headline row depends on **one training run per model** (training seed 0), so its interval covers "
+            "the test pairs, not training randomness; the indoor recipe was trained again with seed(s) "
+            f"{', '.join(map(str, seeds))} (see [training seeds and components](#training-seeds-and-components)), "
+            "the outdoor recipe was not.")
+
+
 def render() -> str:
     states = {}
     for name in CONDITIONS:
@@ -661,9 +825,7 @@ def render() -> str:
            "training only; no auxiliary heads, so no TTA rows); see [training.md](training.md) and "
            "[pretrained.md](pretrained.md). The investigation that fixed the norm policy and the earlier, toy-model "
            "results are in [results-earlier.md](results-earlier.md).", "",
-           "Limits, stated once: every row depends on **one training run per model** (training seed 0; a second "
-           "and third seed were not trained here, each costs hours of CPU), so the intervals cover the test pairs, "
-           "not training randomness. The task and parameter-group ablations are *test-time* ablations of the model "
+           "Limits, stated once: " + _seed_limit(states) + " The task and parameter-group ablations are *test-time* ablations of the model "
            "trained with all three tasks, not retrainings. Cross-domain conditions rescale the clouds to the "
            "model's scale (see the script's docstring). Seconds are comparable within a table only.", ""]
     # Headline.
@@ -686,9 +848,12 @@ def render() -> str:
             continue
         base = recs["plain"] if "plain" in recs else None
         summ = {m: _summary(recs[m], None if m == "plain" else base) for m in methods}
-        bars.append((name, summ))
         all_summ[name], all_recs[name] = summ, recs
         p = summ["plain"]
+        if cond.training_seed is not None:  # in the seeds section, not the headline
+            sections += _condition_section(name, cond, state, methods, summ, recs)
+            continue
+        bars.append((name, summ))
         t = summ.get("tta")
         r = summ.get("fpfh-ransac")
         tta_rr = _pct(t["rr"]) if t else "—"
@@ -697,42 +862,7 @@ def render() -> str:
         head.append(f"| [{name}](#{name}) | {cond.model} | {p['pairs']} | {_pct(p['rr'])} [{_pct(p['ci'][0])}, "
                     f"{_pct(p['ci'][1])}] | {tta_rr} | {tta_diff} | {_reading(t) if t else 'TTA off'} | "
                     f"{_pct(r['rr']) if r else '—'} | {p['seconds']:.2f} / {tta_s} |")
-        runs = state.get("runs", [])
-        first, last = (runs[0], runs[-1]) if runs else ({}, {})
-        sec = [f"## {name}", "", f"**{cond.title}.** {cond.question}", "",
-               f"Model `{cond.model}` (sha256 `{state['sha256'][:12]}`, test-time settings {state['test_time']}); "
-               f"pairs: " + (f"the real pairs of `../shared/data/pairs/{cond.domain.split(':', 1)[1]}`"
-                             if cond.real else
-                             f"`{cond.domain}`" + (f" shifted by {cond.knobs}" if cond.knobs else "")
-                             + f", seed {TEST_SEED}") + (f"; clouds scaled by {cond.scale:g} for the model"
-                                                        if cond.scale != 1 else "") + ".", "",
-               f"`{last.get('command', '?')}` at commit `{last.get('commit', '?')}` on {last.get('date', '?')} "
-               f"({last.get('machine', '?')}, torch {last.get('torch', '?')}, {last.get('threads', '?')} thread(s))"
-               + (f"; first run `{first.get('command')}` at `{first.get('commit')}`" if len(runs) > 1 else "")
-               + f"; {state.get('seconds', 0):.0f} s in all.", "",
-               "| method | pairs | RR % | 95 % | − plain [paired 95 %] | gained / lost | RE med ° | TE med cm | "
-               "s/pair | guard | errors |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-        for m in methods:
-            s = summ[m]
-            diff = (f"{100 * s['diff']:+.1f} {_interval(s['diff_ci'])}", f"{s['wins']} / {s['losses']}") \
-                if "diff" in s else ("—", "—")
-            sec.append(f"| {m} | {s['pairs']} | {_pct(s['rr'])} | [{_pct(s['ci'][0])}, {_pct(s['ci'][1])}] | "
-                       f"{diff[0]} | {diff[1]} | {s['re']:.2f} | {100 * s['te']:.1f} | {s['seconds']:.2f} | "
-                       f"{s['fallback'] if m.startswith('tta') else '—'} | {s['errors']} |")
-        if cond.real:
-            sec += ["", "| pair | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
-            for i, rec in enumerate(recs[methods[0]]):
-                cells = [f"{'ok' if recs[m][i]['success'] else 'fail'} {recs[m][i]['re']:.2f}° "
-                         f"{100 * recs[m][i]['te']:.1f} cm" for m in methods]
-                sec.append(f"| {rec['pair'].split('/')[-1]} | " + " | ".join(cells) + " |")
-        else:
-            FIGURES.mkdir(parents=True, exist_ok=True)
-            _plot_curves(f"{name}: {cond.title}", PRESETS[cond.thresholds], recs, FIGURES / f"{name}.png")
-            sec += ["", f"![recall against threshold, {name}](results/{name}.png)"]
-        if not cond.real and len(recs[methods[0]]) < state["pairs_requested"]:
-            sec += ["", f"Partial: {len(recs[methods[0]])} of {state['pairs_requested']} requested pairs done; "
-                        f"`python experiments/results.py run {name} --pairs {state['pairs_requested']}` resumes."]
-        sections += sec + [""]
+        sections += _condition_section(name, cond, state, methods, summ, recs)
     short = [f"{n} ({all_summ[n][CONDITIONS[n].methods[0]]['pairs']})" for n in all_summ
              if not CONDITIONS[n].real and all_summ[n][CONDITIONS[n].methods[0]]["pairs"] < 300]
     if short:
@@ -743,6 +873,7 @@ def render() -> str:
         FIGURES.mkdir(parents=True, exist_ok=True)
         _plot_bars([b for b in bars if not CONDITIONS[b[0]].real], FIGURES / "recall.png")
         out += ["![registration recall per condition, 95 % intervals](results/recall.png)", ""]
+    out += seeds_section(all_recs)
     out += sections
     for name, mcond in MULTIWAY.items():
         path = RECORDS / f"{name}.json"
@@ -755,7 +886,9 @@ def render() -> str:
         out += ["## Not run yet", "", "These conditions are defined in `experiments/results.py` but have no records "
                 "on this page's run:", ""]
         for c in missing:
-            out.append(f"- `{c.name}` ({c.title}): `python experiments/results.py run {c.name}`")
+            train = (f"`python experiments/train_seeds.py --seeds {c.training_seed}`, then "
+                     if getattr(c, "training_seed", None) is not None else "")
+            out.append(f"- `{c.name}` ({c.title}): {train}`python experiments/results.py run {c.name}`")
         out.append("")
     return "\n".join(out)
 

@@ -29,12 +29,20 @@ def results(monkeypatch, tmp_path):
 
 
 def test_every_condition_is_well_formed(results):
+    import train_seeds
+
     from pcr_tta.metrics import PRESETS
+    from pcr_tta.recipes import STAGES
     from pcr_tta.zoo import available
 
     for name, c in results.CONDITIONS.items():
         assert c.name == name and c.thresholds in PRESETS and c.methods[0] == "plain"
-        assert c.model in available()
+        if c.directory is None:
+            assert c.model in available()
+        else:  # a retrained stage: the name experiments/train_seeds.py exports it under, in the folder it uses
+            assert c.stage in STAGES and c.training_seed not in (None, 0)
+            assert c.model == train_seeds.model_name(c.training_seed, c.stage)
+            assert c.directory == train_seeds.WEIGHTS
         if not c.real:
             c.domain_config()  # the shift validates its knobs
         for spec in c.methods:
@@ -174,3 +182,27 @@ def test_findings_count_conditions_by_the_paired_interval_and_compare_variants_w
     summ["indoor-steps"] = summ["indoor"]
     assert "2 synthetic condition(s)" in "\n".join(results.findings(summ, recs))
     assert results.findings({"outdoor": {"plain": summ["indoor"]["plain"]}}, {}) == []
+
+
+def test_seeds_section_compares_seeds_and_components_on_the_pairs_all_of_them_finished(results):
+    """Seed 0 is the shipped model (``indoor``); retrained seeds add rows; across seeds and components the
+    outcomes are averaged per pair over seeds, on the pairs every row finished (here pair 4 is missing once)."""
+    recs = {"indoor": {"plain": _records([1, 1, 0, 0, 1]), "tta": _records([1, 1, 1, 0, 1])},
+            "indoor-seed1": {"plain": _records([1, 0, 0, 0, 1]), "tta": _records([1, 0, 0, 0, 1])},
+            "indoor-seed1-joint": {"plain": _records([1, 1, 1, 0, 1]), "tta": _records([1, 1, 1, 1, 1])},
+            "indoor-seed1-primary": {"plain": _records([0, 0, 0, 0])},
+            "indoor-seed2": {"plain": _records([1, 1, 1, 1, 0]), "tta": _records([1, 1, 1, 1, 0])}}
+    text = "\n".join(results.seeds_section(recs))
+    assert "4 pairs: those every row below finished" in text
+    assert "| 0 (shipped) | meta | 50.0 [" in text and "| 75.0 | +25.0 [" in text and "| 1 / 0 | [indoor](#indoor) |" in text
+    assert "| 1 | primary | 0.0 [0.0, 0.0] | — | — | — | [indoor-seed1-primary](#indoor-seed1-primary) |" in text
+    assert "**Across 3 training seeds** (0, 1, 2; " in text
+    assert "(seeds 50.0, 25.0, 100.0), TTA − plain per seed +25.0, +0.0, +0.0 points; averaged over the seeds +8.3 [" in text
+    assert "spread of plain RR between seeds, 75.0 points" in text
+    # components: only seed 1 has every stage
+    assert "averaged over training seed(s) 1 (those with every stage)" in text
+    assert "| primary (no auxiliary training) | 0.0 | — | — |" in text
+    assert "| joint, no TTA | 75.0 | +75.0 [" in text and "| joint + TTA | 100.0 | +100.0 [+100.0, +100.0] | helps |" in text
+    assert "| meta-auxiliary + TTA | 25.0 | +25.0 [" in text
+    # nothing retrained yet: no section
+    assert results.seeds_section({"indoor": recs["indoor"]}) == []

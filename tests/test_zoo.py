@@ -63,6 +63,34 @@ class TestExportAndLoad:
         assert card["bytes"] == (out / "tiny.pt").stat().st_size
         assert len(card["sha256"]) == 64
 
+    def test_a_stage_end_exports_that_stages_weights_and_cost(self, exported, tmp_path):
+        run, _ = exported
+        export_pretrained(run, "tiny-joint", tmp_path, threads=1, stage="joint")
+        trained, _ = load_trained(run / "joint-end.pt")
+        final, _ = load_trained(run / "final.pt")
+        loaded = pretrained("tiny-joint", directory=tmp_path)
+        ref, got = trained.state_dict(), loaded.state_dict()
+        for k, v in ref.items():
+            expected = v.half().to(v.dtype) if v.is_floating_point() else v
+            assert torch.equal(got[k], expected), k
+        # The meta stage moved the weights after the joint stage, so the export is not final.pt in disguise.
+        assert any(not torch.equal(v, final.state_dict()[k]) for k, v in ref.items() if v.is_floating_point())
+        card = model_card("tiny-joint", directory=tmp_path)
+        assert card["stage"] == "joint"
+        assert set(card["training"]["stages"]) == {"primary", "joint"}
+        assert {v["stage"] for v in card["training"]["validation"]} <= {"primary", "joint"}
+        assert model_card("tiny", directory=exported[1])["stage"] == "final"
+
+    def test_an_unknown_or_unfinished_stage_is_refused(self, exported, tmp_path):
+        run, _ = exported
+        with pytest.raises(ValueError, match="stage must be one of"):
+            export_pretrained(run, "x", tmp_path, stage="warmup")
+        (tmp_path / "run").mkdir()
+        for f in ("metrics.csv", "final.pt"):
+            (tmp_path / "run" / f).write_bytes((run / f).read_bytes())
+        with pytest.raises(ValueError, match="no primary-end.pt"):
+            export_pretrained(tmp_path / "run", "x", tmp_path, stage="primary")
+
     def test_overrides_change_the_test_time_settings(self, exported):
         _, out = exported
         assert pretrained("tiny", directory=out, steps=0).config.steps == 0

@@ -170,13 +170,16 @@ def _git_commit() -> str | None:
     return out.stdout.strip() or None if out.returncode == 0 else None
 
 
-def _training_summary(run_dir: Path) -> dict[str, Any]:
-    """Per-stage steps, pairs and measured seconds from ``metrics.csv``; the validation records."""
+def _training_summary(run_dir: Path, stages_kept: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Per-stage steps, pairs and measured seconds from ``metrics.csv``; the validation records (only the stages
+    ``stages_kept``, when given)."""
     import csv
 
     stages: dict[str, dict[str, float]] = {}
     with open(run_dir / "metrics.csv", newline="") as fh:
         for row in csv.DictReader(fh):
+            if stages_kept is not None and row["stage"] not in stages_kept:
+                continue
             s = stages.setdefault(row["stage"], {"steps": 0, "pairs": 0, "seconds": 0.0})
             s["steps"] += 1
             s["pairs"] += int(float(row["pairs"]))
@@ -186,12 +189,12 @@ def _training_summary(run_dir: Path) -> dict[str, Any]:
     val = []
     if (run_dir / "validation.csv").exists():
         with open(run_dir / "validation.csv", newline="") as fh:
-            val = [dict(r) for r in csv.DictReader(fh)]
+            val = [dict(r) for r in csv.DictReader(fh) if stages_kept is None or r["stage"] in stages_kept]
     return {"stages": stages, "validation": val}
 
 
 def export_pretrained(run_dir: str | os.PathLike, name: str, out_dir: str | os.PathLike | None = None, *,
-                      threads: int | None = None) -> Path:
+                      threads: int | None = None, stage: str | None = None) -> Path:
     """Write ``<name>.pt`` (float16) and ``<name>.json`` (model card) from a finished training run folder.
 
     Args:
@@ -199,15 +202,30 @@ def export_pretrained(run_dir: str | os.PathLike, name: str, out_dir: str | os.P
         name: the model's name.
         out_dir: destination (default: the package's weights folder).
         threads: torch threads the run used (recorded on the card, so its CPU hours can be read).
+        stage: export the weights at the end of this stage (``"primary"`` or ``"joint"``: the run's
+            ``<stage>-end.pt``, e.g. for component ablations) instead of the finished run's ``final.pt``; the
+            card then counts the training cost of the stages up to it only and records ``"stage"``.
 
     Returns:
         The path of the weight file.
     """
-    from .training import FINAL, load_trained
+    from .recipes import STAGES
+    from .training import FINAL, STAGE_END, load_trained
 
     run = Path(run_dir)
-    wrapper, recipe = load_trained(run / FINAL)
-    extensions = torch.load(run / FINAL, map_location="cpu", weights_only=True).get("extensions", [])
+    kept: tuple[str, ...] | None = None
+    source = run / FINAL
+    if stage is not None:
+        if stage not in STAGES:
+            raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
+        kept = STAGES[: STAGES.index(stage) + 1]
+        source = run / STAGE_END.format(stage=stage)
+        if not source.is_file():
+            raise ValueError(f"{run} has no {source.name}: stage {stage!r} has not finished in this run")
+    wrapper, recipe = load_trained(source)
+    extensions = torch.load(source, map_location="cpu", weights_only=True).get("extensions", [])
+    if kept is not None:
+        extensions = [e for e in extensions if e.get("stage") in kept]
     state = {k: (v.detach().to(torch.float16) if v.is_floating_point() else v.detach())
              for k, v in wrapper.state_dict().items()}
     out = Path(out_dir) if out_dir is not None else weights_dir()
@@ -230,7 +248,8 @@ def export_pretrained(run_dir: str | os.PathLike, name: str, out_dir: str | os.P
         "storage": "float16 (restored to float32 on load)",
         "bytes": weights_path.stat().st_size,
         "sha256": file_sha256(weights_path),
-        "training": {"threads": threads, **_training_summary(run),
+        "stage": stage or "final",
+        "training": {"threads": threads, **_training_summary(run, kept),
                      # Stages given more steps after they ended, optimizer kept or fresh (tools/extend_run.py).
                      "extensions": extensions,
                      "data": f"synthetic domain {recipe.domain.name!r} only ({recipe.domain.train_pairs} pairs, seed "
