@@ -607,9 +607,11 @@ def _by_index(records: list[dict]) -> dict[int, bool]:
 
 
 def seeds_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
-    """Training seeds and components: the shipped model (seed 0, from ``indoor``) and the retrained seeds' stages,
-    all on the pairs every one of them finished. Differences are paired over pairs; across seeds they are the
-    per-pair mean over seeds (each pair scored once per seed), so the interval still resamples pairs."""
+    """Training seeds and components: the shipped model (seed 0, from ``indoor``) and the retrained seeds' stages.
+
+    Each row of the table compares TTA with plain on the pairs that row's condition finished. The across-seeds
+    line and the components table use the pairs all their rows finished; there, outcomes are first averaged per
+    pair over seeds (each pair is scored once per seed), so the paired interval still resamples pairs."""
     retrained = [c for c in CONDITIONS.values() if c.training_seed is not None and c.name in records]
     if not retrained or "indoor" not in records:
         return []
@@ -621,12 +623,11 @@ def seeds_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
         conds[(c.training_seed, c.stage)] = c.name
         for m in c.methods:
             outcome[(c.training_seed, c.stage, m)] = _by_index(records[c.name][m])
-    common = sorted(set.intersection(*(set(v) for v in outcome.values())))
-    if not common:
-        return []
+    def on(keys: list[tuple[int, str, str]]) -> list[int]:
+        return sorted(set.intersection(*(set(outcome[k]) for k in keys)))
 
-    def vec(seed: int, stage: str, method: str) -> np.ndarray:
-        return np.array([outcome[(seed, stage, method)][i] for i in common], dtype=float)
+    def vec(seed: int, stage: str, method: str, pairs: list[int]) -> np.ndarray:
+        return np.array([outcome[(seed, stage, method)][i] for i in pairs], dtype=float)
 
     seeds = sorted({k[0] for k in outcome})
     lines = ["## Training seeds and components", "",
@@ -634,47 +635,51 @@ def seeds_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
              "--seeds 1 2`: weight initialisation, augmentation and the trainers' draws change; the training data "
              "does not), every stage exported and tested on the same pairs as `indoor` "
              "(`python experiments/results.py run indoor-seed1 indoor-seed1-joint indoor-seed1-primary ...`). "
-             f"Seed 0 is the shipped model; its intermediate stages were not kept. {len(common)} pairs: those every "
-             "row below finished. Stages: *primary* = encoder + head only (no auxiliary training), *joint* = after "
+             "Seed 0 is the shipped model; its intermediate stages were not kept. Stages: *primary* = encoder + head only (no auxiliary training), *joint* = after "
              "L_pri + L_aux, *meta* = after meta-auxiliary training.", "",
-             "| training seed | stage | plain RR % [95 %] | TTA RR % | TTA − plain [paired 95 %] | gained / lost | "
-             "condition |", "|---|---|---|---|---|---|---|"]
+             "| training seed | stage | pairs | plain RR % [95 %] | TTA RR % | TTA − plain [paired 95 %] | "
+             "gained / lost | condition |", "|---|---|---|---|---|---|---|---|"]
     for (seed, stage), name in sorted(conds.items(), key=lambda kv: (kv[0][0], ("primary", "joint", "meta").index(kv[0][1]))):
-        p = vec(seed, stage, "plain")
+        has_tta = (seed, stage, "tta") in outcome
+        pairs = on([(seed, stage, "plain")] + ([(seed, stage, "tta")] if has_tta else []))
+        if not pairs:
+            continue
+        p = vec(seed, stage, "plain", pairs)
         lo, hi = bootstrap_interval(p)
         cells = ["—", "—", "—"]
-        if (seed, stage, "tta") in outcome:
-            t = vec(seed, stage, "tta")
+        if has_tta:
+            t = vec(seed, stage, "tta", pairs)
             cells = [_pct(t.mean()), f"{100 * (t.mean() - p.mean()):+.1f} {_interval(bootstrap_interval(t, p, seed=1))}",
                      f"{int(((t == 1) & (p == 0)).sum())} / {int(((t == 0) & (p == 1)).sum())}"]
-        lines.append(f"| {seed}{' (shipped)' if seed == 0 else ''} | {stage} | {_pct(p.mean())} [{_pct(lo)}, {_pct(hi)}] | "
+        lines.append(f"| {seed}{' (shipped)' if seed == 0 else ''} | {stage} | {len(pairs)} | "
+                     f"{_pct(p.mean())} [{_pct(lo)}, {_pct(hi)}] | "
                      + " | ".join(cells) + f" | [{name}](#{name}) |")
     meta = [s for s in seeds if (s, "meta", "tta") in outcome]
-    if len(meta) > 1:
-        plain = [vec(s, "meta", "plain") for s in meta]
-        tta = [vec(s, "meta", "tta") for s in meta]
+    common = on([(s, "meta", m) for s in meta for m in ("plain", "tta")]) if meta else []
+    if len(meta) > 1 and common:
+        plain = [vec(s, "meta", "plain", common) for s in meta]
+        tta = [vec(s, "meta", "tta", common) for s in meta]
         diffs = [100 * (t.mean() - p.mean()) for t, p in zip(tta, plain)]
         pm, tm = np.mean(plain, axis=0), np.mean(tta, axis=0)
         lines += ["", f"- **Across {len(meta)} training seeds** ({', '.join(map(str, meta))}; the meta-trained "
-                  f"models): plain RR {100 * pm.mean():.1f} % on average (seeds {', '.join(_pct(p.mean()) for p in plain)}), "
+                  f"models, the {len(common)} pairs all of them finished): plain RR {100 * pm.mean():.1f} % on average (seeds {', '.join(_pct(p.mean()) for p in plain)}), "
                   f"TTA − plain per seed {', '.join(f'{d:+.1f}' for d in diffs)} points; averaged over the seeds "
                   f"{100 * (tm.mean() - pm.mean()):+.1f} {_interval(bootstrap_interval(tm, pm, seed=1))} "
                   f"({_verdict(bootstrap_interval(tm, pm, seed=1))}). The spread of plain RR between seeds, "
                   f"{max(p.mean() for p in plain) * 100 - min(p.mean() for p in plain) * 100:.1f} points, is the "
                   "training randomness that one seed's interval does not cover."]
-    full = [s for s in seeds if all((s, st, "plain") in outcome for st in ("primary", "joint", "meta"))]
-    if full:
-        rows = [("primary (no auxiliary training)", "primary", "plain"), ("joint, no TTA", "joint", "plain"),
-                ("joint + TTA", "joint", "tta"), ("meta-auxiliary, no TTA", "meta", "plain"),
-                ("meta-auxiliary + TTA", "meta", "tta")]
-        base = np.mean([vec(s, "primary", "plain") for s in full], axis=0)
+    rows = [("primary (no auxiliary training)", "primary", "plain"), ("joint, no TTA", "joint", "plain"),
+            ("joint + TTA", "joint", "tta"), ("meta-auxiliary, no TTA", "meta", "plain"),
+            ("meta-auxiliary + TTA", "meta", "tta")]
+    full = [s for s in seeds if all((s, st, m) in outcome for _, st, m in rows)]
+    common = on([(s, st, m) for s in full for _, st, m in rows]) if full else []
+    if full and common:
+        base = np.mean([vec(s, "primary", "plain", common) for s in full], axis=0)
         lines += ["", f"**Components** (the paper's ablation), averaged over training seed(s) {', '.join(map(str, full))} "
-                  "(those with every stage), per pair, then over pairs:", "",
+                  f"(those with every stage), per pair, then over the {len(common)} pairs all of them finished:", "",
                   "| component | RR % | − primary [paired 95 %] | reading |", "|---|---|---|---|"]
         for label, stage, method in rows:
-            if not all((s, stage, method) in outcome for s in full):
-                continue
-            v = np.mean([vec(s, stage, method) for s in full], axis=0)
+            v = np.mean([vec(s, stage, method, common) for s in full], axis=0)
             if stage == "primary":
                 lines.append(f"| {label} | {_pct(v.mean())} | — | — |")
                 continue

@@ -193,14 +193,15 @@ def test_seeds_section_compares_seeds_and_components_on_the_pairs_all_of_them_fi
             "indoor-seed1-primary": {"plain": _records([0, 0, 0, 0])},
             "indoor-seed2": {"plain": _records([1, 1, 1, 1, 0]), "tta": _records([1, 1, 1, 1, 0])}}
     text = "\n".join(results.seeds_section(recs))
-    assert "4 pairs: those every row below finished" in text
-    assert "| 0 (shipped) | meta | 50.0 [" in text and "| 75.0 | +25.0 [" in text and "| 1 / 0 | [indoor](#indoor) |" in text
-    assert "| 1 | primary | 0.0 [0.0, 0.0] | — | — | — | [indoor-seed1-primary](#indoor-seed1-primary) |" in text
-    assert "**Across 3 training seeds** (0, 1, 2; " in text
-    assert "(seeds 50.0, 25.0, 100.0), TTA − plain per seed +25.0, +0.0, +0.0 points; averaged over the seeds +8.3 [" in text
-    assert "spread of plain RR between seeds, 75.0 points" in text
-    # components: only seed 1 has every stage
-    assert "averaged over training seed(s) 1 (those with every stage)" in text
+    # each row on its own pairs
+    assert "| 0 (shipped) | meta | 5 | 60.0 [" in text and "| 80.0 | +20.0 [" in text and "| 1 / 0 | [indoor](#indoor) |" in text
+    assert "| 1 | primary | 4 | 0.0 [0.0, 0.0] | — | — | — | [indoor-seed1-primary](#indoor-seed1-primary) |" in text
+    # across seeds: the 5 pairs all meta rows finished
+    assert "**Across 3 training seeds** (0, 1, 2; the meta-trained models, the 5 pairs all of them finished)" in text
+    assert "(seeds 60.0, 40.0, 80.0), TTA − plain per seed +20.0, +0.0, +0.0 points; averaged over the seeds +6.7 [" in text
+    assert "spread of plain RR between seeds, 40.0 points" in text
+    # components: only seed 1 has every stage; 4 pairs (the primary row lacks pair 4)
+    assert "averaged over training seed(s) 1 (those with every stage), per pair, then over the 4 pairs" in text
     assert "| primary (no auxiliary training) | 0.0 | — | — |" in text
     assert "| joint, no TTA | 75.0 | +75.0 [" in text and "| joint + TTA | 100.0 | +100.0 [+100.0, +100.0] | helps |" in text
     assert "| meta-auxiliary + TTA | 25.0 | +25.0 [" in text
