@@ -48,7 +48,7 @@ def main() -> None:
     print("| τ | pairs exiting % | plain RR % among exiting | plain RR % among adapted |")
     print("|---|---|---|---|")
     chosen = None
-    # Candidates: the validation ratios' own quantiles (the ratios are small, ~0.03-0.06 for PointDSC's 5000
+    # Candidates: the validation ratios' own quantiles (the ratios are small, ~0.03-0.06 for the shipped PointDSC's 2000
     # correspondences, so a fixed grid would miss them), rounded to 3 decimals.
     for tau in sorted({round(float(q), 3) for q in np.quantile(ratio_a, np.arange(0.30, 1.0, 0.05))}):
         gate = ratio_a >= tau

@@ -111,6 +111,26 @@ class TestExportAndLoad:
         with pytest.raises(ValueError, match="early_exit"):
             pretrained("tiny", directory=out, early_exit=2.0)
 
+    def test_max_correspondences_is_a_validated_model_setting(self, exported):
+        _, out = exported
+        default = pretrained("tiny", directory=out)
+        assert default.model.max_correspondences == default.recipe.model.max_correspondences
+        assert pretrained("tiny", directory=out, max_correspondences=50).model.max_correspondences == 50
+        assert pretrained("tiny", directory=out, max_correspondences=None).model.max_correspondences is None
+        for bad in (2, 1.5, True, "100"):
+            with pytest.raises(ValueError, match="max_correspondences must be an integer >= 3"):
+                pretrained("tiny", directory=out, max_correspondences=bad)
+
+    def test_a_refused_setting_changes_nothing(self, exported):
+        _, out = exported
+        wrapper = pretrained("tiny", directory=out)
+        from pcr_tta.zoo import with_settings
+
+        with pytest.raises(ValueError):
+            with_settings(wrapper, {"max_correspondences": 50, "lr": -1.0}, "test")
+        assert wrapper.model.max_correspondences == wrapper.recipe.model.max_correspondences
+        assert wrapper.config.lr == wrapper.recipe.tta.lr
+
     def test_the_cards_test_time_settings_replace_the_recipes_and_the_caller_has_the_last_word(
             self, exported, tmp_path):
         import shutil

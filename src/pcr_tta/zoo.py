@@ -87,8 +87,9 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
         device: where the wrapper lives.
         directory: read the files from here instead of the package (for exported, not yet shipped models).
         **overrides: test-time settings to change on the returned wrapper: :class:`~pcr_tta.InnerLoopConfig`
-            fields (e.g. ``steps=0`` for plain inference, ``lr=1e-4``) and ``norm`` / ``accept`` /
-            ``divergence_ratio`` (see :class:`~pcr_tta.TTAWrapper`). The defaults are the card's ``test_time``
+            fields (e.g. ``steps=0`` for plain inference, ``lr=1e-4``), ``norm`` / ``accept`` /
+            ``divergence_ratio`` / ``early_exit`` (see :class:`~pcr_tta.TTAWrapper`) and the model's
+            ``max_correspondences`` (the cap on matches kept, best feature distance first). The defaults are the card's ``test_time``
             settings where it has them (chosen on the validation split after training), else the recipe's.
 
     Returns:
@@ -129,19 +130,29 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
 
 #: Wrapper attributes (not :class:`~pcr_tta.InnerLoopConfig` fields) that :func:`with_settings` may change.
 WRAPPER_SETTINGS = ("norm", "accept", "divergence_ratio", "early_exit")
+#: Attributes of the wrapped registration model that :func:`with_settings` may change: the cap on correspondences
+#: kept by matching (best feature distance first), an inference-time trade-off of time against recall.
+MODEL_SETTINGS = ("max_correspondences",)
+
+
+def _check_max_correspondences(wrapper, value: Any) -> None:
+    if not hasattr(wrapper.model, "max_correspondences"):
+        raise ValueError(f"{type(wrapper.model).__name__} has no max_correspondences setting")
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 3):
+        raise ValueError(f"max_correspondences must be an integer >= 3 or None, got {value!r}")
 
 
 def with_settings(wrapper, overrides: dict[str, Any], what: str):
     """Replace test-time settings of ``wrapper`` (validated): :class:`~pcr_tta.InnerLoopConfig` fields (``steps``,
-    ``lr``, ``optimizer``, ``grad_clip``, ...) and the wrapper's ``norm`` / ``accept`` / ``divergence_ratio`` /
-    ``early_exit``.
+    ``lr``, ``optimizer``, ``grad_clip``, ...), the wrapper's ``norm`` / ``accept`` / ``divergence_ratio`` /
+    ``early_exit`` and the model's ``max_correspondences``.
     ``ValueError`` naming ``what`` for a setting that does not exist or an invalid value."""
     if overrides:
         config_keys = {f.name for f in dataclasses.fields(wrapper.config)}
-        unknown = sorted(set(overrides) - config_keys - set(WRAPPER_SETTINGS))
+        known = config_keys | set(WRAPPER_SETTINGS) | set(MODEL_SETTINGS)
+        unknown = sorted(set(overrides) - known)
         if unknown:
-            raise ValueError(f"unknown test-time setting(s) {unknown} for {what}; valid: "
-                             f"{sorted(config_keys | set(WRAPPER_SETTINGS))}")
+            raise ValueError(f"unknown test-time setting(s) {unknown} for {what}; valid: {sorted(known)}")
         from .wrapper import _check_accept_rule, _check_divergence_ratio, _check_early_exit, _check_norm_policy
 
         checks = {"norm": _check_norm_policy, "accept": _check_accept_rule,
@@ -152,12 +163,19 @@ def with_settings(wrapper, overrides: dict[str, Any], what: str):
                     checks[key](overrides[key])
                 except ValueError as exc:
                     raise ValueError(f"{what}: {exc}") from None
+        if "max_correspondences" in overrides:
+            try:
+                _check_max_correspondences(wrapper, overrides["max_correspondences"])
+            except ValueError as exc:
+                raise ValueError(f"{what}: {exc}") from None
         config = {k: v for k, v in overrides.items() if k in config_keys}
         if config:
             wrapper.config = dataclasses.replace(wrapper.config, **config)
         for key in WRAPPER_SETTINGS:
             if key in overrides:
                 setattr(wrapper, key, overrides[key])
+        if "max_correspondences" in overrides:
+            wrapper.model.max_correspondences = overrides["max_correspondences"]
     return wrapper
 
 
