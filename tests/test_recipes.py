@@ -112,3 +112,15 @@ def test_bad_head_settings_name_the_head():
     recipe = smoke.replace(model={**smoke.to_dict()["model"], "head": {"num_leyers": 2}})
     with pytest.raises(ValueError, match="pointdsc head"):
         build_wrapper(recipe)
+
+
+def test_builtin_inits_name_shipped_models_with_the_same_model_section():
+    """A built-in recipe that starts from a shipped model can load it: same model section, weights present."""
+    from pcr_tta.zoo import available, model_card
+
+    inits = {name: r.init for name, r in RECIPES.items() if r.init}
+    assert inits, "pointdsc-outdoor-aux starts from pointdsc-outdoor"
+    for name, init in inits.items():
+        assert init in available(), (name, init)
+        assert TrainingRecipe.from_dict(model_card(init)["recipe"]).model == RECIPES[name].model, name
+        assert RECIPES[name].primary.steps == 0  # the shipped model's primary training is not redone

@@ -185,6 +185,31 @@ class TestRun:
         with pytest.raises(ValueError, match=match):
             run_recipe(SMOKE, tmp_path, progress=False, **kwargs)
 
+    def test_init_starts_from_trained_weights_instead_of_the_seeded_initialisation(self, full_run, tmp_path):
+        trained, _ = load_trained(full_run.out_dir / "final.pt")
+        nothing = {"steps": 0, "val_every": 0}
+        recipe = SMOKE.replace(init=str(full_run.out_dir / "final.pt"), primary=nothing, joint=nothing, meta=nothing)
+        assert recipe.to_dict()["init"] == recipe.init and "init" not in SMOKE.to_dict()
+        result = run_recipe(recipe, tmp_path / "a", progress=False)
+        assert result.finished
+        loaded, saved = load_trained(tmp_path / "a" / "final.pt")
+        assert saved.init == recipe.init
+        for k, v in trained.state_dict().items():
+            assert torch.equal(loaded.state_dict()[k], v), k
+        # Training on from there moves the weights away from them (the init is a start, not a freeze).
+        moved = run_recipe(recipe.replace(joint={"steps": 1, "val_every": 0}), tmp_path / "b", progress=False)
+        assert any(not torch.equal(moved.wrapper.state_dict()[k].cpu(), v) for k, v in trained.state_dict().items()
+                   if v.is_floating_point())
+
+    def test_init_with_another_model_or_nothing_there_is_refused(self, full_run, tmp_path):
+        other = SMOKE.replace(init=str(full_run.out_dir / "final.pt"), model={**SMOKE.model.__dict__, "feature_dim": 16})
+        with pytest.raises(ValueError, match="another model section.*feature_dim"):
+            run_recipe(other, tmp_path / "a", progress=False)
+        with pytest.raises(ValueError, match="neither a shipped model"):
+            run_recipe(SMOKE.replace(init="no-such-model"), tmp_path / "b", progress=False)
+        with pytest.raises(TypeError, match="init must be"):
+            SMOKE.replace(init=3)
+
     @pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA present")
     def test_cuda_request_without_cuda_is_a_clear_error(self, tmp_path):
         with pytest.raises(ValueError, match="CUDA is not available"):

@@ -324,6 +324,10 @@ class TrainingRecipe:
         tta: :class:`TTASpec`.
         seed: seeds the weight initialisation, the per-step augmentation and the trainers' per-item draws.
         description: free text.
+        init: start from trained weights instead of the seeded initialisation: a shipped model's name
+            (:func:`pcr_tta.pretrained`) or the path of a :func:`~pcr_tta.training.run_recipe` weight file
+            (``final.pt``, ``<stage>-end.pt``). Its ``model`` section must equal this recipe's. ``""``: none. E.g. a
+            recipe with ``primary.steps = 0`` that adds joint and meta-auxiliary training to a shipped model.
 
     Sections may be given as dicts (as in JSON); they are validated on construction and a bad value raises
     ``TypeError`` / ``ValueError`` naming the section and setting.
@@ -338,6 +342,7 @@ class TrainingRecipe:
     tta: TTASpec = field(default_factory=TTASpec)
     seed: int = 0
     description: str = ""
+    init: str = ""
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -354,6 +359,8 @@ class TrainingRecipe:
             )
         if not isinstance(self.description, str):
             raise TypeError(f"description must be a string, got {type(self.description).__name__}")
+        if not isinstance(self.init, str):
+            raise TypeError(f"init must be a model name or a weight-file path (a string), got {type(self.init).__name__}")
 
     def stage(self, name: str) -> StageSpec:
         """The :class:`StageSpec` of ``name`` (one of :data:`STAGES`)."""
@@ -367,8 +374,12 @@ class TrainingRecipe:
 
     # -------------------------------------------------------------------------------------- serialisation
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON types only (tuples as lists), with a ``format`` tag."""
-        return {"format": _RECIPE_FORMAT, **_jsonable(asdict(self), "recipe")}
+        """Plain JSON types only (tuples as lists), with a ``format`` tag. ``init`` only when set, so recipes
+        without it keep their JSON and fingerprint."""
+        data = _jsonable(asdict(self), "recipe")
+        if not data["init"]:
+            del data["init"]
+        return {"format": _RECIPE_FORMAT, **data}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> TrainingRecipe:
@@ -485,6 +496,22 @@ def _real(name: str, backbone: str, indoor: bool, description: str) -> TrainingR
     )
 
 
+def _outdoor_aux() -> TrainingRecipe:
+    """Auxiliary heads for the shipped outdoor model: its weights, then joint and meta-auxiliary training only."""
+    base = _real("pointdsc-outdoor-aux", "pointdsc", False,
+                 "pointdsc-outdoor + joint and meta-auxiliary training (trained auxiliary heads, so TTA on)")
+    return base.replace(
+        init="pointdsc-outdoor",
+        primary=dataclasses.replace(base.primary, steps=0, val_every=0, cpu_budget_hours=0.0),
+        # lr 1e-4, a tenth of the indoor joint stage's: the encoder and head are trained already, and the indoor
+        # joint stage at 1e-3 cost validation recall (78 -> 59 %) that only the meta stage won back.
+        # Budgets: outdoor steps cost ~1.6x indoor's (see the primary comment in _real).
+        joint=dataclasses.replace(base.joint, steps=60, lr=1e-4, cpu_budget_hours=0.4, val_every=30),
+        meta=dataclasses.replace(base.meta, steps=24, cpu_budget_hours=0.35, val_every=12),
+        tta=dataclasses.replace(base.tta, steps=5),
+    )
+
+
 def _smoke() -> TrainingRecipe:
     return TrainingRecipe(
         name="smoke",
@@ -514,6 +541,7 @@ RECIPES: dict[str, TrainingRecipe] = {
         _real("pointdsc-indoor", "pointdsc", True, "FCGF + PointDSC on synthetic RGB-D rooms (3DMatch-like, 5 cm)"),
         _real("pointdsc-outdoor", "pointdsc", False,
               "FCGF + PointDSC on synthetic LiDAR streets (KITTI-like, 30 cm)"),
+        _outdoor_aux(),
         _real("dgr-indoor", "dgr", True, "FCGF + DGR head on synthetic RGB-D rooms"),
         _real("dhvr-indoor", "dhvr", True, "FCGF + DHVR head on synthetic RGB-D rooms"),
         _smoke(),

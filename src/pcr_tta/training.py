@@ -28,6 +28,7 @@ from its step; so a run stopped and resumed from its checkpoint ends with the we
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import math
 import shutil
@@ -416,6 +417,26 @@ def _read_checkpoint(path: Path, recipe: TrainingRecipe) -> dict[str, Any]:
     return state
 
 
+def _load_init(wrapper: TTAWrapper, recipe: TrainingRecipe) -> None:
+    """Load the weights ``recipe.init`` names (a shipped model or a run's weight file) into ``wrapper``."""
+    from .zoo import available, pretrained
+
+    if recipe.init in available():
+        source = pretrained(recipe.init)
+        source_recipe = source.recipe
+    elif Path(recipe.init).is_file():
+        source, source_recipe = load_trained(recipe.init)
+    else:
+        raise ValueError(f"recipe {recipe.name!r}: init {recipe.init!r} is neither a shipped model "
+                         f"({available()}) nor a weight file")
+    if source_recipe.model != recipe.model:
+        a, b = dataclasses.asdict(source_recipe.model), dataclasses.asdict(recipe.model)
+        diff = sorted(k for k in a if a[k] != b[k])
+        raise ValueError(f"recipe {recipe.name!r}: init {recipe.init!r} was trained with another model section "
+                         f"(settings differing: {diff})")
+    wrapper.load_state_dict({k: v.to(wrapper.state_dict()[k].device) for k, v in source.state_dict().items()})
+
+
 def run_recipe(
     recipe: TrainingRecipe | str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -467,6 +488,8 @@ def run_recipe(
     recipe.save(out / "recipe.json")
 
     wrapper = build_wrapper(recipe, dev)
+    if state is None and recipe.init:
+        _load_init(wrapper, recipe)  # a resumed run's checkpoint holds its weights already
     data = _Data(recipe, out)
     rows: list[dict[str, Any]] = list(state["rows"]) if state else []
     val: list[dict[str, Any]] = list(state["validation"]) if state else []
