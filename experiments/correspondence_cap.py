@@ -8,9 +8,8 @@ and seeding cost grows with their square, so a smaller cap is faster. The models
 cap (2000). This script registers validation pairs (seed 1: training used seed 0, the test pairs of
 docs/results.md seed 2) without adaptation under each candidate cap, the caps of one pair back to back (so load
 changes hit them alike), and prints recall, the pairs lost and gained against the trained cap, median errors and
-mean seconds per pair. The chosen cap is the smallest that, like every larger candidate, loses no validation pair the trained cap
-registers.
-A cap smaller than the trained one would then be tested on the test pairs (`experiments/results.py`) before
+mean seconds per pair. The chosen cap is the smallest that, like every larger candidate, loses no validation pair
+the trained cap registers. A cap smaller than the trained one would then be tested on the test pairs (`experiments/results.py`) before
 it became a model card's ``test_time`` setting; for `pointdsc-outdoor` none qualified (docs/benchmarks.md).
 """
 

@@ -49,6 +49,7 @@ from pcr_tta.data.synthetic import PairGenerationError, SyntheticPairs, get_doma
 from pcr_tta.evaluation import bootstrap_interval
 from pcr_tta.methods import build_method
 from pcr_tta.metrics import PRESETS, rotation_error, translation_error
+from pcr_tta.recipes import STAGES
 from pcr_tta.types import RegistrationPair, RegistrationResult
 from pcr_tta.zoo import model_card, pretrained
 
@@ -623,6 +624,7 @@ def seeds_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
         conds[(c.training_seed, c.stage)] = c.name
         for m in c.methods:
             outcome[(c.training_seed, c.stage, m)] = _by_index(records[c.name][m])
+
     def on(keys: list[tuple[int, str, str]]) -> list[int]:
         return sorted(set.intersection(*(set(outcome[k]) for k in keys)))
 
@@ -635,11 +637,11 @@ def seeds_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
              "--seeds 1 2`: weight initialisation, augmentation and the trainers' draws change; the training data "
              "does not), every stage exported and tested on the same pairs as `indoor` "
              "(`python experiments/results.py run indoor-seed1 indoor-seed1-joint indoor-seed1-primary ...`). "
-             "Seed 0 is the shipped model; its intermediate stages were not kept. Stages: *primary* = encoder + head only (no auxiliary training), *joint* = after "
-             "L_pri + L_aux, *meta* = after meta-auxiliary training.", "",
+             "Seed 0 is the shipped model; its intermediate stages were not kept. Stages: *primary* = encoder + head "
+             "only (no auxiliary training), *joint* = after L_pri + L_aux, *meta* = after meta-auxiliary training.", "",
              "| training seed | stage | pairs | plain RR % [95 %] | TTA RR % | TTA − plain [paired 95 %] | "
              "gained / lost | condition |", "|---|---|---|---|---|---|---|---|"]
-    for (seed, stage), name in sorted(conds.items(), key=lambda kv: (kv[0][0], ("primary", "joint", "meta").index(kv[0][1]))):
+    for (seed, stage), name in sorted(conds.items(), key=lambda kv: (kv[0][0], STAGES.index(kv[0][1]))):
         has_tta = (seed, stage, "tta") in outcome
         pairs = on([(seed, stage, "plain")] + ([(seed, stage, "tta")] if has_tta else []))
         if not pairs:
@@ -649,7 +651,8 @@ def seeds_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
         cells = ["—", "—", "—"]
         if has_tta:
             t = vec(seed, stage, "tta", pairs)
-            cells = [_pct(t.mean()), f"{100 * (t.mean() - p.mean()):+.1f} {_interval(bootstrap_interval(t, p, seed=1))}",
+            cells = [_pct(t.mean()),
+                     f"{100 * (t.mean() - p.mean()):+.1f} {_interval(bootstrap_interval(t, p, seed=1))}",
                      f"{int(((t == 1) & (p == 0)).sum())} / {int(((t == 0) & (p == 1)).sum())}"]
         lines.append(f"| {seed}{' (shipped)' if seed == 0 else ''} | {stage} | {len(pairs)} | "
                      f"{_pct(p.mean())} [{_pct(lo)}, {_pct(hi)}] | "
@@ -660,14 +663,16 @@ def seeds_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
         plain = [vec(s, "meta", "plain", common) for s in meta]
         tta = [vec(s, "meta", "tta", common) for s in meta]
         diffs = [100 * (t.mean() - p.mean()) for t, p in zip(tta, plain)]
-        pm, tm = np.mean(plain, axis=0), np.mean(tta, axis=0)
+        pm, tm = np.mean(plain, axis=0), np.mean(tta, axis=0)  # per pair, averaged over the seeds
+        ci = bootstrap_interval(tm, pm, seed=1)
+        spread = 100 * (max(p.mean() for p in plain) - min(p.mean() for p in plain))
         lines += ["", f"- **Across {len(meta)} training seeds** ({', '.join(map(str, meta))}; the meta-trained "
-                  f"models, the {len(common)} pairs all of them finished): plain RR {100 * pm.mean():.1f} % on average (seeds {', '.join(_pct(p.mean()) for p in plain)}), "
-                  f"TTA − plain per seed {', '.join(f'{d:+.1f}' for d in diffs)} points; averaged over the seeds "
-                  f"{100 * (tm.mean() - pm.mean()):+.1f} {_interval(bootstrap_interval(tm, pm, seed=1))} "
-                  f"({_verdict(bootstrap_interval(tm, pm, seed=1))}). The spread of plain RR between seeds, "
-                  f"{max(p.mean() for p in plain) * 100 - min(p.mean() for p in plain) * 100:.1f} points, is the "
-                  "training randomness that one seed's interval does not cover."]
+                  f"models, the {len(common)} pairs all of them finished): plain RR {100 * pm.mean():.1f} % on average "
+                  f"(seeds {', '.join(_pct(p.mean()) for p in plain)}), TTA − plain per seed "
+                  f"{', '.join(f'{d:+.1f}' for d in diffs)} points; averaged over the seeds "
+                  f"{100 * (tm.mean() - pm.mean()):+.1f} {_interval(ci)} ({_verdict(ci)}). The spread of plain RR "
+                  f"between seeds, {spread:.1f} points, is the training randomness that one seed's interval does not "
+                  "cover."]
     rows = [("primary (no auxiliary training)", "primary", "plain"), ("joint, no TTA", "joint", "plain"),
             ("joint + TTA", "joint", "tta"), ("meta-auxiliary, no TTA", "meta", "plain"),
             ("meta-auxiliary + TTA", "meta", "tta")]
@@ -675,8 +680,9 @@ def seeds_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
     common = on([(s, st, m) for s in full for _, st, m in rows]) if full else []
     if full and common:
         base = np.mean([vec(s, "primary", "plain", common) for s in full], axis=0)
-        lines += ["", f"**Components** (the paper's ablation), averaged over training seed(s) {', '.join(map(str, full))} "
-                  f"(those with every stage), per pair, then over the {len(common)} pairs all of them finished:", "",
+        lines += ["", f"**Components** (the paper's ablation), averaged over training seed(s) "
+                  f"{', '.join(map(str, full))} (those with every stage), per pair, then over the {len(common)} pairs "
+                  "all of them finished:", "",
                   "| component | RR % | − primary [paired 95 %] | reading |", "|---|---|---|---|"]
         for label, stage, method in rows:
             v = np.mean([vec(s, stage, method, common) for s in full], axis=0)
