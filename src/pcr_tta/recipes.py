@@ -360,7 +360,8 @@ class TrainingRecipe:
         if not isinstance(self.description, str):
             raise TypeError(f"description must be a string, got {type(self.description).__name__}")
         if not isinstance(self.init, str):
-            raise TypeError(f"init must be a model name or a weight-file path (a string), got {type(self.init).__name__}")
+            raise TypeError(f"init must be a model name or a weight-file path (a string), "
+                            f"got {type(self.init).__name__}")
 
     def stage(self, name: str) -> StageSpec:
         """The :class:`StageSpec` of ``name`` (one of :data:`STAGES`)."""

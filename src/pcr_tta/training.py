@@ -434,7 +434,7 @@ def _load_init(wrapper: TTAWrapper, recipe: TrainingRecipe) -> None:
         diff = sorted(k for k in a if a[k] != b[k])
         raise ValueError(f"recipe {recipe.name!r}: init {recipe.init!r} was trained with another model section "
                          f"(settings differing: {diff})")
-    wrapper.load_state_dict({k: v.to(wrapper.state_dict()[k].device) for k, v in source.state_dict().items()})
+    wrapper.load_state_dict(source.state_dict())  # copies into the wrapper's tensors, on its device
 
 
 def run_recipe(

@@ -89,8 +89,9 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
         **overrides: test-time settings to change on the returned wrapper: :class:`~pcr_tta.InnerLoopConfig`
             fields (e.g. ``steps=0`` for plain inference, ``lr=1e-4``), ``norm`` / ``accept`` /
             ``divergence_ratio`` / ``early_exit`` (see :class:`~pcr_tta.TTAWrapper`) and the model's
-            ``max_correspondences`` (the cap on matches kept, best feature distance first). The defaults are the card's ``test_time``
-            settings where it has them (chosen on the validation split after training), else the recipe's.
+            ``max_correspondences`` (the cap on matches kept, best feature distance first). The defaults are the
+            card's ``test_time`` settings where it has them (chosen on the validation split after training), else
+            the recipe's.
 
     Returns:
         The :class:`~pcr_tta.TTAWrapper`; its recipe is ``wrapper.recipe`` and its card ``wrapper.model_card``.
@@ -220,7 +221,7 @@ def export_pretrained(run_dir: str | os.PathLike, name: str, out_dir: str | os.P
         name: the model's name.
         out_dir: destination (default: the package's weights folder).
         threads: torch threads the run used (recorded on the card, so its CPU hours can be read).
-        stage: export the weights at the end of this stage (``"primary"`` or ``"joint"``: the run's
+        stage: export the weights at the end of this stage (``"primary"``, ``"joint"`` or ``"meta"``: the run's
             ``<stage>-end.pt``, e.g. for component ablations) instead of the finished run's ``final.pt``; the
             card then counts the training cost of the stages up to it only and records ``"stage"``.
 
