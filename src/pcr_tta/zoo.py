@@ -157,18 +157,14 @@ def with_settings(wrapper, overrides: dict[str, Any], what: str):
         from .wrapper import _check_accept_rule, _check_divergence_ratio, _check_early_exit, _check_norm_policy
 
         checks = {"norm": _check_norm_policy, "accept": _check_accept_rule,
-                  "divergence_ratio": _check_divergence_ratio, "early_exit": _check_early_exit}
-        for key in WRAPPER_SETTINGS:
+                  "divergence_ratio": _check_divergence_ratio, "early_exit": _check_early_exit,
+                  "max_correspondences": lambda value: _check_max_correspondences(wrapper, value)}
+        for key in (*WRAPPER_SETTINGS, *MODEL_SETTINGS):
             if key in overrides:
                 try:
                     checks[key](overrides[key])
                 except ValueError as exc:
                     raise ValueError(f"{what}: {exc}") from None
-        if "max_correspondences" in overrides:
-            try:
-                _check_max_correspondences(wrapper, overrides["max_correspondences"])
-            except ValueError as exc:
-                raise ValueError(f"{what}: {exc}") from None
         config = {k: v for k, v in overrides.items() if k in config_keys}
         if config:
             wrapper.config = dataclasses.replace(wrapper.config, **config)
