@@ -81,6 +81,21 @@ class TestExportAndLoad:
         assert {v["stage"] for v in card["training"]["validation"]} <= {"primary", "joint"}
         assert model_card("tiny", directory=exported[1])["stage"] == "final"
 
+    def test_a_run_started_from_other_weights_names_them_on_its_card(self, exported, tmp_path):
+        from pcr_tta.recipes import StageSpec
+        from pcr_tta.training import FINAL
+        from pcr_tta.zoo import file_sha256
+
+        run, out = exported
+        assert model_card("tiny", directory=out)["training"]["init"] is None
+        _, smoke = load_trained(run / FINAL)
+        none = StageSpec(steps=0, lr=1e-3, batch_size=1, val_every=0, checkpoint_every=1, cpu_budget_hours=0.0)
+        on = smoke.replace(init=str(run / FINAL), primary=none, joint=smoke.joint, meta=none)
+        run_recipe(on, tmp_path / "on", progress=False)
+        export_pretrained(tmp_path / "on", "tiny-on", tmp_path, threads=1)
+        init = model_card("tiny-on", directory=tmp_path)["training"]["init"]
+        assert init == {"path": str(run / FINAL), "sha256": file_sha256(run / FINAL)}
+
     def test_an_unknown_or_unfinished_stage_is_refused(self, exported, tmp_path):
         run, _ = exported
         with pytest.raises(ValueError, match="stage must be one of"):

@@ -208,6 +208,17 @@ def _training_summary(run_dir: Path, stages_kept: tuple[str, ...] | None = None)
     return {"stages": stages, "validation": val}
 
 
+def _init_summary(recipe) -> dict[str, Any] | None:
+    """What a run that started from ``recipe.init`` started from: the weights' sha256 (read at export) and, for a
+    shipped model, its own training cost, so a card counts every CPU second behind its weights."""
+    if not recipe.init:
+        return None
+    if recipe.init in available():
+        card = model_card(recipe.init)
+        return {"model": recipe.init, "sha256": card["sha256"], "training": card.get("training")}
+    return {"path": str(recipe.init), "sha256": file_sha256(recipe.init) if Path(recipe.init).is_file() else None}
+
+
 def export_pretrained(run_dir: str | os.PathLike, name: str, out_dir: str | os.PathLike | None = None, *,
                       threads: int | None = None, stage: str | None = None) -> Path:
     """Write ``<name>.pt`` (float16) and ``<name>.json`` (model card) from a finished training run folder.
@@ -264,7 +275,7 @@ def export_pretrained(run_dir: str | os.PathLike, name: str, out_dir: str | os.P
         "bytes": weights_path.stat().st_size,
         "sha256": file_sha256(weights_path),
         "stage": stage or "final",
-        "training": {"threads": threads, **_training_summary(run, kept),
+        "training": {"threads": threads, **_training_summary(run, kept), "init": _init_summary(recipe),
                      # Stages given more steps after they ended, optimizer kept or fresh (tools/extend_run.py).
                      "extensions": extensions,
                      "data": f"synthetic domain {recipe.domain.name!r} only ({recipe.domain.train_pairs} pairs, seed "
