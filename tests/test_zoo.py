@@ -200,7 +200,7 @@ def test_the_indoor_model_ships():
 
 
 def test_shipped_models_are_methods():
-    assert {"pointdsc-indoor", "pointdsc-outdoor", "trained"} <= set(available_methods())
+    assert {"pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "trained"} <= set(available_methods())
 
 
 @pytest.mark.skipif(not SHIPPED, reason="no shipped weights in this checkout")
