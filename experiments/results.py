@@ -9,7 +9,8 @@
 ``run`` scores each condition's methods pair by pair (the methods of one pair run back to back, so seconds are
 compared under the same load) and writes per-pair records to ``docs/results/records/<condition>.json`` after
 every few pairs; an interrupted run resumes where it stopped (records of other weights or settings are refused:
-``--fresh`` starts over). ``render`` writes ``docs/results.md`` from the records alone: per condition,
+``--fresh`` starts over, keeping only the FPFH + RANSAC / FGR records of the same pairs, which do not depend on
+the model). ``render`` writes ``docs/results.md`` from the records alone: per condition,
 registration recall (RR) with a 95 % percentile bootstrap interval over pairs (10 000 resamples), the *paired*
 difference of every method to the plain model on the same pairs, median RE / TE over successful pairs, median
 seconds per pair, how often the TTA guard rejected the adapted weights; a headline table; per-condition bars with
@@ -93,6 +94,9 @@ class Condition:
     weights: str | None = None
     training_seed: int | None = None
     stage: str | None = None
+    #: Another condition on the same pairs with another model: the page compares the two models' plain recall
+    #: pair by pair (e.g. what auxiliary training cost the outdoor model without TTA).
+    versus: str | None = None
 
     @property
     def directory(self) -> Path | None:
@@ -108,6 +112,9 @@ class Condition:
 
 
 INDOOR, OUTDOOR = "pointdsc-indoor", "pointdsc-outdoor"
+#: The outdoor model after joint and meta-auxiliary training (recipe ``pointdsc-outdoor-aux``, started from
+#: ``pointdsc-outdoor``): trained auxiliary heads, so TTA on. Its conditions re-test the outdoor conditions' pairs.
+OUTDOOR_AUX = "pointdsc-outdoor-aux"
 _CLASSICAL = ("fpfh-ransac", "fgr")
 #: Where experiments/train_seeds.py exports the retrained stages (not committed: rerun it to make them).
 SEED_WEIGHTS = "runs/seeds/weights"
@@ -117,8 +124,8 @@ _STAGE_QUESTION = {
     "meta": "After meta-auxiliary training, as the shipped model (seed 0): does TTA's effect hold across seeds?",
 }
 
-#: The conditions, in the order of the page. Indoor ones carry TTA (the outdoor model ships without trained
-#: auxiliary heads, so it has no TTA rows).
+#: The conditions, in the order of the page. The indoor model and ``pointdsc-outdoor-aux`` carry TTA;
+#: ``pointdsc-outdoor`` (primary training only, no trained auxiliary heads) has no TTA rows.
 CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("indoor", "In-domain, indoor (RGB-D rooms, 30-90 % overlap)", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta", "plain[norm=frozen]", *_CLASSICAL),
@@ -144,6 +151,17 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("outdoor-to-indoor", "Cross-domain: the outdoor model on RGB-D rooms (scaled x6)", OUTDOOR,
               "indoor-varied", "indoor", ("plain",), scale=6.0,
               question="The outdoor model on scenes and a sensor it never saw."),
+    Condition("outdoor-aux", "In-domain, outdoor, TTA: the outdoor model after auxiliary training", OUTDOOR_AUX,
+              "outdoor-varied", "outdoor", ("plain", "tta"), versus="outdoor",
+              question="`outdoor`'s pairs again, with the model that has trained auxiliary heads: does TTA help "
+                       "outdoors, and did joint + meta-auxiliary training cost plain recall?"),
+    Condition("outdoor-aux-to-indoor", "Cross-domain, TTA: the auxiliary-trained outdoor model on RGB-D rooms "
+              "(scaled x6)", OUTDOOR_AUX, "indoor-varied", "indoor", ("plain", "tta"), scale=6.0, versus="outdoor-to-indoor",
+              question="`outdoor-to-indoor`'s pairs: the largest shift the outdoor model sees, where plain "
+                       "recall leaves the most room."),
+    Condition("outdoor-aux-lidar32", "Sensor shift, outdoor, TTA: the auxiliary-trained model on 32-ring LiDAR",
+              OUTDOOR_AUX, "outdoor-lidar32", "outdoor", ("plain", "tta"), versus="outdoor-lidar32",
+              question="`outdoor-lidar32`'s pairs: a sparser, noisier sensor than training."),
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4).", ablation=True),
@@ -176,6 +194,9 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-kitti", "Real scans: KITTI (sequence 00)", OUTDOOR, "real:kitti_seq00", "outdoor",
               ("plain", *_CLASSICAL), question="Reality check."),
+    Condition("real-kitti-aux", "Real scans, TTA: KITTI (sequence 00), the auxiliary-trained outdoor model",
+              OUTDOOR_AUX, "real:kitti_seq00", "outdoor", ("plain", "tta"), versus="real-kitti",
+              question="Reality check."),
 ]}
 
 
@@ -353,6 +374,27 @@ def _identity(condition: Condition, pairs: int) -> dict[str, Any]:
             "seed": TEST_SEED, "methods": list(condition.methods), "pairs_requested": pairs}
 
 
+#: What a classical method's records depend on: the pairs and the thresholds, not the model.
+_PAIR_KEYS = ("domain", "knobs", "thresholds", "seed")
+
+
+def _carry_classical(old: dict[str, Any], state: dict[str, Any]) -> dict[str, Any]:
+    """``state`` (a fresh start) with ``old``'s FPFH + RANSAC / FGR records kept where they score the same pairs.
+
+    The classical methods never see the model (they run on the unscaled clouds with the test domain's preset), so
+    a condition rerun for new weights need not pay for them again. Their seconds then come from the older run: the
+    carried methods and that run are recorded in ``state["carried"]`` and the page says so."""
+    if any(old.get(k) != state.get(k) for k in _PAIR_KEYS):
+        return state
+    kept = [m for m in state["methods"] if m in _CLASSICAL and old.get("records", {}).get(m)]
+    if not kept:
+        return state
+    state = {**state, "records": {**state["records"], **{m: old["records"][m] for m in kept}}}
+    state["carried"] = {"methods": kept, "run": (old.get("runs") or [{}])[-1],
+                        "seconds": sum(r["seconds"] for m in kept for r in old["records"][m])}
+    return state
+
+
 def run_condition(condition: Condition, pairs: int, *, fresh: bool = False, progress: bool = True) -> Path:
     RECORDS.mkdir(parents=True, exist_ok=True)
     path = RECORDS / f"{condition.name}.json"
@@ -365,7 +407,9 @@ def run_condition(condition: Condition, pairs: int, *, fresh: bool = False, prog
         if not same:
             raise SystemExit(f"{path} holds records of other weights or settings; rerun with --fresh")
         state = {**old, "pairs_requested": max(pairs, old.get("pairs_requested", 0))}
-    done = {r["index"] for r in state["records"][condition.methods[0]]}
+    if fresh and path.exists():
+        state = _carry_classical(json.loads(path.read_text()), state)
+    done = {m: {r["index"] for r in state["records"][m]} for m in condition.methods}
     methods = {m: build(condition, m) for m in condition.methods}
     thr = PRESETS[condition.thresholds]
     run_info = {"command": "python experiments/results.py " + " ".join(sys.argv[1:]), "commit": _commit(),
@@ -381,10 +425,11 @@ def run_condition(condition: Condition, pairs: int, *, fresh: bool = False, prog
     state["runs"] = state.get("runs", []) + [run_info]
     bar = tqdm(_pairs(condition, pairs), total=pairs, desc=condition.name, disable=not progress, dynamic_ncols=True)
     for index, pair in bar:
-        if index in done:
+        todo = [m for m in methods if index not in done[m]]
+        if not todo:
             continue
-        for m, fn in methods.items():
-            rec = _score(fn, pair, thr)
+        for m in todo:
+            rec = _score(methods[m], pair, thr)
             rec.update(index=index, pair=pair.name, overlap=pair.meta.get("overlap"))
             state["records"][m].append(rec)
         since_save += 1
@@ -761,8 +806,25 @@ def _plot_bars(rows: list[tuple[str, dict[str, dict]]], path: Path) -> None:
     plt.close(fig)
 
 
+def _versus_line(cond: Condition, recs: dict[str, list[dict]], all_recs: dict[str, dict[str, list[dict]]]) -> str:
+    """``cond``'s plain model against the plain model of ``cond.versus`` on the pairs both finished (paired)."""
+    if cond.versus is None or cond.versus not in all_recs:
+        return ""
+    mine, other = _by_index(recs["plain"]), _by_index(all_recs[cond.versus]["plain"])
+    pairs = sorted(set(mine) & set(other))
+    if not pairs:
+        return ""
+    a = np.array([mine[i] for i in pairs], dtype=float)
+    b = np.array([other[i] for i in pairs], dtype=float)
+    ci = bootstrap_interval(a, b, seed=1)
+    return (f"Plain `{cond.model}` against plain `{CONDITIONS[cond.versus].model}` ([{cond.versus}](#{cond.versus})) "
+            f"on the same {len(pairs)} pairs: {_pct(a.mean())} vs {_pct(b.mean())} %, "
+            f"{100 * (a.mean() - b.mean()):+.1f} {_interval(ci)} (paired), "
+            f"{int(((a == 1) & (b == 0)).sum())} gained / {int(((a == 0) & (b == 1)).sum())} lost.")
+
+
 def _condition_section(name: str, cond: Condition, state: dict, methods: list[str], summ: dict[str, dict],
-                       recs: dict[str, list[dict]]) -> list[str]:
+                       recs: dict[str, list[dict]], versus: str = "") -> list[str]:
     """One condition's section: its command, per-method table, per-pair table (real) or curves (synthetic)."""
     runs = state.get("runs", [])
     first, last = (runs[0], runs[-1]) if runs else ({}, {})
@@ -776,7 +838,7 @@ def _condition_section(name: str, cond: Condition, state: dict, methods: list[st
            f"`{last.get('command', '?')}` at commit `{last.get('commit', '?')}` on {last.get('date', '?')} "
            f"({last.get('machine', '?')}, torch {last.get('torch', '?')}, {last.get('threads', '?')} thread(s))"
            + (f"; first run `{first.get('command')}` at `{first.get('commit')}`" if len(runs) > 1 else "")
-           + f"; {state.get('seconds', 0):.0f} s in all.", "",
+           + f"; {state.get('seconds', 0):.0f} s in all." + _carried_note(state), "",
            "| method | pairs | RR % | 95 % | − plain [paired 95 %] | gained / lost | RE med ° | TE med cm | "
            "s/pair | guard | errors |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for m in methods:
@@ -786,6 +848,8 @@ def _condition_section(name: str, cond: Condition, state: dict, methods: list[st
         sec.append(f"| {m} | {s['pairs']} | {_pct(s['rr'])} | [{_pct(s['ci'][0])}, {_pct(s['ci'][1])}] | "
                    f"{diff[0]} | {diff[1]} | {s['re']:.2f} | {100 * s['te']:.1f} | {s['seconds']:.2f} | "
                    f"{s['fallback'] if m.startswith('tta') else '—'} | {s['errors']} |")
+    if versus:
+        sec += ["", versus]
     if cond.real:
         sec += ["", "| pair | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
         for i, rec in enumerate(recs[methods[0]]):
@@ -800,6 +864,16 @@ def _condition_section(name: str, cond: Condition, state: dict, methods: list[st
         sec += ["", f"Partial: {len(recs[methods[0]])} of {state['pairs_requested']} requested pairs done; "
                     f"`python experiments/results.py run {name} --pairs {state['pairs_requested']}` resumes."]
     return sec + [""]
+
+
+def _carried_note(state: dict) -> str:
+    carried = state.get("carried")
+    if not carried:
+        return ""
+    run = carried.get("run", {})
+    return (f" The {' / '.join(carried['methods'])} records (which do not depend on the model) were kept from the run "
+            f"`{run.get('command', '?')}` at `{run.get('commit', '?')}` on {run.get('date', '?')} "
+            f"({carried['seconds']:.0f} s), so their seconds are from that run's load.")
 
 
 def _seed_limit(states: dict[str, dict]) -> str:
@@ -832,8 +906,9 @@ def render() -> str:
            "guard: pairs where the TTA acceptance rule kept the unadapted weights. Synthetic test pairs use seed "
            f"{TEST_SEED}; training used seed 0 and validation seed 1, so the scenes differ.", "",
            "The shipped models are `pointdsc-indoor` (FCGF + PointDSC, joint + 40 meta-auxiliary steps, TTA: 5 SGD "
-           "steps at α = 2.5e-5 on the three auxiliary tasks, `norm=\"batch\"`) and `pointdsc-outdoor` (primary "
-           "training only; no auxiliary heads, so no TTA rows); see [training.md](training.md) and "
+           "steps at α = 2.5e-5 on the three auxiliary tasks, `norm=\"batch\"`), `pointdsc-outdoor` (primary "
+           "training only; no auxiliary heads, so no TTA rows) and `pointdsc-outdoor-aux` (`pointdsc-outdoor` after "
+           "joint and meta-auxiliary training, TTA as indoor); see [training.md](training.md) and "
            "[pretrained.md](pretrained.md). The investigation that fixed the norm policy and the earlier, toy-model "
            "results are in [results-earlier.md](results-earlier.md).", "",
            "Limits, stated once: " + _seed_limit(states) + " The task and parameter-group ablations are *test-time* ablations of the model "
@@ -873,7 +948,7 @@ def render() -> str:
         head.append(f"| [{name}](#{name}) | {cond.model} | {p['pairs']} | {_pct(p['rr'])} [{_pct(p['ci'][0])}, "
                     f"{_pct(p['ci'][1])}] | {tta_rr} | {tta_diff} | {_reading(t) if t else 'TTA off'} | "
                     f"{_pct(r['rr']) if r else '—'} | {p['seconds']:.2f} / {tta_s} |")
-        sections += _condition_section(name, cond, state, methods, summ, recs)
+        sections += _condition_section(name, cond, state, methods, summ, recs, _versus_line(cond, recs, all_recs))
     short = [f"{n} ({all_summ[n][CONDITIONS[n].methods[0]]['pairs']})" for n in all_summ
              if not CONDITIONS[n].real and all_summ[n][CONDITIONS[n].methods[0]]["pairs"] < 300]
     if short:
@@ -913,7 +988,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--pairs", type=int, default=300, help="test pairs per synthetic condition")
     r.add_argument("--trajectories", type=int, default=10, help="trajectories per multiway condition")
     r.add_argument("--threads", type=int, default=1)
-    r.add_argument("--fresh", action="store_true", help="discard existing records of these conditions")
+    r.add_argument("--fresh", action="store_true", help="discard existing records of these conditions "
+                   "(the model-independent FPFH + RANSAC / FGR records of the same pairs are kept)")
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--no-render", action="store_true")
     sub.add_parser("render", help="write docs/results.md from the records")

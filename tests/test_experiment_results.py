@@ -45,6 +45,10 @@ def test_every_condition_is_well_formed(results):
             assert c.directory == train_seeds.WEIGHTS
         if not c.real:
             c.domain_config()  # the shift validates its knobs
+        if c.versus is not None:  # compared pair by pair: the other condition must score the very same pairs
+            o = results.CONDITIONS[c.versus]
+            assert (o.domain, o.knobs, o.scale, o.thresholds) == (c.domain, c.knobs, c.scale, c.thresholds), name
+            assert o.model != c.model, name
         for spec in c.methods:
             kind, options = results.parse_method(spec)
             assert kind in ("plain", "tta", "fpfh-ransac", "fgr"), spec
@@ -84,6 +88,41 @@ def test_run_writes_records_resumes_and_renders(results, monkeypatch):
     # Records of other settings are refused instead of being mixed in.
     with pytest.raises(SystemExit, match="--fresh"):
         results.run_condition(dataclasses.replace(cond, methods=("plain", "tta")), 2, progress=False)
+
+
+def test_fresh_run_for_new_weights_keeps_only_the_classical_records_of_the_same_pairs(results, monkeypatch):
+    cond = _tiny(results)
+    monkeypatch.setitem(results.CONDITIONS, "tiny", cond)
+    path = results.run_condition(cond, 1, progress=False)
+    old = json.loads(path.read_text())
+    # New weights (another model) and a new method: plain is scored again, fgr (model-independent) is kept.
+    new = dataclasses.replace(cond, model="pointdsc-outdoor", methods=("plain", "plain[norm=frozen]", "fgr"))
+    monkeypatch.setitem(results.CONDITIONS, "tiny", new)
+    state = json.loads(results.run_condition(new, 1, fresh=True, progress=False).read_text())
+    assert state["records"]["fgr"] == old["records"]["fgr"]
+    assert state["records"]["plain"] != old["records"]["plain"]  # scored by the new model (its own seconds)
+    assert len(state["records"]["plain[norm=frozen]"]) == 1 and state["sha256"] != old["sha256"]
+    assert state["carried"]["methods"] == ["fgr"] and state["carried"]["run"] == old["runs"][-1]
+    assert "were kept from the run" in results.render()
+    # Other pairs (another test domain) keep nothing.
+    other = dataclasses.replace(new, domain="indoor-varied", knobs={"noise_std": 0.001})
+    monkeypatch.setitem(results.CONDITIONS, "tiny", other)
+    assert results._carry_classical(state, {**results._identity(other, 1), "records": {}}).get("carried") is None
+
+
+def test_versus_compares_two_models_plain_recall_on_the_pairs_both_scored(results, monkeypatch):
+    first = _tiny(results, name="first", methods=("plain",))
+    second = _tiny(results, name="second", model="pointdsc-outdoor", methods=("plain",), versus="first")
+    monkeypatch.setitem(results.CONDITIONS, "first", first)
+    monkeypatch.setitem(results.CONDITIONS, "second", second)
+    results.run_condition(first, 2, progress=False)
+    state = json.loads(results.run_condition(second, 1, progress=False).read_text())
+    a = json.loads((results.RECORDS / "first.json").read_text())["records"]["plain"][0]["success"]
+    b = state["records"]["plain"][0]["success"]
+    page = results.render()
+    line = next(x for x in page.splitlines() if x.startswith("Plain `pointdsc-outdoor` against"))
+    assert "on the same 1 pairs" in line  # only the pair both finished
+    assert f"{100 * (float(b) - float(a)):+.1f} [" in line
 
 
 def test_scaled_method_reports_translation_in_the_pairs_units(results, monkeypatch):
