@@ -60,6 +60,8 @@ FIGURES = ROOT / "docs" / "results"
 PAGE = ROOT / "docs" / "results.md"
 SHARED = ROOT.parent / "shared" / "data" / "pairs"
 TEST_SEED = 2
+#: Fresh test pairs for confirmation runs (training 0, validation 1, test 2, the demo's shifted pairs 3).
+CONFIRM_SEED = 4
 SAVE_EVERY = 5
 
 
@@ -97,6 +99,9 @@ class Condition:
     #: Another condition on the same pairs with another model: the page compares the two models' plain recall
     #: pair by pair (e.g. what auxiliary training cost the outdoor model without TTA).
     versus: str | None = None
+    #: The test pairs' SyntheticPairs seed: :data:`TEST_SEED`, or :data:`CONFIRM_SEED` for a confirmation run on
+    #: pairs no earlier condition saw (a variant that looked better on ``indoor``'s pairs, tested afresh).
+    seed: int = TEST_SEED
 
     @property
     def directory(self) -> Path | None:
@@ -179,6 +184,12 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                        "minimised over the norm affine parameters (TENT) or the default groups, at the paper's α "
                        "and at TENT's Adam 1e-3; and Point-TTA with an acceptance rule (keep the adapted weights "
                        "only if the inlier ratio rose / the auxiliary loss fell).", ablation=True),
+    Condition("indoor-adam-confirm", "Confirmation, indoor: Adam at lr 1e-4 on fresh pairs", INDOOR,
+              "indoor-varied", "indoor", ("plain", "tta", "tta[optimizer=adam,lr=1e-4]"), seed=CONFIRM_SEED,
+              question="Of the ~20 test-time variants tried on `indoor`'s pairs, 5 Adam steps at lr 1e-4 looked best "
+                       "(`indoor-steps`: +2.5 points over plain, interval above 0 on 275 pairs), which one of 20 "
+                       "comparisons can do by chance. Tested here on 300 pairs of another seed, decided before the "
+                       "run: it replaces the default only if its paired interval against plain excludes 0 here too."),
     Condition("indoor-early-exit", "Beyond the paper, indoor: early exit when the model is already confident",
               INDOOR, "indoor-varied", "indoor", ("plain", "tta", "tta[early_exit=0.054]"),
               question="Skip adaptation when the unadapted inlier ratio is at least τ = 0.054, chosen on the "
@@ -331,7 +342,7 @@ def _pairs(condition: Condition, n: int):
         for i in range(min(n, len(real))):
             yield i, real[i]
         return
-    pool = SyntheticPairs(condition.domain_config(), 2 * n + 16, seed=TEST_SEED)
+    pool = SyntheticPairs(condition.domain_config(), 2 * n + 16, seed=condition.seed)
     found = 0
     for i in range(len(pool)):
         if found == n:
@@ -371,7 +382,7 @@ def _identity(condition: Condition, pairs: int) -> dict[str, Any]:
     return {"condition": condition.name, "model": condition.model, "sha256": card["sha256"],
             "test_time": (card.get("test_time") or {}).get("settings", {}), "domain": condition.domain,
             "knobs": condition.knobs, "scale": condition.scale, "thresholds": condition.thresholds,
-            "seed": TEST_SEED, "methods": list(condition.methods), "pairs_requested": pairs}
+            "seed": condition.seed, "methods": list(condition.methods), "pairs_requested": pairs}
 
 
 #: What a classical method's records depend on: the pairs and the thresholds, not the model.
@@ -833,7 +844,7 @@ def _condition_section(name: str, cond: Condition, state: dict, methods: list[st
            f"pairs: " + (f"the real pairs of `../shared/data/pairs/{cond.domain.split(':', 1)[1]}`"
                          if cond.real else
                          f"`{cond.domain}`" + (f" shifted by {cond.knobs}" if cond.knobs else "")
-                         + f", seed {TEST_SEED}") + (f"; clouds scaled by {cond.scale:g} for the model"
+                         + f", seed {cond.seed}") + (f"; clouds scaled by {cond.scale:g} for the model"
                                                     if cond.scale != 1 else "") + ".", "",
            f"`{last.get('command', '?')}` at commit `{last.get('commit', '?')}` on {last.get('date', '?')} "
            f"({last.get('machine', '?')}, torch {last.get('torch', '?')}, {last.get('threads', '?')} thread(s))"
@@ -904,7 +915,8 @@ def render() -> str:
            "the pairs it gains / loses; RE / TE: medians over successful pairs; s/pair: median wall seconds per pair "
            "(one torch thread, two processes side by side on a 2-core machine: noisy, compare within a table); "
            "guard: pairs where the TTA acceptance rule kept the unadapted weights. Synthetic test pairs use seed "
-           f"{TEST_SEED}; training used seed 0 and validation seed 1, so the scenes differ.", "",
+           f"{TEST_SEED} (confirmation runs: seed {CONFIRM_SEED}); training used seed 0 and validation seed 1, so the "
+           "scenes differ.", "",
            "The shipped models are `pointdsc-indoor` (FCGF + PointDSC, joint + 40 meta-auxiliary steps, TTA: 5 SGD "
            "steps at α = 2.5e-5 on the three auxiliary tasks, `norm=\"batch\"`), `pointdsc-outdoor` (primary "
            "training only; no auxiliary heads, so no TTA rows) and `pointdsc-outdoor-aux` (`pointdsc-outdoor` after "
