@@ -1,7 +1,8 @@
 """pcr-tta demo (`make demo`): the shipped pretrained models on real and shifted scans, with and without TTA.
 
-1. loads the two shipped models, ``pcr_tta.pretrained("pointdsc-indoor")`` (synthetic RGB-D rooms, 5 cm) and
-   ``pcr_tta.pretrained("pointdsc-outdoor")`` (synthetic LiDAR streets, 30 cm): no training happens here;
+1. loads two shipped models, ``pcr_tta.pretrained("pointdsc-indoor")`` (synthetic RGB-D rooms, 5 cm) and
+   ``pcr_tta.pretrained("pointdsc-outdoor-aux")`` (synthetic LiDAR streets, 30 cm; the outdoor model with trained
+   auxiliary heads, so it adapts too): no training happens here;
 2. registers the real pairs of ``../shared/data`` when that folder is present (3DMatch with the indoor model,
    KITTI with the outdoor one) and generated pairs from *shifted* domains the models were not trained on
    (``indoor-noisy``: 3x depth noise and 5 % outliers; ``outdoor-lidar32``: a 32-ring LiDAR), each without and
@@ -33,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data" / "pairs"
 # model, real datasets of its domain, a shifted synthetic domain it never saw
 GROUPS = [("pointdsc-indoor", ["3dmatch_redkitchen"], "indoor-noisy"),
-          ("pointdsc-outdoor", ["kitti_seq00"], "outdoor-lidar32")]
+          ("pointdsc-outdoor-aux", ["kitti_seq00"], "outdoor-lidar32")]
 
 
 def _pairs(real: list[str], shifted: str, n_shifted: int, use_real: bool) -> list:

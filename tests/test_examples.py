@@ -205,3 +205,4 @@ def test_demo_quick_registers_with_the_shipped_model(load, capsys, tmp_path):
     rc, out, _ = run_main(load("demo"), ["--quick", "--threads", "1", "--out", str(tmp_path)], capsys)
     assert rc == 0
     assert "pointdsc-indoor+tta" in out and "fpfh-ransac-1m" in out and "RR %" in out
+    assert "pointdsc-outdoor-aux+tta" in out  # both domains adapt
