@@ -187,7 +187,7 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("indoor-adam-confirm", "Confirmation, indoor: Adam at lr 1e-4 on fresh pairs", INDOOR,
               "indoor-varied", "indoor", ("plain", "tta", "tta[optimizer=adam,lr=1e-4]"), seed=CONFIRM_SEED,
               question="Of the ~20 test-time variants tried on `indoor`'s pairs, 5 Adam steps at lr 1e-4 looked best "
-                       "(`indoor-steps`: +2.5 points over plain, interval above 0 on 275 pairs), which one of 20 "
+                       "(`indoor-steps`: +2.7 points over plain [+0.7, +5.0] on 300 pairs), which one of 20 "
                        "comparisons can do by chance. Tested here on 300 pairs of another seed, decided before the "
                        "run: it replaces the default only if its paired interval against plain excludes 0 here too."),
     Condition("indoor-early-exit", "Beyond the paper, indoor: early exit when the model is already confident",
