@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     summary = []
     picture = None
-    header = f"{'pair':<44} {'method':<22} {'RE deg':>8} {'TE cm':>8} {'ok':>3} {'s':>6}"
+    header = f"{'pair':<44} {'method':<24} {'RE deg':>8} {'TE cm':>8} {'ok':>3} {'s':>6}"
     for name, real, shifted in GROUPS:
         if name not in available():
             print(f"\n== {name}: not shipped in this version (see docs/pretrained.md); skipped")
@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
                 te = float(translation_error(T, pair.T_target_source))
                 ok = re < thr.rotation_deg and te < thr.translation_m
                 scores[m].append((ok, re, te, seconds))
-                print(f"{pair.name[-44:]:<44} {m:<22} {re:>8.2f} {100 * te:>8.1f} {'yes' if ok else 'no':>3} "
+                print(f"{pair.name[-44:]:<44} {m:<24} {re:>8.2f} {100 * te:>8.1f} {'yes' if ok else 'no':>3} "
                       f"{seconds:>6.2f}", flush=True)
                 if m.startswith(name):
                     transforms[m] = T
@@ -129,9 +129,9 @@ def main(argv: list[str] | None = None) -> int:
                             statistics.median(r[1] for r in ok) if ok else math.nan,
                             statistics.median(100 * r[2] for r in ok) if ok else math.nan,
                             statistics.median(r[3] for r in rows)))
-    print(f"\n{'pairs':<8} {'method':<22} {'pairs':>5} {'RR %':>6} {'RE med':>7} {'TE med cm':>9} {'s/pair':>7}")
+    print(f"\n{'pairs':<8} {'method':<24} {'pairs':>5} {'RR %':>6} {'RE med':>7} {'TE med cm':>9} {'s/pair':>7}")
     for group, m, n, rr, re, te, sec in summary:
-        print(f"{group:<8} {m:<22} {n:>5} {rr:>6.1f} {re:>7.2f} {te:>9.1f} {sec:>7.2f}")
+        print(f"{group:<8} {m:<24} {n:>5} {rr:>6.1f} {re:>7.2f} {te:>9.1f} {sec:>7.2f}")
     print("\nA handful of pairs cannot tell TTA from no TTA; docs/pretrained.md has the 200-pair evaluation.")
     if picture is not None:
         print(f"before/after picture: {picture}")
