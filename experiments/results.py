@@ -161,7 +161,8 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               question="`outdoor`'s pairs again, with the model that has trained auxiliary heads: does TTA help "
                        "outdoors, and did joint + meta-auxiliary training cost plain recall?"),
     Condition("outdoor-aux-to-indoor", "Cross-domain, TTA: the auxiliary-trained outdoor model on RGB-D rooms "
-              "(scaled x6)", OUTDOOR_AUX, "indoor-varied", "indoor", ("plain", "tta"), scale=6.0, versus="outdoor-to-indoor",
+              "(scaled x6)", OUTDOOR_AUX, "indoor-varied", "indoor", ("plain", "tta"), scale=6.0,
+              versus="outdoor-to-indoor",
               question="`outdoor-to-indoor`'s pairs: the largest shift the outdoor model sees, where plain "
                        "recall leaves the most room."),
     Condition("outdoor-aux-lidar32", "Sensor shift, outdoor, TTA: the auxiliary-trained model on 32-ring LiDAR",
@@ -821,17 +822,14 @@ def _versus_line(cond: Condition, recs: dict[str, list[dict]], all_recs: dict[st
     """``cond``'s plain model against the plain model of ``cond.versus`` on the pairs both finished (paired)."""
     if cond.versus is None or cond.versus not in all_recs:
         return ""
-    mine, other = _by_index(recs["plain"]), _by_index(all_recs[cond.versus]["plain"])
-    pairs = sorted(set(mine) & set(other))
-    if not pairs:
+    other = {r["index"]: r for r in all_recs[cond.versus]["plain"]}
+    mine = [r for r in recs["plain"] if r["index"] in other]
+    if not mine:
         return ""
-    a = np.array([mine[i] for i in pairs], dtype=float)
-    b = np.array([other[i] for i in pairs], dtype=float)
-    ci = bootstrap_interval(a, b, seed=1)
+    d = _summary(mine, [other[r["index"]] for r in mine])
     return (f"Plain `{cond.model}` against plain `{CONDITIONS[cond.versus].model}` ([{cond.versus}](#{cond.versus})) "
-            f"on the same {len(pairs)} pairs: {_pct(a.mean())} vs {_pct(b.mean())} %, "
-            f"{100 * (a.mean() - b.mean()):+.1f} {_interval(ci)} (paired), "
-            f"{int(((a == 1) & (b == 0)).sum())} gained / {int(((a == 0) & (b == 1)).sum())} lost.")
+            f"on the same {d['pairs']} pairs: {_pct(d['rr'])} vs {_pct(d['rr'] - d['diff'])} %, "
+            f"{100 * d['diff']:+.1f} {_interval(d['diff_ci'])} (paired), {d['wins']} gained / {d['losses']} lost.")
 
 
 def _condition_section(name: str, cond: Condition, state: dict, methods: list[str], summ: dict[str, dict],
@@ -960,7 +958,8 @@ def render() -> str:
         head.append(f"| [{name}](#{name}) | {cond.model} | {p['pairs']} | {_pct(p['rr'])} [{_pct(p['ci'][0])}, "
                     f"{_pct(p['ci'][1])}] | {tta_rr} | {tta_diff} | {_reading(t) if t else 'TTA off'} | "
                     f"{_pct(r['rr']) if r else '—'} | {p['seconds']:.2f} / {tta_s} |")
-        sections += _condition_section(name, cond, state, methods, summ, recs, _versus_line(cond, recs, all_recs))
+        versus = _versus_line(cond, recs, all_recs)
+        sections += _condition_section(name, cond, state, methods, summ, recs, versus)
     short = [f"{n} ({all_summ[n][CONDITIONS[n].methods[0]]['pairs']})" for n in all_summ
              if not CONDITIONS[n].real and all_summ[n][CONDITIONS[n].methods[0]]["pairs"] < 300]
     if short:
