@@ -115,12 +115,39 @@ def test_bad_head_settings_name_the_head():
 
 
 def test_builtin_inits_name_shipped_models_with_the_same_model_section():
-    """A built-in recipe that starts from a shipped model can load it: same model section, weights present."""
+    """A built-in recipe that starts from a shipped model can load it: the same model section (or, when it loads
+    only some parts, the same encoder settings), weights present."""
+    from pcr_tta.recipes import ENCODER_SETTINGS
     from pcr_tta.zoo import available, model_card
 
     inits = {name: r.init for name, r in RECIPES.items() if r.init}
-    assert inits, "pointdsc-outdoor-aux starts from pointdsc-outdoor"
+    assert {"pointdsc-outdoor-aux", "dgr-indoor", "dhvr-indoor"} <= set(inits)
     for name, init in inits.items():
         assert init in available(), (name, init)
-        assert TrainingRecipe.from_dict(model_card(init)["recipe"]).model == RECIPES[name].model, name
-        assert RECIPES[name].primary.steps == 0  # the shipped model's primary training is not redone
+        theirs, ours = TrainingRecipe.from_dict(model_card(init)["recipe"]).model, RECIPES[name].model
+        if RECIPES[name].init_modules:
+            assert all(getattr(theirs, k) == getattr(ours, k) for k in ENCODER_SETTINGS), name
+        else:
+            assert theirs == ours, name
+            assert RECIPES[name].primary.steps == 0  # the shipped model's primary training is not redone
+
+
+def test_heads_on_the_shared_encoder_train_the_head_alone_first():
+    """dgr-indoor / dhvr-indoor: pointdsc-indoor's encoder and auxiliary heads, a fresh head, and no descriptor loss
+    in the primary stage (upstream DGR and DHVR train on a fixed FCGF)."""
+    for name in ("dgr-indoor", "dhvr-indoor"):
+        recipe = RECIPES[name]
+        assert recipe.init == "pointdsc-indoor" and recipe.init_modules == ("model.encoder", "aux_tasks")
+        assert recipe.model.descriptor_weight == 0.0 and recipe.primary.steps > 0
+
+
+def test_init_modules_are_validated_and_kept_out_of_json_when_unset():
+    smoke = RECIPES["smoke"]
+    assert "init_modules" not in smoke.to_dict()
+    parts = smoke.replace(init="x.pt", init_modules=["model.encoder"])
+    assert parts.init_modules == ("model.encoder",) and TrainingRecipe.from_json(parts.to_json()) == parts
+    with pytest.raises(ValueError, match="init is not set"):
+        smoke.replace(init_modules=("model.encoder",))
+    for bad in ("model.encoder", ("model.",), ("",), (3,)):
+        with pytest.raises(TypeError, match="init_modules must be"):
+            smoke.replace(init="x.pt", init_modules=bad)

@@ -210,6 +210,40 @@ class TestRun:
         with pytest.raises(TypeError, match="init must be"):
             SMOKE.replace(init=3)
 
+    def test_init_modules_load_only_the_named_parts(self, full_run, tmp_path):
+        """A new head on a trained encoder: the encoder and auxiliary heads come from init, the head keeps the
+        seeded initialisation (here of another head size, which only a partial init allows)."""
+        trained, _ = load_trained(full_run.out_dir / "final.pt")
+        nothing = {"steps": 0, "val_every": 0}
+        head = {**SMOKE.model.head, "num_channels": 16}
+        recipe = SMOKE.replace(init=str(full_run.out_dir / "final.pt"), init_modules=("model.encoder", "aux_tasks"),
+                               model={**SMOKE.model.__dict__, "head": head}, primary=nothing, joint=nothing,
+                               meta=nothing)
+        from pcr_tta.training import build_wrapper
+
+        seeded = build_wrapper(recipe).state_dict()
+        loaded, saved = load_trained(run_recipe(recipe, tmp_path / "a", progress=False).out_dir / "final.pt")
+        assert saved.init_modules == recipe.init_modules
+        state, before = loaded.state_dict(), trained.state_dict()
+        for k, v in state.items():
+            source = before if k.startswith(("model.encoder.", "aux_tasks.")) else seeded
+            assert torch.equal(v, source[k]), k
+        assert any(k.startswith("model.pointdsc.") for k in state)
+
+    def test_init_modules_refuse_other_encoders_and_missing_parts(self, full_run, tmp_path):
+        init = str(full_run.out_dir / "final.pt")
+        wider = SMOKE.replace(init=init, init_modules=("model.encoder",),
+                              model={**SMOKE.model.__dict__, "feature_dim": 16})
+        with pytest.raises(ValueError, match="another model section.*feature_dim"):
+            run_recipe(wider, tmp_path / "a", progress=False)
+        with pytest.raises(ValueError, match="init_modules part 'model.nothing'"):
+            run_recipe(SMOKE.replace(init=init, init_modules=("model.nothing",)), tmp_path / "b", progress=False)
+        # Another head's weights are not this head's: a DGR model has no model.pointdsc to take.
+        dgr = SMOKE.replace(init=init, init_modules=("model.pointdsc",),
+                            model={**SMOKE.model.__dict__, "backbone": "dgr", "head": {}})
+        with pytest.raises(ValueError, match="init_modules part 'model.pointdsc'"):
+            run_recipe(dgr, tmp_path / "c", progress=False)
+
     @pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA present")
     def test_cuda_request_without_cuda_is_a_clear_error(self, tmp_path):
         with pytest.raises(ValueError, match="CUDA is not available"):

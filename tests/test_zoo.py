@@ -94,7 +94,7 @@ class TestExportAndLoad:
         run_recipe(on, tmp_path / "on", progress=False)
         export_pretrained(tmp_path / "on", "tiny-on", tmp_path, threads=1)
         init = model_card("tiny-on", directory=tmp_path)["training"]["init"]
-        assert init == {"path": str(run / FINAL), "sha256": file_sha256(run / FINAL)}
+        assert init == {"path": str(run / FINAL), "sha256": file_sha256(run / FINAL), "modules": ["all"]}
 
     def test_an_unknown_or_unfinished_stage_is_refused(self, exported, tmp_path):
         run, _ = exported

@@ -14,7 +14,7 @@ paper:
 A recipe round-trips through JSON (:meth:`TrainingRecipe.to_json` / :meth:`TrainingRecipe.from_json`) and is
 stored in every checkpoint :func:`pcr_tta.training.run_recipe` writes. :data:`RECIPES` holds the built-in ones:
 ``pointdsc-indoor`` / ``pointdsc-outdoor`` (the shipped models' recipes), ``dgr-indoor`` / ``dhvr-indoor`` (the
-other heads on the same encoder) and ``smoke`` (tiny models, all three stages in seconds, for tests).
+other heads on ``pointdsc-indoor``'s encoder) and ``smoke`` (tiny models, all three stages in seconds, for tests).
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ __all__ = [
     "RECIPES",
     "STAGES",
     "BACKBONES",
+    "ENCODER_SETTINGS",
     "get_recipe",
 ]
 
@@ -47,6 +48,9 @@ __all__ = [
 STAGES = ("primary", "joint", "meta")
 #: Backbones a :class:`ModelSpec` can build (all on the FCGF encoder).
 BACKBONES = ("pointdsc", "dgr", "dhvr")
+#: The :class:`ModelSpec` settings the FCGF encoder (and the auxiliary heads on its features) is built from: a
+#: recipe that loads only parts of its ``init`` (``init_modules``) must agree with it on these.
+ENCODER_SETTINGS = ("voxel_size", "fcgf_channels", "fcgf_tr_channels", "feature_dim", "conv1_kernel_size")
 _RECIPE_FORMAT = "pcr_tta.TrainingRecipe/1"
 
 
@@ -328,6 +332,11 @@ class TrainingRecipe:
             (:func:`pcr_tta.pretrained`) or the path of a :func:`~pcr_tta.training.run_recipe` weight file
             (``final.pt``, ``<stage>-end.pt``). Its ``model`` section must equal this recipe's. ``""``: none. E.g. a
             recipe with ``primary.steps = 0`` that adds joint and meta-auxiliary training to a shipped model.
+        init_modules: load only these parts of ``init`` (prefixes of the wrapper's ``state_dict`` keys, e.g.
+            ``("model.encoder", "aux_tasks")``); the rest keeps the seeded initialisation. Then the two model
+            sections need only agree on the encoder settings (:data:`ENCODER_SETTINGS`), and every named part must
+            exist, with the same shapes, in both models. ``()``: the whole wrapper. E.g. a new head trained on a
+            shipped model's encoder.
 
     Sections may be given as dicts (as in JSON); they are validated on construction and a bad value raises
     ``TypeError`` / ``ValueError`` naming the section and setting.
@@ -343,6 +352,7 @@ class TrainingRecipe:
     seed: int = 0
     description: str = ""
     init: str = ""
+    init_modules: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -362,6 +372,14 @@ class TrainingRecipe:
         if not isinstance(self.init, str):
             raise TypeError(f"init must be a model name or a weight-file path (a string), "
                             f"got {type(self.init).__name__}")
+        modules = self.init_modules
+        if isinstance(modules, str) or not isinstance(modules, (list, tuple)) or not all(
+                isinstance(m, str) and m and not m.startswith(".") and not m.endswith(".") for m in modules):
+            raise TypeError(f"init_modules must be a tuple of state-dict prefixes such as ('model.encoder',), "
+                            f"got {modules!r}")
+        _put(self, "init_modules", tuple(modules))
+        if self.init_modules and not self.init:
+            raise ValueError(f"init_modules {self.init_modules} names parts of an init, but init is not set")
 
     def stage(self, name: str) -> StageSpec:
         """The :class:`StageSpec` of ``name`` (one of :data:`STAGES`)."""
@@ -375,11 +393,12 @@ class TrainingRecipe:
 
     # -------------------------------------------------------------------------------------- serialisation
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON types only (tuples as lists), with a ``format`` tag. ``init`` only when set, so recipes
-        without it keep their JSON and fingerprint."""
+        """Plain JSON types only (tuples as lists), with a ``format`` tag. ``init`` and ``init_modules`` only when
+        set, so recipes without them keep their JSON and fingerprint."""
         data = _jsonable(asdict(self), "recipe")
-        if not data["init"]:
-            del data["init"]
+        for optional in ("init", "init_modules"):
+            if not data[optional]:
+                del data[optional]
         return {"format": _RECIPE_FORMAT, **data}
 
     @classmethod
@@ -513,6 +532,28 @@ def _outdoor_aux() -> TrainingRecipe:
     )
 
 
+def _shared_encoder(name: str, backbone: str, description: str) -> TrainingRecipe:
+    """Another head on the shipped indoor model's encoder: its FCGF and auxiliary heads, a fresh head.
+
+    As upstream DGR and DHVR train their networks on a fixed, pretrained FCGF, the primary stage trains the head
+    alone (``descriptor_weight = 0``: neither head's loss reaches the encoder, see their module docstrings). Without
+    the encoder's backward pass a primary step costs ~1-2 s instead of the 13-22 s the full recipe measured (two
+    jobs on two cores), which is what makes both heads trainable here.
+    """
+    base = _real(name, backbone, True, description)
+    return base.replace(
+        init="pointdsc-indoor",
+        init_modules=("model.encoder", "aux_tasks"),
+        model=dataclasses.replace(base.model, descriptor_weight=0.0),
+        primary=dataclasses.replace(base.primary, steps=1000, val_every=250, cpu_budget_hours=0.6),
+        # lr 1e-4 as in pointdsc-outdoor-aux: the encoder and the auxiliary heads come trained; the joint stage
+        # mainly fits the balancer and the correspondence task on the new head.
+        # Probe (two jobs on two cores): joint ~6-11 s and meta ~10 s per step.
+        joint=dataclasses.replace(base.joint, steps=60, lr=1e-4, cpu_budget_hours=0.25, val_every=30),
+        meta=dataclasses.replace(base.meta, steps=40, cpu_budget_hours=0.3, val_every=20),
+    )
+
+
 def _smoke() -> TrainingRecipe:
     return TrainingRecipe(
         name="smoke",
@@ -543,8 +584,8 @@ RECIPES: dict[str, TrainingRecipe] = {
         _real("pointdsc-outdoor", "pointdsc", False,
               "FCGF + PointDSC on synthetic LiDAR streets (KITTI-like, 30 cm)"),
         _outdoor_aux(),
-        _real("dgr-indoor", "dgr", True, "FCGF + DGR head on synthetic RGB-D rooms"),
-        _real("dhvr-indoor", "dhvr", True, "FCGF + DHVR head on synthetic RGB-D rooms"),
+        _shared_encoder("dgr-indoor", "dgr", "pointdsc-indoor's FCGF + a DGR head on synthetic RGB-D rooms"),
+        _shared_encoder("dhvr-indoor", "dhvr", "pointdsc-indoor's FCGF + a DHVR head on synthetic RGB-D rooms"),
         _smoke(),
     ]
 }

@@ -418,7 +418,9 @@ def _read_checkpoint(path: Path, recipe: TrainingRecipe) -> dict[str, Any]:
 
 
 def _load_init(wrapper: TTAWrapper, recipe: TrainingRecipe) -> None:
-    """Load the weights ``recipe.init`` names (a shipped model or a run's weight file) into ``wrapper``."""
+    """Load the weights ``recipe.init`` names (a shipped model or a run's weight file) into ``wrapper``: all of
+    them, or only the parts ``recipe.init_modules`` names."""
+    from .recipes import ENCODER_SETTINGS
     from .zoo import available, pretrained
 
     if recipe.init in available():
@@ -429,12 +431,33 @@ def _load_init(wrapper: TTAWrapper, recipe: TrainingRecipe) -> None:
     else:
         raise ValueError(f"recipe {recipe.name!r}: init {recipe.init!r} is neither a shipped model "
                          f"({available()}) nor a weight file")
-    if source_recipe.model != recipe.model:
-        a, b = dataclasses.asdict(source_recipe.model), dataclasses.asdict(recipe.model)
-        diff = sorted(k for k in a if a[k] != b[k])
+    a, b = dataclasses.asdict(source_recipe.model), dataclasses.asdict(recipe.model)
+    compared = ENCODER_SETTINGS if recipe.init_modules else tuple(a)
+    diff = sorted(k for k in compared if a[k] != b[k])
+    if diff:
         raise ValueError(f"recipe {recipe.name!r}: init {recipe.init!r} was trained with another model section "
                          f"(settings differing: {diff})")
-    wrapper.load_state_dict(source.state_dict())  # copies into the wrapper's tensors, on its device
+    if not recipe.init_modules:
+        wrapper.load_state_dict(source.state_dict())  # copies into the wrapper's tensors, on its device
+        return
+    theirs, ours = source.state_dict(), wrapper.state_dict()
+
+    def part(state: dict, prefix: str) -> list[str]:
+        return [k for k in state if k == prefix or k.startswith(prefix + ".")]
+
+    chosen: dict[str, torch.Tensor] = {}
+    for prefix in recipe.init_modules:
+        keys, here = part(theirs, prefix), part(ours, prefix)
+        if not keys or sorted(keys) != sorted(here):
+            raise ValueError(f"recipe {recipe.name!r}: init_modules part {prefix!r} is not the same set of weights "
+                             f"in init {recipe.init!r} ({len(keys)} tensors) and in this model ({len(here)})")
+        for k in keys:
+            if theirs[k].shape != ours[k].shape:
+                raise ValueError(f"recipe {recipe.name!r}: {k} is {tuple(theirs[k].shape)} in init "
+                                 f"{recipe.init!r} but {tuple(ours[k].shape)} here")
+            chosen[k] = theirs[k]
+    _, unexpected = wrapper.load_state_dict(chosen, strict=False)
+    assert not unexpected, unexpected  # every key was checked against this wrapper's above
 
 
 def run_recipe(

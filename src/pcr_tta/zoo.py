@@ -211,13 +211,16 @@ def _training_summary(run_dir: Path, stages_kept: tuple[str, ...] | None = None)
 
 def _init_summary(recipe) -> dict[str, Any] | None:
     """What a run that started from ``recipe.init`` started from: the weights' sha256 (read at export) and, for a
-    shipped model, its own training cost, so a card counts every CPU second behind its weights."""
+    shipped model, its own training cost, so a card counts every CPU second behind its weights. ``modules``: the
+    parts taken from it (``recipe.init_modules``; ``["all"]`` when the whole wrapper was)."""
     if not recipe.init:
         return None
+    modules = list(recipe.init_modules) or ["all"]
     if recipe.init in available():
         card = model_card(recipe.init)
-        return {"model": recipe.init, "sha256": card["sha256"], "training": card.get("training")}
-    return {"path": str(recipe.init), "sha256": file_sha256(recipe.init) if Path(recipe.init).is_file() else None}
+        return {"model": recipe.init, "sha256": card["sha256"], "modules": modules, "training": card.get("training")}
+    return {"path": str(recipe.init), "sha256": file_sha256(recipe.init) if Path(recipe.init).is_file() else None,
+            "modules": modules}
 
 
 def export_pretrained(run_dir: str | os.PathLike, name: str, out_dir: str | os.PathLike | None = None, *,
