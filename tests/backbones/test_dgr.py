@@ -178,10 +178,23 @@ class TestDGRModel:
         T_rs, fitness = corr_model.safeguard(src_d, apply_transform(T, src_d), corr)
         assert fitness > 0.9
         assert float(rotation_error(T_rs, T)) < 1.0 and float(translation_error(T_rs, T)) < 0.02
-        res = model(src, tgt)
+        res = model.eval()(src, tgt)
         assert res.extras["solver"] == "safeguard_ransac"
         assert res.extras["weight_sum"] < res.extras["weight_sum_threshold"]
         assert not res.transform.requires_grad
+
+    def test_training_never_runs_the_safeguard(self, monkeypatch):
+        # Upstream's trainer has no RANSAC: in training the guard's failure leaves the (constant-free) fallback.
+        src, tgt, _ = make_pair(300, seed=1, max_angle=60.0)
+        model = DGRModel(CoordEncoder(), ConstantLogits(-1.0), voxel_size=0.05)
+
+        def no_ransac(*args, **kwargs):
+            raise AssertionError("safeguard RANSAC ran in training mode")
+
+        monkeypatch.setattr(model, "safeguard", no_ransac)
+        res = model.train()(src, tgt)
+        assert res.extras["solver"] == "procrustes_fallback"
+        assert res.extras["weight_sum"] < res.extras["weight_sum_threshold"]
 
     def test_guard_passes_with_small_cloud_threshold(self):
         src, tgt, _ = make_pair()

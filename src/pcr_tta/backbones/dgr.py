@@ -532,8 +532,9 @@ class DGRConfig:
         weight_threshold: sigmoid weights below this are set to zero before Procrustes (DGR: 0.05).
         min_weight_sum: absolute floor of the weight-sum guard (DGR: 200; lower it for small clouds).
         min_weight_ratio: the guard requires ``sum(w) >= max(min_weight_sum, min_weight_ratio * K)`` (DGR: 0.05).
-        safeguard: when the guard fails, run Open3D RANSAC on the correspondences; otherwise fit Procrustes
-            anyway (on the top-weighted correspondences if needed).
+        safeguard: when the guard fails in eval mode, run Open3D RANSAC on the correspondences; otherwise, and
+            always in training mode (upstream's trainer has no RANSAC), fit Procrustes anyway (on the
+            top-weighted correspondences if needed).
         ransac_distance: RANSAC inlier distance in voxels (DGR: 2).
         ransac_n: RANSAC sample size (DGR: 4).
         ransac_max_iteration: RANSAC iterations.
@@ -735,7 +736,9 @@ class DGRModel(VoxelEncoderModel):
                     break_threshold_ratio=c.global_refine_break_ratio,
                 )
                 extras["solver"] = "procrustes+global_refine"
-        elif self.config.safeguard and corr.shape[0] >= self.config.ransac_n:
+        elif self.config.safeguard and not self.training and corr.shape[0] >= self.config.ransac_n:
+            # Eval only, as upstream (its register(), not its trainer): in training the RANSAC pose is a constant
+            # no loss term reads, and 100k iterations cost up to ~75 s a pair on one thread.
             with torch.no_grad():
                 T, fitness = self.safeguard(src, tgt, corr)
             extras["solver"] = "safeguard_ransac"
