@@ -541,11 +541,16 @@ def _shared_encoder(name: str, backbone: str, description: str) -> TrainingRecip
     jobs on two cores), which is what makes both heads trainable here.
     """
     base = _real(name, backbone, True, description)
+    if backbone == "dhvr":
+        # One positive bin among tens of thousands: plain BCE (upstream's) drove validation RR from 34 % (the
+        # untrained refiner is plain Hough voting) to 16 % in 250 steps; the balanced positive keeps the ranking.
+        base = base.replace(model=dataclasses.replace(base.model, head={"bin_pos_weight": "balanced"}),
+                            primary=dataclasses.replace(base.primary, val_every=200))
     return base.replace(
         init="pointdsc-indoor",
         init_modules=("model.encoder", "aux_tasks"),
         model=dataclasses.replace(base.model, descriptor_weight=0.0),
-        primary=dataclasses.replace(base.primary, steps=1000, val_every=250, cpu_budget_hours=0.6),
+        primary=dataclasses.replace(base.primary, steps=1000, cpu_budget_hours=0.6),
         # lr 1e-4 as in pointdsc-outdoor-aux: the encoder and the auxiliary heads come trained; the joint stage
         # mainly fits the balancer and the correspondence task on the new head.
         # Probe (two jobs on two cores): joint ~6-11 s and meta ~10 s per step.

@@ -247,6 +247,24 @@ class TestDHVRModel:
         assert float(skipped.detach()) == 0.0 and skipped.requires_grad
         assert float(model.primary_loss(src, src, res, torch.eye(4, dtype=torch.float64)).detach()) > 0
 
+    def test_balanced_bin_loss_weighs_the_positive_as_all_negatives_together(self):
+        src, _, _, _, _ = outlier_correspondences(300, 0.0)
+        model = DHVRModel(CoordEncoder(), seeded(HoughRefiner), config=DHVRConfig(num_trial=2000))
+        res = model(src, src.clone())
+        eye = torch.eye(4, dtype=torch.float64)
+        target, _ = model.hough_target(res, eye)
+        logits = res.extras["bin_logits"]
+        labels = torch.zeros_like(logits)
+        labels[target] = 1.0
+        expected = torch.nn.functional.binary_cross_entropy_with_logits(
+            logits, labels, pos_weight=torch.tensor(float(logits.numel() - 1)))
+        balanced = DHVRModel(CoordEncoder(), model.refiner, config=DHVRConfig(num_trial=2000, bin_pos_weight="balanced"))
+        assert torch.allclose(balanced.primary_loss(src, src, res, eye), expected)
+        assert logits.numel() > 2 and not torch.allclose(model.primary_loss(src, src, res, eye), expected)
+        for bad in ("equal", 0.0):
+            with pytest.raises(ValueError, match="bin_pos_weight must be positive or 'balanced'"):
+                DHVRConfig(bin_pos_weight=bad)
+
     def test_float64(self):
         src, _, _, _, _ = outlier_correspondences(200, 0.0, dtype=torch.float64)
         model = DHVRModel(CoordEncoder(), seeded(HoughRefiner), config=DHVRConfig(num_trial=1000)).double()

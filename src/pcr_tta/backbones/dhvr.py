@@ -488,7 +488,11 @@ class DHVRConfig:
             concatenated with duplicates kept (a mutual match appears twice, so triplet sampling draws it twice as
             often); ``False`` uses the deduplicated union (``match_mode="bidirectional"``). With
             ``max_correspondences`` each direction is capped separately.
-        bin_pos_weight: ``pos_weight`` of the bin BCE (DHVR: 1, plain BCE).
+        bin_pos_weight: ``pos_weight`` of the bin BCE (DHVR: 1, plain BCE), or ``"balanced"``: the number of
+            negative bins, so the one positive weighs as much as all the others together. With plain BCE over
+            tens of thousands of occupied bins and one positive, the cheapest fit is every logit low, and the
+            refiner can lose the vote-count ranking it starts from (``dhvr-indoor``: validation RR 34 % before
+            training, 16 % after 250 steps).
         seed: seed of the per-call generator when ``forward`` gets none (deterministic by default).
         max_correspondences: optional cap on correspondences (best feature distance first).
     """
@@ -506,7 +510,7 @@ class DHVRConfig:
     target_distance: str = "euclidean"
     subsample: str = "random"
     concatenate_matches: bool = False
-    bin_pos_weight: float = 1.0
+    bin_pos_weight: float | str = 1.0
     seed: int = 0
     max_correspondences: int | None = None
 
@@ -515,8 +519,11 @@ class DHVRConfig:
             raise ValueError(f"num_trial and sample_factor must be >= 1, got {self.num_trial}, {self.sample_factor}")
         for name in ("min_edge", "max_edge_diff", "r_binsize", "t_binsize", "inlier_threshold",
                      "pseudo_logit_sharpness", "max_target_bin_distance", "bin_pos_weight"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+            if name == "bin_pos_weight" and self.bin_pos_weight == "balanced":
+                continue
+            if isinstance(getattr(self, name), str) or not getattr(self, name) > 0:
+                extra = " or 'balanced'" if name == "bin_pos_weight" else ""
+                raise ValueError(f"{name} must be positive{extra}, got {getattr(self, name)!r}")
         if self.refine_iterations < 0:
             raise ValueError(f"refine_iterations must be >= 0, got {self.refine_iterations}")
         if self.target_distance not in ("euclidean", "index_l1"):
@@ -670,7 +677,8 @@ class DHVRModel(VoxelEncoderModel):
         self, source: Tensor, target: Tensor, result: RegistrationResult, T_target_source: Tensor
     ) -> Tensor:
         """DHVR's loss: BCE with logits over the occupied Hough bins, one-hot target at the occupied bin nearest the
-        ground truth (``config.bin_pos_weight`` weights the positive; DHVR uses 1).
+        ground truth (``config.bin_pos_weight`` weights the positive; DHVR uses 1; ``"balanced"``: the number of
+        negative bins).
 
         Returns a zero that is still attached to the refiner when the target is skipped (nearest bin more than
         ``max_target_bin_distance`` bins away, or no votes), so ``loss.backward()`` always works. Only the refiner
@@ -684,5 +692,6 @@ class DHVRModel(VoxelEncoderModel):
             return 0.0 * base
         labels = torch.zeros_like(logits)
         labels[target_bin] = 1.0
-        pos_weight = torch.tensor(self.config.bin_pos_weight, dtype=logits.dtype, device=logits.device)
+        weight = logits.numel() - 1 if self.config.bin_pos_weight == "balanced" else self.config.bin_pos_weight
+        pos_weight = torch.tensor(max(float(weight), 1.0), dtype=logits.dtype, device=logits.device)
         return F.binary_cross_entropy_with_logits(logits, labels, pos_weight=pos_weight)
