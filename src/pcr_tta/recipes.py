@@ -546,6 +546,13 @@ def _shared_encoder(name: str, backbone: str, description: str) -> TrainingRecip
         # untrained refiner is plain Hough voting) to 16 % in 250 steps; the balanced positive keeps the ranking.
         base = base.replace(model=dataclasses.replace(base.model, head={"bin_pos_weight": "balanced"}),
                             primary=dataclasses.replace(base.primary, val_every=200))
+    else:
+        # After 300 steps with upstream's defaults (unbalanced BCE, every one-way match: K ~ 5k at 5-20 %
+        # inliers) the inlier network ranked inliers at chance (AUC 0.50-0.63 on 6 validation pairs, RR 3 % at
+        # step 250). DGR's own "balanced" option and the cap the PointDSC head uses (best 2000 by feature distance)
+        # give it a learnable signal in a CPU-sized run.
+        base = base.replace(model=dataclasses.replace(
+            base.model, head={"balanced_bce": True, "max_correspondences": base.model.max_correspondences}))
     return base.replace(
         init="pointdsc-indoor",
         init_modules=("model.encoder", "aux_tasks"),

@@ -64,7 +64,11 @@ def spatial_compatibility(src_keypts: Tensor, tgt_keypts: Tensor, sigma_d: float
         ``(B, N, N)`` compatibility in ``[0, 1]`` (1 on the diagonal).
     """
     d = pairwise_distances(src_keypts, src_keypts) - pairwise_distances(tgt_keypts, tgt_keypts)
-    return torch.clamp(1.0 - d**2 / sigma_d**2, min=0.0)
+    if torch.is_grad_enabled() and (src_keypts.requires_grad or tgt_keypts.requires_grad
+                                    or (isinstance(sigma_d, Tensor) and sigma_d.requires_grad)):
+        return torch.clamp(1.0 - d**2 / sigma_d**2, min=0.0)
+    # Without autograd the same arithmetic in place: one (B, N, N) block instead of five.
+    return d.square_().div_(sigma_d**2).neg_().add_(1.0).clamp_(min=0.0)
 
 
 def power_iteration(M: Tensor, num_iterations: int = 10) -> Tensor:
@@ -213,12 +217,15 @@ class NonLocalBlock(nn.Module):
         """``feat`` ``(B, C, N)``, ``attention`` (spatial compatibility) ``(B, N, N)`` -> ``(B, C, N)``."""
         bs, n = feat.shape[0], feat.shape[-1]
         c = self.num_channels // self.head
-        Q = self.projection_q(feat).view(bs, self.head, c, n)
+        # 1/sqrt(C) scales Q (C x N) rather than the logits (N x N), and β multiplies the logits in place: two
+        # fewer passes and allocations over the N x N block, the most expensive part of plain outdoor inference.
+        # In place is safe under autograd: the product's backward needs Q and K, not its output.
+        Q = (self.projection_q(feat) * c**-0.5).view(bs, self.head, c, n)
         K = self.projection_k(feat).view(bs, self.head, c, n)
         V = self.projection_v(feat).view(bs, self.head, c, n)
-        logits = torch.einsum("bhco,bhci->bhoi", Q, K) / c**0.5
-        weight = torch.softmax(attention[:, None, :, :] * logits, dim=-1)
-        message = torch.einsum("bhoi,bhci->bhco", weight, V).reshape(bs, -1, n)
+        logits = torch.matmul(Q.transpose(-1, -2), K)  # (B, H, N, N): logits[o, i] = q_o · k_i / sqrt(C)
+        weight = torch.softmax(logits.mul_(attention[:, None, :, :]), dim=-1)
+        message = torch.matmul(V, weight.transpose(-1, -2)).reshape(bs, -1, n)  # (B, H, C, N)
         return feat + self.fc_message(message)
 
 
