@@ -200,7 +200,8 @@ def test_the_indoor_model_ships():
 
 
 def test_shipped_models_are_methods():
-    assert {"pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "trained"} <= set(available_methods())
+    assert {"pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dhvr-indoor",
+            "trained"} <= set(available_methods())
 
 
 @pytest.mark.skipif(not SHIPPED, reason="no shipped weights in this checkout")
@@ -236,6 +237,8 @@ class TestShipped:
         # Trained one pair per batch, the PointDSC head's BatchNorm needs per-pair statistics: with running
         # averages its logits come out offset by hundreds (sigmoid saturates, every loss on them explodes).
         wrapper = pretrained(name)
+        if wrapper.recipe.model.backbone == "dhvr":
+            pytest.skip("DHVR's inlier logits are pseudo logits from residuals (no network, no BatchNorm)")
         pair = valid_pairs(wrapper.recipe.domain.config(), 1, seed=2)[0][0]
         logits = wrapper.register(pair).inlier_logits
         assert float(logits.abs().median()) < 50.0, (wrapper.norm, float(logits.abs().median()))

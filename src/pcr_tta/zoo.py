@@ -84,7 +84,8 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
     Args:
         name: one of :func:`available` (``"pointdsc-indoor"``: 3DMatch-like RGB-D scans, 5 cm voxels;
             ``"pointdsc-outdoor"``: KITTI-like LiDAR sweeps, 30 cm voxels, primary training only, TTA off;
-            ``"pointdsc-outdoor-aux"``: the same model after joint and meta-auxiliary training, TTA on).
+            ``"pointdsc-outdoor-aux"``: the same model after joint and meta-auxiliary training, TTA on;
+            ``"dhvr-indoor"``: ``pointdsc-indoor``'s encoder with a trained DHVR Hough-voting head, TTA on).
         device: where the wrapper lives.
         directory: read the files from here instead of the package (for exported, not yet shipped models).
         **overrides: test-time settings to change on the returned wrapper: :class:`~pcr_tta.InnerLoopConfig`
