@@ -548,8 +548,8 @@ def _shared_encoder(name: str, backbone: str, description: str) -> TrainingRecip
                             primary=dataclasses.replace(base.primary, val_every=200))
     else:
         # After 300 steps with upstream's defaults (unbalanced BCE, every one-way match: K ~ 5k at 5-20 %
-        # inliers) the inlier network ranked inliers at chance (AUC 0.50-0.63 on 6 validation pairs, RR 3 % at
-        # step 250). DGR's own "balanced" option and the cap the PointDSC head uses (best 2000 by feature distance)
+        # inliers) the inlier network ranked inliers near chance (AUC 0.52-0.66 on 6 validation pairs at step 325,
+        # RR 3 % at step 250; experiments/head_diagnostics.py). DGR's own "balanced" option and the cap the PointDSC head uses (best 2000 by feature distance)
         # give it a learnable signal in a CPU-sized run.
         base = base.replace(model=dataclasses.replace(
             base.model, head={"balanced_bce": True, "max_correspondences": base.model.max_correspondences}))

@@ -261,6 +261,9 @@ class TestDHVRModel:
         balanced = DHVRModel(CoordEncoder(), model.refiner, config=DHVRConfig(num_trial=2000, bin_pos_weight="balanced"))
         assert torch.allclose(balanced.primary_loss(src, src, res, eye), expected)
         assert logits.numel() > 2 and not torch.allclose(model.primary_loss(src, src, res, eye), expected)
+        half = DHVRModel(CoordEncoder(), model.refiner, config=DHVRConfig(num_trial=2000, bin_pos_weight=0.5))
+        assert torch.allclose(half.primary_loss(src, src, res, eye), torch.nn.functional.binary_cross_entropy_with_logits(
+            logits, labels, pos_weight=torch.tensor(0.5)))  # a numeric weight is used as given
         for bad in ("equal", 0.0):
             with pytest.raises(ValueError, match="bin_pos_weight must be positive or 'balanced'"):
                 DHVRConfig(bin_pos_weight=bad)

@@ -692,6 +692,8 @@ class DHVRModel(VoxelEncoderModel):
             return 0.0 * base
         labels = torch.zeros_like(logits)
         labels[target_bin] = 1.0
-        weight = logits.numel() - 1 if self.config.bin_pos_weight == "balanced" else self.config.bin_pos_weight
-        pos_weight = torch.tensor(max(float(weight), 1.0), dtype=logits.dtype, device=logits.device)
+        weight = self.config.bin_pos_weight
+        if weight == "balanced":
+            weight = max(logits.numel() - 1, 1)  # a lone occupied bin has no negatives to balance
+        pos_weight = torch.tensor(float(weight), dtype=logits.dtype, device=logits.device)
         return F.binary_cross_entropy_with_logits(logits, labels, pos_weight=pos_weight)
