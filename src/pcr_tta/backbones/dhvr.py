@@ -518,12 +518,12 @@ class DHVRConfig:
         if self.num_trial < 1 or self.sample_factor < 1:
             raise ValueError(f"num_trial and sample_factor must be >= 1, got {self.num_trial}, {self.sample_factor}")
         for name in ("min_edge", "max_edge_diff", "r_binsize", "t_binsize", "inlier_threshold",
-                     "pseudo_logit_sharpness", "max_target_bin_distance", "bin_pos_weight"):
-            if name == "bin_pos_weight" and self.bin_pos_weight == "balanced":
-                continue
-            if isinstance(getattr(self, name), str) or not getattr(self, name) > 0:
-                extra = " or 'balanced'" if name == "bin_pos_weight" else ""
-                raise ValueError(f"{name} must be positive{extra}, got {getattr(self, name)!r}")
+                     "pseudo_logit_sharpness", "max_target_bin_distance"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        w = self.bin_pos_weight
+        if w != "balanced" and (isinstance(w, str) or not w > 0):
+            raise ValueError(f"bin_pos_weight must be positive or 'balanced', got {w!r}")
         if self.refine_iterations < 0:
             raise ValueError(f"refine_iterations must be >= 0, got {self.refine_iterations}")
         if self.target_distance not in ("euclidean", "index_l1"):
