@@ -120,6 +120,9 @@ INDOOR, OUTDOOR = "pointdsc-indoor", "pointdsc-outdoor"
 #: The outdoor model after joint and meta-auxiliary training (recipe ``pointdsc-outdoor-aux``, started from
 #: ``pointdsc-outdoor``): trained auxiliary heads, so TTA on. Its conditions re-test the outdoor conditions' pairs.
 OUTDOOR_AUX = "pointdsc-outdoor-aux"
+#: The DHVR head trained on pointdsc-indoor's encoder (recipe ``dhvr-indoor``): TTA on, its conditions re-test the
+#: indoor conditions' pairs.
+DHVR = "dhvr-indoor"
 _CLASSICAL = ("fpfh-ransac", "fgr")
 #: Where experiments/train_seeds.py exports the retrained stages (not committed: rerun it to make them).
 SEED_WEIGHTS = "runs/seeds/weights"
@@ -129,7 +132,7 @@ _STAGE_QUESTION = {
     "meta": "After meta-auxiliary training, as the shipped model (seed 0): does TTA's effect hold across seeds?",
 }
 
-#: The conditions, in the order of the page. The indoor model and ``pointdsc-outdoor-aux`` carry TTA;
+#: The conditions, in the order of the page. The indoor model, ``dhvr-indoor`` and ``pointdsc-outdoor-aux`` carry TTA;
 #: ``pointdsc-outdoor`` (primary training only, no trained auxiliary heads) has no TTA rows.
 CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("indoor", "In-domain, indoor (RGB-D rooms, 30-90 % overlap)", INDOOR, "indoor-varied", "indoor",
@@ -168,6 +171,15 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("outdoor-aux-lidar32", "Sensor shift, outdoor, TTA: the auxiliary-trained model on 32-ring LiDAR",
               OUTDOOR_AUX, "outdoor-lidar32", "outdoor", ("plain", "tta"), versus="outdoor-lidar32",
               question="`outdoor-lidar32`'s pairs: a sparser, noisier sensor than training."),
+    Condition("dhvr-indoor", "In-domain, indoor, second backbone: a DHVR head on the indoor encoder", DHVR,
+              "indoor-varied", "indoor", ("plain", "tta", "plain[norm=frozen]"), versus="indoor",
+              question="`indoor`'s pairs with the shipped DHVR model (pointdsc-indoor's FCGF, a trained Hough-voting "
+                       "refiner): does TTA help a second backbone, whose correspondence task carries no gradient "
+                       "(DHVR's logits are vote counts), and how does DHVR compare with PointDSC pair by pair?"),
+    Condition("dhvr-indoor-lomatch", "Low overlap, indoor, second backbone: DHVR at 10-30 % overlap", DHVR,
+              "indoor-lomatch", "indoor", ("plain", "tta"), versus="indoor-lomatch",
+              question="`indoor-lomatch`'s pairs with the DHVR model: the paper's largest TTA gain was at low overlap "
+                       "with DGR, a backbone other than PointDSC."),
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4).", ablation=True),
@@ -204,6 +216,8 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
       for seed in (1, 2) for stage in ("meta", "joint", "primary")],
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
+    Condition("real-3dmatch-dhvr", "Real scans, second backbone: 3DMatch (redkitchen), the DHVR model", DHVR,
+              "real:3dmatch_redkitchen", "indoor", ("plain", "tta"), versus="real-3dmatch", question="Reality check."),
     Condition("real-kitti", "Real scans: KITTI (sequence 00)", OUTDOOR, "real:kitti_seq00", "outdoor",
               ("plain", *_CLASSICAL), question="Reality check."),
     Condition("real-kitti-aux", "Real scans, TTA: KITTI (sequence 00), the auxiliary-trained outdoor model",
