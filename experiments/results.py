@@ -171,6 +171,9 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("outdoor-aux-lidar32", "Sensor shift, outdoor, TTA: the auxiliary-trained model on 32-ring LiDAR",
               OUTDOOR_AUX, "outdoor-lidar32", "outdoor", ("plain", "tta"), versus="outdoor-lidar32",
               question="`outdoor-lidar32`'s pairs: a sparser, noisier sensor than training."),
+    Condition("outdoor-aux-lomatch", "Low overlap, outdoor, TTA: the auxiliary-trained model at 10-35 % overlap",
+              OUTDOOR_AUX, "outdoor-lomatch", "outdoor", ("plain", "tta"), versus="outdoor-lomatch",
+              question="`outdoor-lomatch`'s pairs: the low-overlap condition, outdoors, with TTA."),
     Condition("dhvr-indoor", "In-domain, indoor, second backbone: a DHVR head on the indoor encoder", DHVR,
               "indoor-varied", "indoor", ("plain", "tta", "plain[norm=frozen]"), versus="indoor",
               question="`indoor`'s pairs with the shipped DHVR model (pointdsc-indoor's FCGF, a trained Hough-voting "
