@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import stat
+
 import pytest
 
 from pcr_tta._atomic import atomic_write
@@ -35,3 +38,21 @@ def test_missing_directory_is_a_clear_error(tmp_path):
     with pytest.raises(NotADirectoryError, match="not a directory"):
         with atomic_write(tmp_path / "file" / "a.txt", "w"):
             pass
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX permission bits")
+def test_a_new_file_gets_the_umask_permissions_and_a_replaced_file_keeps_its_own(tmp_path):
+    old = os.umask(0o027)
+    try:
+        with atomic_write(tmp_path / "new.txt", "w") as fh:
+            fh.write("x")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "new.txt").stat().st_mode) == 0o640  # not mkstemp's 0600
+
+    kept = tmp_path / "kept.txt"
+    kept.write_text("old")
+    kept.chmod(0o604)
+    with atomic_write(kept, "w") as fh:
+        fh.write("new")
+    assert stat.S_IMODE(kept.stat().st_mode) == 0o604 and kept.read_text() == "new"

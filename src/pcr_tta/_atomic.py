@@ -16,6 +16,15 @@ from typing import IO, Iterator
 __all__ = ["atomic_write"]
 
 
+def _permissions(path: Path) -> int:
+    try:
+        return path.stat().st_mode & 0o7777
+    except FileNotFoundError:
+        umask = os.umask(0)  # the only portable way to read the umask is to set it
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "wb", **open_kwargs) -> Iterator[IO]:
     """Open a temporary file next to ``path`` for writing; on success it atomically becomes ``path``.
@@ -43,6 +52,9 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb", **open_kwargs) -> It
         open_kwargs.setdefault("encoding", "utf-8")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
     try:
+        # mkstemp creates the file 0600; the result should have the permissions an ordinary open() would give
+        # (the replaced file's, or 0666 less the umask), or a checkpoint shared in a group is unreadable to it.
+        os.chmod(tmp, _permissions(path))
         with os.fdopen(fd, mode, **open_kwargs) as fh:
             yield fh
             fh.flush()
