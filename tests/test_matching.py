@@ -20,7 +20,8 @@ class TestNearestNeighbors:
         i2, d2 = nearest_neighbors(a, b)
         assert torch.equal(i1, i2) and torch.allclose(d1, d2, atol=1e-6)
 
-    @pytest.mark.parametrize("m", [5, 3000, 40000])  # 40000 reference rows: blocks of 32 query rows
+    # 255 / 256 / 257: either side of the two-stage argmax (groups of 128 columns, the last one padded)
+    @pytest.mark.parametrize("m", [5, 255, 256, 257, 3000, 40000])  # 40000 reference rows: blocks of 32 query rows
     def test_descriptor_form_equals_brute_force(self, m):
         """``exact=False`` (matrix-product scores, blocked) picks the brute-force neighbours of unit-norm
         descriptors and returns their exact distances."""
@@ -32,6 +33,18 @@ class TestNearestNeighbors:
         assert i.dtype == torch.int64 and i.shape == (150,) and d.shape == (150,)
         assert torch.equal(i, ref.argmin(dim=1))
         assert torch.allclose(d.double(), ref.min(dim=1).values, atol=1e-5)
+
+    @pytest.mark.parametrize("m", [200, 1000])
+    def test_descriptor_form_breaks_ties_at_the_first_reference_row(self, m):
+        """Duplicated reference rows (equal scores in different column groups) resolve to the smaller index, as
+        ``argmin`` does."""
+        g = torch.Generator().manual_seed(4)
+        b = torch.nn.functional.normalize(torch.randn(m, 16, generator=g), dim=1)
+        b[m - 1] = b[3]  # a later copy, in another group of columns
+        b[130] = b[700 % m]
+        a = b[[3, 700 % m, 130, m - 1]] + 1e-4
+        i, _ = nearest_neighbors(a, b, exact=False)
+        assert i.tolist() == [3, min(130, 700 % m), min(130, 700 % m), 3]
 
     def test_descriptor_form_empty_query(self):
         i, d = nearest_neighbors(torch.zeros(0, 4), torch.randn(3, 4), exact=False)
@@ -81,12 +94,13 @@ def _mutual_reference(a, b):
 
 
 @pytest.mark.parametrize("chunk", [7, 64, 4096])
-def test_mutual_nearest_neighbors_equals_brute_force(chunk):
+@pytest.mark.parametrize("m", [250, 257, 700])  # 257, 700: the two-stage row argmax over padded column groups
+def test_mutual_nearest_neighbors_equals_brute_force(chunk, m):
     from pcr_tta.matching import mutual_nearest_neighbors
 
     g = torch.Generator().manual_seed(5)
     a = torch.nn.functional.normalize(torch.randn(300, 16, generator=g, dtype=torch.float64), dim=1)
-    b = torch.nn.functional.normalize(torch.randn(250, 16, generator=g, dtype=torch.float64), dim=1)
+    b = torch.nn.functional.normalize(torch.randn(m, 16, generator=g, dtype=torch.float64), dim=1)
     i, j, dist = mutual_nearest_neighbors(a, b, chunk=chunk)
     ri, rj = _mutual_reference(a, b)
     assert torch.equal(i, ri) and torch.equal(j, rj) and i.numel() > 20
