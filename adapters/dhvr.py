@@ -151,6 +151,7 @@ class DHVRAdapter(DelegatingAdapter):
         self.model = inner
         self.max_correspondences = inner.max_correspondences
         self.inlier_threshold = inner.inlier_threshold
+        self.differentiable_rejection = inner.differentiable_rejection
 
     # ------------------------------------------------------------------------------------------- stages
     def forward(self, source: Tensor, target: Tensor, generator: torch.Generator | None = None) -> RegistrationResult:

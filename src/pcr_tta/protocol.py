@@ -57,6 +57,11 @@ class RegistrationModel(nn.Module):
             it (labels for :meth:`primary_loss` and the correspondence auxiliary task).
         weight_threshold: weights at or below this are dropped in :meth:`procrustes` (DGR uses 0.05).
         translation_loss_weight: weight of the translation error (metres) against rotation error (radians).
+        differentiable_rejection: whether :meth:`reject`'s logits carry a gradient to the model's parameters.
+            ``False`` for models whose logits are read off a hard estimate (DHVR's pseudo logits, from residuals
+            under the Hough peak): auxiliary tasks that read only :meth:`reject` are then constants of the
+            parameters, and test-time adaptation leaves them out (see
+            :meth:`~pcr_tta.auxiliary.AuxiliaryTask.differentiable_for`).
     """
 
     shared_modules: ClassVar[tuple[str, ...]] = ("encoder",)
@@ -65,6 +70,7 @@ class RegistrationModel(nn.Module):
     inlier_threshold: float = 0.10
     weight_threshold: float = 0.0
     translation_loss_weight: float = 1.0
+    differentiable_rejection: bool = True
 
     # ----------------------------------------------------------------------------------------------- stages
     def preprocess(self, points: Tensor) -> Tensor:

@@ -83,6 +83,9 @@ class TTADiagnostics:
         adapt_seconds: time spent adapting (preprocessing, plans and the inner loop).
         total_seconds: time of the whole call (adaptation + registration).
         cache_level: how much encoder work was reused across steps (see :mod:`pcr_tta.auxiliary.encodings`).
+        skipped_tasks: auxiliary tasks left out of the objective because their loss carries no gradient to
+            this model (:meth:`~pcr_tta.auxiliary.AuxiliaryTask.differentiable_for`; e.g. the correspondence task
+            on DHVR, whose logits are pseudo logits). ``losses`` and ``task_losses`` are over the other tasks.
         phases: seconds per phase of the call: ``preprocess``, ``plans`` (random draws and everything that does
             not depend on the adapted parameters), ``loss`` / ``grad`` / ``update`` (summed over the steps),
             ``final_loss``, ``register`` (with the adapted parameters), ``register_base`` (without).
@@ -98,6 +101,7 @@ class TTADiagnostics:
     adapt_seconds: float = 0.0
     total_seconds: float = 0.0
     cache_level: str = "none"
+    skipped_tasks: list[str] = field(default_factory=list)
     phases: dict[str, float] = field(default_factory=dict)
 
 
@@ -259,6 +263,7 @@ class TTAWrapper(nn.Module):
         self.aux_points = aux_points
         self.reuse_encodings = reuse_encodings
         self.divergence_ratio = divergence_ratio
+        self.constant_tasks()  # refuse, at construction, a task list that cannot adapt this model
         self.early_exit = early_exit
         self.adapt_names = self._resolve(adapt)
 
@@ -312,6 +317,24 @@ class TTAWrapper(nn.Module):
             raise ValueError(f"no trainable parameter selected for adaptation by adapt={adapt!r}")
         return [n for n in names if n in chosen]
 
+    def constant_tasks(self) -> list[str]:
+        """Auxiliary tasks whose loss carries no gradient to this model, which adaptation leaves out.
+
+        See :meth:`~pcr_tta.auxiliary.AuxiliaryTask.differentiable_for` (e.g. ``"correspondence"`` and
+        ``"entropy"`` on DHVR, whose ``reject`` gives pseudo logits).
+
+        Raises:
+            ValueError: every task is such a task while ``steps > 0`` (adaptation could not move any parameter).
+        """
+        constant = [name for name, task in self.aux_tasks.items() if not task.differentiable_for(self.model)]
+        if constant and len(constant) == len(self.aux_tasks) and self.config.steps > 0:
+            raise ValueError(
+                f"no auxiliary task can adapt this model: {constant} carry no gradient to "
+                f"{type(self.model).__name__} (its reject() logits are not differentiable); add a task that does, "
+                "e.g. 'reconstruction' or 'byol', or set steps=0"
+            )
+        return constant
+
     # ------------------------------------------------------------------------------------------ internals
     def aux_objective(self, source: Tensor, target: Tensor, ctx: AuxContext) -> tuple[Tensor, dict[str, Tensor]]:
         """Balanced auxiliary loss on preprocessed clouds: ``(L_aux, {task: ℓ_task})``. Never sees ground truth."""
@@ -339,8 +362,14 @@ class TTAWrapper(nn.Module):
         self, plans: Mapping[str, Any], ctx: AuxContext
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """``(L_aux, {task: ℓ_task})`` for the plans of :meth:`aux_plans`, with the current parameters."""
-        per_task = {name: task.loss_from_plan(self.model, plans[name], ctx) for name, task in self.aux_tasks.items()}
-        return self.balancer(per_task), per_task
+        skip = ctx.constant_tasks
+        per_task = {name: task.loss_from_plan(self.model, plans[name], ctx)
+                    for name, task in self.aux_tasks.items() if name not in skip}
+        if not skip:
+            return self.balancer(per_task), per_task
+        # A left-out task adds a constant to L_aux: zero in its place changes no gradient and no other weight.
+        zero = next(iter(per_task.values())).new_zeros(()) if per_task else torch.zeros(())
+        return self.balancer({**per_task, **{name: zero for name in skip}}), per_task
 
     def aux_loss_fn(
         self,
@@ -493,11 +522,15 @@ class TTAWrapper(nn.Module):
         state = self.functional_state()
         cache = self.encoding_cache()
         diag.cache_level = cache.level
+        # Their plans are still drawn (the generator's stream, and so every other draw, stays the same).
+        constant = self.constant_tasks()
+        diag.skipped_tasks = constant
         ctx = AuxContext(
             generator=generator,
             reference={n: p.detach() for n, p in live.items()},  # the pre-adaptation copy is BYOL's target
             prefixes=self.module_prefixes(),
             encodings=cache,
+            constant_tasks=frozenset(constant),
         )
         with torch.no_grad(), _timed(phases, "preprocess"):
             src_p, tgt_p = self.model.preprocess(src), self.model.preprocess(tgt)

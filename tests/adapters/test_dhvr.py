@@ -71,6 +71,7 @@ class TestDHVRAdapterNative:
         assert adapter.parameter_groups()["shared"] == ["model.encoder.scale"]
         mods = adapter.adaptable_modules()
         assert mods["encoder"] is model.encoder and mods["refiner"] is model.refiner
+        assert adapter.differentiable_rejection is False  # pseudo logits: TTA leaves the reject-only tasks out
 
     def test_rejects_other_objects(self):
         with pytest.raises(TypeError, match="official DHVR interface"):

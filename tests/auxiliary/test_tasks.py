@@ -145,3 +145,21 @@ class TestCorrespondence:
     def test_invalid(self):
         with pytest.raises(ValueError, match="keep_ratio"):
             CorrespondenceClassification(keep_ratio=0.0)
+
+
+def test_a_task_reaches_the_parameters_unless_it_reads_only_a_non_differentiable_reject():
+    """``differentiable_for``: True by default; the tasks that read only ``reject`` follow the model's
+    ``differentiable_rejection`` (False for DHVR's pseudo logits, native and adapted)."""
+    from pcr_tta.auxiliary import InlierEntropy
+    from pcr_tta.backbones import DHVRModel
+    from pcr_tta.protocol import RegistrationModel
+
+    model = tiny_model()
+    assert RegistrationModel.differentiable_rejection and model.differentiable_rejection
+    assert DHVRModel.differentiable_rejection is False
+    assert Reconstruction(feature_dim=8).differentiable_for(model) and BYOL(feature_dim=8).differentiable_for(model)
+    for task in (CorrespondenceClassification(), InlierEntropy()):
+        assert task.differentiable_for(model)
+        model.differentiable_rejection = False
+        assert not task.differentiable_for(model)
+        model.differentiable_rejection = True

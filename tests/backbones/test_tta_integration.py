@@ -100,6 +100,7 @@ class _BackboneChecks:
         for _ in range(2):
             out = wrapper(pair)
             assert out.extras["tta"].finite and out.extras["tta"].accepted
+            assert out.extras["tta"].skipped_tasks == []  # every task here reaches the parameters
             assert out.transform.shape == (4, 4) and bool(torch.isfinite(out.transform).all())
         assert_bit_identical(wrapper, before)
         adapted = wrapper.adapt(pair).params
@@ -174,15 +175,31 @@ class TestDHVRModelTTA(_BackboneChecks):
     head_prefix = "model.refiner."
     tta_tasks = ("reconstruction", "byol")
 
-    def test_correspondence_task_is_a_zero_gradient_not_a_crash(self, pair):
-        wrapper = TTAWrapper(self.build(), aux_tasks=["correspondence"], steps=2, lr=LR, adapt="shared")
-        before = snapshot(wrapper)
-        out = wrapper(pair)
-        diag = out.extras["tta"]
-        assert diag.finite and len(diag.losses) == 2
-        # No parameter receives a gradient, so SGD leaves every adapted parameter where it was.
-        assert not _changed(wrapper, wrapper.adapt(pair).params, "model.")
-        assert_bit_identical(wrapper, before)
+    @pytest.mark.parametrize("tasks", [["correspondence"], ["correspondence", "entropy"]])
+    def test_tasks_that_read_only_pseudo_logits_cannot_adapt_it_and_are_refused_by_name(self, tasks):
+        with pytest.raises(ValueError, match="correspondence.*carry no gradient to DHVRModel"):
+            TTAWrapper(self.build(), aux_tasks=tasks, steps=2, lr=LR)
+        TTAWrapper(self.build(), aux_tasks=tasks, steps=0)  # nothing to adapt, nothing refused
+
+    def test_correspondence_task_is_left_out_and_that_changes_no_gradient(self, pair, monkeypatch):
+        """Its loss is a constant of every parameter (matching gives indices, the logits are pseudo logits), so
+        leaving it out gives bit-identical adapted parameters, at a fraction of the cost."""
+        from pcr_tta.auxiliary import CorrespondenceClassification
+
+        wrapper = TTAWrapper(self.build(), aux_tasks=ALL_TASKS, steps=2, lr=LR)
+        assert wrapper.constant_tasks() == ["correspondence"]
+        lean = wrapper.adapt(pair)
+        assert lean.diagnostics.skipped_tasks == ["correspondence"]
+        assert all(set(t) == {"reconstruction", "byol"} for t in lean.diagnostics.task_losses)
+        monkeypatch.setattr(CorrespondenceClassification, "differentiable_for", lambda self, model: True)
+        full = wrapper.adapt(pair)
+        assert full.diagnostics.skipped_tasks == [] and "correspondence" in full.diagnostics.task_losses[0]
+        assert lean.params.keys() == full.params.keys()
+        assert all(torch.equal(lean.params[n], full.params[n]) for n in lean.params)
+        # The reported loss is L_aux without the constant term: the full one minus λ_cc · ℓ_cc.
+        lam = dict(zip(wrapper.balancer.names, wrapper.balancer.weights().tolist()))
+        cc = full.diagnostics.task_losses[0]["correspondence"]
+        assert lean.diagnostics.losses[0] == pytest.approx(full.diagnostics.losses[0] - lam["correspondence"] * cc)
 
     def test_all_tasks_including_correspondence_still_adapt_the_encoder(self, pair):
         wrapper = TTAWrapper(self.build(), aux_tasks=ALL_TASKS, steps=2, lr=LR)

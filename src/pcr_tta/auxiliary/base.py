@@ -32,12 +32,16 @@ class AuxContext:
             reference tensors of any module it holds.
         encodings: per-call memo of encoder work that cannot change across adaptation steps (``None``: encode
             from scratch every time). Tasks encode through :meth:`encode` so they benefit from it.
+        constant_tasks: names of tasks whose loss is a constant of the adapted parameters
+            (:meth:`AuxiliaryTask.differentiable_for` is ``False``); test-time adaptation leaves them out of the
+            objective. Empty in training.
     """
 
     generator: torch.Generator = field(default_factory=lambda: torch.Generator().manual_seed(0))
     reference: Mapping[str, Tensor] | None = None
     prefixes: Mapping[int, str] = field(default_factory=dict)
     encodings: EncodingCache | None = None
+    constant_tasks: frozenset[str] = frozenset()
 
     def encode(self, model: "RegistrationModel", points: Tensor) -> Tensor:
         """``model.encode(points)`` with the current parameters, through the per-call memo when there is one."""
@@ -110,6 +114,16 @@ class AuxiliaryTask(nn.Module):
     # that does not depend on the adapted parameters; ``loss_from_plan`` the rest. ``loss`` is exactly
     # ``loss_from_plan(prepare(...))``, so a plan may be reused across steps ("draws fixed per call") or drawn
     # anew at each step. Tasks that only implement ``loss`` keep working: their plan is the pair itself.
+    def differentiable_for(self, model: "RegistrationModel") -> bool:
+        """Whether this task's loss can carry a gradient to ``model``'s (or the task's own) parameters.
+
+        ``False`` marks a loss that is piecewise constant in every parameter (it reads only values the model computes
+        without a gradient path): test-time adaptation then leaves it out of the objective, which saves its cost
+        and changes no gradient (the balancer's weights are fixed there). Training keeps it, since its value still
+        trains the balancer. Default: ``True``.
+        """
+        return True
+
     def prepare(self, model: "RegistrationModel", source: Tensor, target: Tensor, ctx: AuxContext) -> Any:
         """Random draws and parameter-independent tensors of one loss evaluation (default: the two clouds)."""
         return (source, target)

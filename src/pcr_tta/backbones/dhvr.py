@@ -562,6 +562,8 @@ class DHVRModel(VoxelEncoderModel):
     """
 
     match_mode = "bidirectional"
+    #: The pseudo logits are residuals under the Hough peak (an argmax): no gradient reaches any parameter.
+    differentiable_rejection = False
 
     def __init__(
         self,
