@@ -14,7 +14,11 @@ Rows, each in a fresh subprocess with ``--threads`` threads:
 Seconds: median of ``--repeats`` calls after one warm-up call; ``x plain`` divides by the ``plain`` row of the same
 model and size. ``x own reg`` divides a TTA call by its own registration phase (``diagnostics.phases["register"]``,
 one plain inference inside the same call), which is immune to the machine's load changing between subprocesses.
-Peak: growth of the resident set during the first call (``benchmarks/_memory.py``).
+Peak: growth of the resident set during the first call (``benchmarks/_memory.py``). That is what the process
+costs, but glibc's allocator keeps freed heap blocks (its mmap threshold rises to 32 MiB after the first large
+free), so it also counts memory that is free but not returned. ``--live-peak`` adds a ``live MiB`` column from a
+second subprocess per row whose allocator returns every block of 64 KiB or more at once
+(``mallopt(M_MMAP_THRESHOLD)``): the resident set then follows the live tensors. Linux/glibc only.
 """
 
 from __future__ import annotations
@@ -68,6 +72,8 @@ def measure(name: str, row: str, points: int, repeats: int, threads: int) -> dic
     before = rss_mib()
     with PeakSampler() as sampler:
         out = call()
+    if repeats == 0:  # a live-peak child: only the first call's peak is wanted
+        return {"peak_growth_mib": max(0.0, sampler.peak - before)}
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -89,16 +95,25 @@ def main() -> None:
     p.add_argument("--points", type=int, nargs="+", default=[5000, 20000])
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--live-peak", action="store_true",
+                   help="also measure each first call's peak with an allocator that returns large blocks at once")
     p.add_argument("--_child", help=argparse.SUPPRESS)
+    p.add_argument("--_mmap", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args._child:
+        if args._mmap:
+            import ctypes
+
+            M_MMAP_THRESHOLD = -3  # glibc's malloc.h
+            if ctypes.CDLL("libc.so.6").mallopt(M_MMAP_THRESHOLD, 1 << 16) != 1:
+                raise SystemExit("mallopt(M_MMAP_THRESHOLD) failed (not glibc?)")
         name, row, points = json.loads(args._child)
-        print(json.dumps(measure(name, row, points, args.repeats, args.threads)))
+        print(json.dumps(measure(name, row, points, 0 if args._mmap else args.repeats, args.threads)))
         return
     names = args.models or available()
     print(f"torch {torch.__version__}, {args.threads} thread(s), median of {args.repeats} calls after one warm-up")
     print(f"{'model':<18} {'points':>6} {'src/tgt':>11} {'row':<7} {'seconds':>8} {'x plain':>8} {'x own reg':>9} "
-          f"{'peak MiB':>9}")
+          f"{'peak MiB':>9}" + (f" {'live MiB':>9}" if args.live_peak else ""))
     for name in names:
         for points in args.points:
             plain = None
@@ -106,12 +121,16 @@ def main() -> None:
                 cmd = [sys.executable, __file__, "--_child", json.dumps([name, row, points]),
                        "--repeats", str(args.repeats), "--threads", str(args.threads)]
                 r = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
+                live = ""
+                if args.live_peak:
+                    out = subprocess.run([*cmd, "--_mmap"], check=True, capture_output=True, text=True).stdout
+                    live = f" {json.loads(out.splitlines()[-1])['peak_growth_mib']:>9.0f}"
                 if row == "plain":
                     plain = r["seconds"]
                 ratio = f"{r['seconds'] / plain:.2f}" if plain and row != "encode" else "-"
                 own = f"{r['seconds'] / r['own_register']:.2f}" if r.get("own_register") else "-"
                 print(f"{name:<18} {points:>6} {r['n_src']:>5}/{r['n_tgt']:<5} {row:<7} {r['seconds']:>8.3f} "
-                      f"{ratio:>8} {own:>9} {r['peak_growth_mib']:>9.0f}", flush=True)
+                      f"{ratio:>8} {own:>9} {r['peak_growth_mib']:>9.0f}{live}", flush=True)
 
 
 if __name__ == "__main__":
