@@ -1,6 +1,7 @@
 """pcr-tta demo (`make demo`): the shipped pretrained models on real and shifted scans, with and without TTA.
 
-1. loads two shipped models, ``pcr_tta.pretrained("pointdsc-indoor")`` (synthetic RGB-D rooms, 5 cm) and
+1. loads three shipped models, ``pcr_tta.pretrained("pointdsc-indoor")`` and ``pcr_tta.pretrained("dhvr-indoor")``
+   (synthetic RGB-D rooms, 5 cm; the same encoder under a PointDSC and a DHVR head) and
    ``pcr_tta.pretrained("pointdsc-outdoor-aux")`` (synthetic LiDAR streets, 30 cm; the outdoor model with trained
    auxiliary heads, so it adapts too): no training happens here;
 2. registers the real pairs of ``../shared/data`` when that folder is present (3DMatch with the indoor model,
@@ -32,9 +33,9 @@ from pcr_tta.metrics import PRESETS, rotation_error, translation_error
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data" / "pairs"
-# model, real datasets of its domain, a shifted synthetic domain it never saw
-GROUPS = [("pointdsc-indoor", ["3dmatch_redkitchen"], "indoor-noisy"),
-          ("pointdsc-outdoor-aux", ["kitti_seq00"], "outdoor-lidar32")]
+# models of one domain (tested on the same pairs), real datasets of that domain, a shifted synthetic domain
+GROUPS = [(["pointdsc-indoor", "dhvr-indoor"], ["3dmatch_redkitchen"], "indoor-noisy"),
+          (["pointdsc-outdoor-aux"], ["kitti_seq00"], "outdoor-lidar32")]
 
 
 def _pairs(real: list[str], shifted: str, n_shifted: int, use_real: bool) -> list:
@@ -89,21 +90,28 @@ def main(argv: list[str] | None = None) -> int:
     summary = []
     picture = None
     header = f"{'pair':<44} {'method':<24} {'RE deg':>8} {'TE cm':>8} {'ok':>3} {'s':>6}"
-    for name, real, shifted in GROUPS:
-        if name not in available():
-            print(f"\n== {name}: not shipped in this version (see docs/pretrained.md); skipped")
+    for names, real, shifted in GROUPS:
+        for missing in [n for n in names if n not in available()]:
+            print(f"\n== {missing}: not shipped in this version (see docs/pretrained.md); skipped")
+        names = [n for n in names if n in available()]
+        if not names:
             continue
-        wrapper = pretrained(name)
-        preset = wrapper.recipe.domain.thresholds
+        wrappers = {name: pretrained(name) for name in names}
+        recipe = wrappers[names[0]].recipe
+        preset = recipe.domain.thresholds
         thr = PRESETS[preset]
-        methods = {name: wrapper.register, f"{name}+tta": wrapper,
-                   "fpfh-ransac-1m": build_method("fpfh-ransac", preset=preset, seed=0)}
-        if wrapper.config.steps == 0:  # shipped without trained auxiliary heads: TTA is off, the row would repeat
-            del methods[f"{name}+tta"]
+        methods = {}
+        for name, wrapper in wrappers.items():
+            methods[name] = wrapper.register
+            if wrapper.config.steps > 0:  # shipped without trained auxiliary heads: TTA is off, the row would repeat
+                methods[f"{name}+tta"] = wrapper
+        methods["fpfh-ransac-1m"] = build_method("fpfh-ransac", preset=preset, seed=0)
         pairs = _pairs(real, shifted, 1 if args.quick else args.shifted, use_real)
-        print(f"\n== {name} (trained on synthetic {wrapper.recipe.domain.name}; "
-              f"TTA: {wrapper.config.steps} {wrapper.config.optimizer} steps, lr {wrapper.config.lr:g}); "
+        print(f"\n== {' and '.join(names)}: trained on synthetic {recipe.domain.name}, tested on the same pairs; "
               f"RE < {thr.rotation_deg:g} deg, TE < {100 * thr.translation_m:g} cm")
+        for name, wrapper in wrappers.items():
+            c = wrapper.config
+            print(f"   {name}: TTA " + (f"{c.steps} {c.optimizer} steps, lr {c.lr:g}" if c.steps else "off"))
         print(header)
         scores: dict[str, list] = {m: [] for m in methods}
         for pair in pairs:
@@ -118,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
                 scores[m].append((ok, re, te, seconds))
                 print(f"{pair.name[-44:]:<44} {m:<24} {re:>8.2f} {100 * te:>8.1f} {'yes' if ok else 'no':>3} "
                       f"{seconds:>6.2f}", flush=True)
-                if m.startswith(name):
+                if m != "fpfh-ransac-1m":
                     transforms[m] = T
             if picture is None and pair.name.startswith(real[0]):
                 picture = out / "demo_before_after.png"

@@ -206,3 +206,5 @@ def test_demo_quick_registers_with_the_shipped_model(load, capsys, tmp_path):
     assert rc == 0
     assert "pointdsc-indoor+tta" in out and "fpfh-ransac-1m" in out and "RR %" in out
     assert "pointdsc-outdoor-aux+tta" in out  # both domains adapt
+    if "dhvr-indoor" in available():  # the second indoor head, on the same pairs
+        assert "dhvr-indoor+tta" in out
