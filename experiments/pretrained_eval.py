@@ -169,7 +169,9 @@ def render(results: list[dict]) -> str:
            "seconds are given); do not edit by hand: rerun the command. RR: registration recall with the model's "
            "thresholds; [lo, hi]: 95 % bootstrap interval over pairs; RE / TE: medians over successful pairs; "
            "s/pair: median wall seconds per pair. Test pairs are generated from a seed that neither training nor "
-           "validation used (other scenes).", ""]
+           "validation used (other scenes). The time ratios to RANSAC come from these evaluation runs (one thread, "
+           "on a 2-core machine often running other jobs, which slow the two methods unequally); the time bar's "
+           "measurement is `benchmarks/bench_vs_ransac.py` on an idle machine (docs/benchmarks.md).", ""]
     for r in results:
         t = r["thresholds"]
         m = r["meta"]
@@ -228,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-cards", action="store_true", help="do not write the results into the model cards")
     p.add_argument("--no-real", action="store_true", help="skip the real pairs of ../shared/data")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--render", action="store_true", help="only rewrite the page from the stored per-model results")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     names = args.models or available(args.directory)
@@ -237,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     folder = out.parent / out.stem  # per-model results and plots: docs/pretrained/<model>.json|png
     folder.mkdir(parents=True, exist_ok=True)
     command = ("python experiments/pretrained_eval.py " + " ".join(sys.argv[1:] if argv is None else argv)).strip()
-    for n in names:
+    for n in [] if args.render else names:
         r = evaluate_model(n, args)
         r["command"] = command
         r["meta"] = {"commit": _commit(), "date": time.strftime("%Y-%m-%d"),

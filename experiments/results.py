@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -178,11 +179,13 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               "indoor-varied", "indoor", ("plain", "tta", "plain[norm=frozen]"), versus="indoor",
               question="`indoor`'s pairs with the shipped DHVR model (pointdsc-indoor's FCGF, a trained Hough-voting "
                        "refiner): does TTA help a second backbone, whose correspondence task carries no gradient "
-                       "(DHVR's logits are vote counts), and how does DHVR compare with PointDSC pair by pair?"),
+                       "(DHVR's logits are vote counts), and how does DHVR compare with PointDSC pair by pair? (The TTA seconds "
+                       "here predate TTA leaving that task out, which changes no result: benchmarks/bench_pretrained.py "
+                       "measures the cost now.)"),
     Condition("dhvr-indoor-lomatch", "Low overlap, indoor, second backbone: DHVR at 10-30 % overlap", DHVR,
               "indoor-lomatch", "indoor", ("plain", "tta"), versus="indoor-lomatch",
               question="`indoor-lomatch`'s pairs with the DHVR model: the paper's largest TTA gain was at low overlap "
-                       "with DGR, a backbone other than PointDSC."),
+                       "with DGR, a backbone other than PointDSC. (TTA seconds as in `dhvr-indoor`.)"),
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4).", ablation=True),
@@ -343,7 +346,10 @@ def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], Regis
 
 
 # ------------------------------------------------------------------------------------------------ running
+@functools.cache
 def _commit() -> str:
+    """The commit of the code this process runs: read once, at the first run, so a later commit made while a long
+    run goes on (the process keeps the modules it imported) is not credited with its records."""
     out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT)
     dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
                            text=True, cwd=ROOT).stdout.strip()
