@@ -176,16 +176,15 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               OUTDOOR_AUX, "outdoor-lomatch", "outdoor", ("plain", "tta"), versus="outdoor-lomatch",
               question="`outdoor-lomatch`'s pairs: the low-overlap condition, outdoors, with TTA."),
     Condition("dhvr-indoor", "In-domain, indoor, second backbone: a DHVR head on the indoor encoder", DHVR,
-              "indoor-varied", "indoor", ("plain", "tta", "plain[norm=frozen]"), versus="indoor",
+              "indoor-varied", "indoor", ("plain", "tta", "plain[norm=batch]"), versus="indoor",
               question="`indoor`'s pairs with the shipped DHVR model (pointdsc-indoor's FCGF, a trained Hough-voting "
-                       "refiner): does TTA help a second backbone, whose correspondence task carries no gradient "
-                       "(DHVR's logits are vote counts), and how does DHVR compare with PointDSC pair by pair? (The TTA seconds "
-                       "here predate TTA leaving that task out, which changes no result: benchmarks/bench_pretrained.py "
-                       "measures the cost now.)"),
+                       "refiner; norm=frozen, chosen on the validation split): does TTA help a second backbone, whose "
+                       "correspondence task carries no gradient (DHVR's logits are vote counts, so TTA leaves it out), "
+                       "and how does DHVR compare with PointDSC pair by pair?"),
     Condition("dhvr-indoor-lomatch", "Low overlap, indoor, second backbone: DHVR at 10-30 % overlap", DHVR,
               "indoor-lomatch", "indoor", ("plain", "tta"), versus="indoor-lomatch",
               question="`indoor-lomatch`'s pairs with the DHVR model: the paper's largest TTA gain was at low overlap "
-                       "with DGR, a backbone other than PointDSC. (TTA seconds as in `dhvr-indoor`.)"),
+                       "with DGR, a backbone other than PointDSC."),
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4).", ablation=True),
