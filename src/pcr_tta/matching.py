@@ -42,18 +42,8 @@ def nearest_neighbors(
     # The scores block is written once and reduced once: memory-bound for descriptor widths (C ~ 32), so rows
     # are capped to keep it near cache size (~4 MB); 2.6x faster than cdist + min for 11k x 11k, C = 32, 2 threads
     # (benchmarks/bench_matching.py).
-    m = reference.shape[0]
-    rows = max(32, min(chunk, (1 << 20) // max(m, 1)))
-    neg_half_r2 = (-0.5 * (reference * reference).sum(1)).unsqueeze(0)  # (1, M)
-    reference_t = reference.T.contiguous()  # (C, M)
-    if m < 2 * _GROUP:
-        idx = torch.cat([torch.addmm(neg_half_r2, query[start : start + rows], reference_t).argmax(dim=1)
-                         for start in range(0, query.shape[0], rows)])
-        return idx, (query - reference[idx]).norm(dim=1)
-    # Padding columns score -inf (a zero descriptor plus -inf), so they never win.
-    pad = -m % _GROUP
-    neg_half_r2 = torch.nn.functional.pad(neg_half_r2, (0, pad), value=float("-inf"))
-    reference_t = torch.nn.functional.pad(reference_t, (0, pad))
+    rows = max(32, min(chunk, (1 << 20) // max(reference.shape[0], 1)))
+    neg_half_r2, reference_t = _padded_to_groups(-0.5 * (reference * reference).sum(1), reference)  # (1, M'), (C, M')
     idx = torch.cat([_row_argmax(torch.addmm(neg_half_r2, query[start : start + rows], reference_t))
                      for start in range(0, query.shape[0], rows)])
     return idx, (query - reference[idx]).norm(dim=1)
@@ -63,16 +53,37 @@ def nearest_neighbors(
 _GROUP = 128
 
 
+def _padded_to_groups(col_offset: Tensor, reference: Tensor) -> tuple[Tensor, Tensor]:
+    """The operands of the score block ``addmm(offset, query, reference_t)`` with the columns padded to whole
+    groups of :data:`_GROUP` when :func:`_row_argmax` will group them (``M >= 2 * _GROUP``).
+
+    Args:
+        col_offset: ``(M,)`` per-column term of the score (e.g. ``-|r|²/2``).
+        reference: ``(M, C)`` rows whose products with the query make the scores.
+
+    Returns:
+        ``((1, M'), (C, M'))``, contiguous; padding columns score ``-inf`` (a zero row plus ``-inf``), so they
+        never win a row.
+    """
+    m = reference.shape[0]
+    pad = -m % _GROUP if m >= 2 * _GROUP else 0
+    offset = torch.nn.functional.pad(col_offset.unsqueeze(0), (0, pad), value=float("-inf"))
+    return offset, torch.nn.functional.pad(reference.T, (0, pad)).contiguous()
+
+
 def _row_argmax(score: Tensor) -> Tensor:
-    """``score.argmax(dim=1)`` for a ``(R, M)`` block with ``M`` a multiple of :data:`_GROUP`, in two stages.
+    """``score.argmax(dim=1)`` of a ``(R, M)`` block, in two stages when ``M`` is whole groups of :data:`_GROUP`.
 
     torch's index reduction along a row is not vectorised on CPU and cost more than the matrix product that made
     the block; a value reduction (``amax``) is. So: the maximum of each group of :data:`_GROUP` columns (``amax``),
     the first group holding the row's maximum (``argmax`` over ``M / _GROUP`` values), then ``argmax`` within that
     group alone. The first maximal column wins, as with ``argmax``, and the neighbours are the same (measured in
-    benchmarks/bench_matching.py, with the one-``argmax`` form as its reference).
+    benchmarks/bench_matching.py, with the one-``argmax`` form as its reference). Blocks narrower than two groups
+    or not padded to whole groups (:func:`_padded_to_groups`) take one ``argmax``.
     """
-    r = score.shape[0]
+    r, m = score.shape
+    if m < 2 * _GROUP or m % _GROUP:
+        return score.argmax(dim=1)
     grouped = score.view(r, -1, _GROUP)  # (R, M / G, G)
     group = grouped.amax(dim=2).argmax(dim=1)  # (R,)
     within = grouped[torch.arange(r, device=score.device), group].argmax(dim=1)  # (R,) over (R, G)
@@ -97,17 +108,13 @@ def mutual_nearest_neighbors(a: Tensor, b: Tensor, *, chunk: int = 2048) -> tupl
     m = b.shape[0]
     a2, b2 = (a * a).sum(1), (b * b).sum(1)
     neg_half_b2 = (-0.5 * b2).unsqueeze(0)  # (1, M)
-    # Columns padded to whole groups for the two-stage row argmax (see nearest_neighbors); they score -inf and are
-    # cut off before the column pass.
-    grouped = m >= 2 * _GROUP
-    pad = -m % _GROUP if grouped else 0
-    padded_neg_half_b2 = torch.nn.functional.pad(neg_half_b2, (0, pad), value=float("-inf"))
-    b_t = torch.nn.functional.pad(b.T, (0, pad))  # (C, M + pad)
+    # The padding columns of the row pass are cut off before the column pass.
+    padded_neg_half_b2, b_t = _padded_to_groups(-0.5 * b2, b)  # (1, M'), (C, M')
     rows, cols, own, vals = [], [], [], []
     col_best = a.new_full((m,), float("-inf"))
     for start in range(0, a.shape[0], chunk):
-        padded = torch.addmm(padded_neg_half_b2, a[start : start + chunk], b_t)  # (c, M + pad): a·b − |b|²/2
-        j = _row_argmax(padded) if grouped else padded.argmax(dim=1)
+        padded = torch.addmm(padded_neg_half_b2, a[start : start + chunk], b_t)  # (c, M'): a·b − |b|²/2
+        j = _row_argmax(padded)
         v = padded.gather(1, j.unsqueeze(1)).squeeze(1)
         score = padded[:, :m]
         score.sub_(neg_half_b2).sub_(0.5 * a2[start : start + chunk].unsqueeze(1))  # a·b − |a|²/2
