@@ -85,9 +85,13 @@ class AuxiliaryTask(nn.Module):
 
     Attributes:
         name: registry name, also the key of the task's weight in the loss balancer.
+        reads_only_reject: the loss reaches parameters only through ``model.reject`` (matching gives indices), so
+            it carries no gradient to a model whose ``differentiable_rejection`` is ``False`` (see
+            :meth:`differentiable_for`).
     """
 
     name: ClassVar[str] = "auxiliary"
+    reads_only_reject: ClassVar[bool] = False
 
     def __new__(cls, *args, **kwargs):
         if getattr(cls, "loss", None) is AuxiliaryTask.loss:
@@ -120,9 +124,10 @@ class AuxiliaryTask(nn.Module):
         ``False`` marks a loss that is piecewise constant in every parameter (it reads only values the model computes
         without a gradient path): test-time adaptation then leaves it out of the objective, which saves its cost
         and changes no gradient (the balancer's weights are fixed there). Training keeps it, since its value still
-        trains the balancer. Default: ``True``.
+        trains the balancer. Default: ``True``, unless the task declares :attr:`reads_only_reject` and the model's
+        ``differentiable_rejection`` is ``False``.
         """
-        return True
+        return not self.reads_only_reject or bool(getattr(model, "differentiable_rejection", True))
 
     def prepare(self, model: "RegistrationModel", source: Tensor, target: Tensor, ctx: AuxContext) -> Any:
         """Random draws and parameter-independent tensors of one loss evaluation (default: the two clouds)."""

@@ -42,6 +42,7 @@ class CorrespondenceClassification(PerCloudTask):
     """
 
     name = "correspondence"
+    reads_only_reject = True
 
     def __init__(
         self,
@@ -61,10 +62,6 @@ class CorrespondenceClassification(PerCloudTask):
         self.jitter = jitter
         self.keep_ratio = keep_ratio
         self.max_points = max_points
-
-    def differentiable_for(self, model) -> bool:
-        """The loss reaches parameters only through ``model.reject`` (matching gives indices): ``model.differentiable_rejection``."""
-        return bool(getattr(model, "differentiable_rejection", True))
 
     def _cloud_plan(self, model, points: Tensor, ctx: AuxContext) -> _CloudPlan:
         """The subsampled cloud, its moved copy and the motion (matches depend on the features)."""

@@ -39,13 +39,10 @@ class InlierEntropy(AuxiliaryTask):
     """
 
     name = "entropy"
+    reads_only_reject = True
 
     def __init__(self) -> None:
         super().__init__()
-
-    def differentiable_for(self, model) -> bool:
-        """Only through ``model.reject`` (matching gives indices): ``model.differentiable_rejection``."""
-        return bool(getattr(model, "differentiable_rejection", True))
 
     def prepare(self, model, source: Tensor, target: Tensor, ctx: AuxContext) -> tuple[Tensor, Tensor, Tensor]:
         """``(source, target, corr (K, 2))``: the clouds and their feature-space matches under the current weights."""
