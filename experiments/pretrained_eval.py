@@ -25,13 +25,14 @@ import json
 import math
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from _provenance import commit
 
 from pcr_tta._atomic import atomic_write
 from pcr_tta.data.folder import FolderPairs
@@ -50,13 +51,6 @@ def bootstrap(success: np.ndarray, other: np.ndarray | None = None, *, resamples
               seed: int = 0) -> tuple[float, float]:
     """95 % percentile interval of the mean of ``success`` (or of ``success - other`` on the same pairs)."""
     return bootstrap_interval(success, other, resamples=resamples, seed=seed)
-
-
-def _commit() -> str:
-    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT)
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                           text=True, cwd=ROOT).stdout.strip()
-    return (out.stdout.strip() or "unknown") + ("+dirty" if dirty else "")
 
 
 def _model_method(wrapper, tta: bool):
@@ -240,10 +234,11 @@ def main(argv: list[str] | None = None) -> int:
     folder = out.parent / out.stem  # per-model results and plots: docs/pretrained/<model>.json|png
     folder.mkdir(parents=True, exist_ok=True)
     command = ("python experiments/pretrained_eval.py " + " ".join(sys.argv[1:] if argv is None else argv)).strip()
+    commit()  # read now: the code that runs is this commit's, however long the run takes
     for n in [] if args.render else names:
         r = evaluate_model(n, args)
         r["command"] = command
-        r["meta"] = {"commit": _commit(), "date": time.strftime("%Y-%m-%d"),
+        r["meta"] = {"commit": commit(), "date": time.strftime("%Y-%m-%d"),
                      "machine": f"{platform.machine()}, {os.cpu_count()} cores", "torch": torch.__version__,
                      "threads": args.threads}
         _plot(r, folder / f"{n}.png")

@@ -28,13 +28,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import json
 import math
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -44,6 +42,8 @@ from typing import Any, Callable
 import numpy as np
 import torch
 from tqdm.auto import tqdm
+
+from _provenance import commit
 
 from pcr_tta._atomic import atomic_write
 from pcr_tta.data.folder import FolderPairs
@@ -345,16 +345,6 @@ def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], Regis
 
 
 # ------------------------------------------------------------------------------------------------ running
-@functools.cache
-def _commit() -> str:
-    """The commit of the code this process runs: read once, at the first run, so a later commit made while a long
-    run goes on (the process keeps the modules it imported) is not credited with its records."""
-    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT)
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                           text=True, cwd=ROOT).stdout.strip()
-    return (out.stdout.strip() or "unknown") + ("+dirty" if dirty else "")
-
-
 def _pairs(condition: Condition, n: int):
     """``(index, pair)`` for the condition's first ``n`` test pairs (generated lazily; failed seeds skipped)."""
     if condition.real:
@@ -446,7 +436,7 @@ def run_condition(condition: Condition, pairs: int, *, fresh: bool = False, prog
     done = {m: {r["index"] for r in state["records"][m]} for m in condition.methods}
     methods = {m: build(condition, m) for m in condition.methods}
     thr = PRESETS[condition.thresholds]
-    run_info = {"command": "python experiments/results.py " + " ".join(sys.argv[1:]), "commit": _commit(),
+    run_info = {"command": "python experiments/results.py " + " ".join(sys.argv[1:]), "commit": commit(),
                 "date": time.strftime("%Y-%m-%d"), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
                 "torch": torch.__version__, "threads": torch.get_num_threads()}
     t0, since_save, before = time.perf_counter(), 0, float(state.get("seconds", 0.0))
@@ -494,7 +484,7 @@ def run_multiway(condition: MultiwayCondition, trajectories: int, *, fresh: bool
         state = old
     state["requested"] = max(trajectories, state.get("requested", 0))
     state["runs"] = state.get("runs", []) + [{"command": "python experiments/results.py " + " ".join(sys.argv[1:]),
-                                              "commit": _commit(), "date": time.strftime("%Y-%m-%d"),
+                                              "commit": commit(), "date": time.strftime("%Y-%m-%d"),
                                               "machine": f"{platform.machine()}, {os.cpu_count()} cores",
                                               "torch": torch.__version__, "threads": torch.get_num_threads()}]
     done = {t["seed"] for t in state["trajectories"]}
@@ -1032,6 +1022,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{c.name:20s} {c.model:17s} {c.domain:24s} x{c.scale:<6.3g} {', '.join(c.methods)}")
         return 0
     if args.cmd == "run":
+        commit()  # read now: every condition of this process runs this commit's code
         torch.set_num_threads(args.threads)
         names = args.conditions or [*CONDITIONS, *MULTIWAY]
         unknown = sorted(set(names) - set(CONDITIONS) - set(MULTIWAY))
