@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from _provenance import commit
 
@@ -76,8 +77,12 @@ def evaluate_model(name: str, args: argparse.Namespace) -> dict:
     methods[other] = _model_method(pretrained(name, directory=args.directory, norm=other_norm), False)
     pairs, skipped = valid_pairs(recipe.domain.config(), args.pairs, args.seed)
     t0 = time.perf_counter()
-    scores = {m: score_method(m, fn, pairs, thr, progress=not args.no_progress, total=len(pairs))
-              for m, fn in methods.items()}
+    # Pair by pair, every method in turn: a change of the machine's load then hits all methods alike (method by
+    # method, the time ratio to RANSAC compared different stretches of the run).
+    scores: dict[str, list] = {m: [] for m in methods}
+    for pair in tqdm(pairs, desc=name, disable=args.no_progress, dynamic_ncols=True):
+        for m, fn in methods.items():
+            scores[m] += score_method(m, fn, [pair], thr, progress=False)
     if args.tta_pairs:
         k = min(args.tta_pairs, len(pairs))
         scores[f"{name}+tta"] = score_method(f"{name}+tta", _model_method(wrapper, True), pairs[:k], thr,
@@ -126,7 +131,7 @@ def evaluate_model(name: str, args: argparse.Namespace) -> dict:
                                   "error": s.error})
     return {"model": name, "domain": recipe.domain.name, "preset": preset, "test_seed": args.seed,
             "skipped_seeds": skipped,
-            "sha256": wrapper.model_card["sha256"], "synthetic": rows, "bar": bar, "real": real_rows,
+            "sha256": wrapper.model_card["sha256"], "timing": "interleaved", "synthetic": rows, "bar": bar, "real": real_rows,
             "curves": curves, "seconds": time.perf_counter() - t0, "synthetic_seconds": synthetic_seconds,
             "thresholds": {"rotation_deg": thr.rotation_deg, "translation_m": thr.translation_m}}
 
@@ -164,14 +169,18 @@ def render(results: list[dict]) -> str:
            "thresholds; [lo, hi]: 95 % bootstrap interval over pairs; RE / TE: medians over successful pairs; "
            "s/pair: median wall seconds per pair. Test pairs are generated from a seed that neither training nor "
            "validation used (other scenes). The time ratios to RANSAC come from these evaluation runs (one thread, "
-           "on a 2-core machine often running other jobs, which slow the two methods unequally); the time bar's "
+           "on a 2-core machine often running other jobs; each section says whether its methods ran pair by pair "
+           "in turn or each over all pairs, when load changes between methods enter the ratio); the time bar's "
            "measurement is `benchmarks/bench_vs_ransac.py` on an idle machine (docs/benchmarks.md).", ""]
     for r in results:
         t = r["thresholds"]
         m = r["meta"]
         out += [f"## {r['model']} (sha256 `{r['sha256'][:12]}`)", "",
                 f"`{r['command']}` at commit `{m['commit']}` on {m['date']} ({m['machine']}, torch {m['torch']}, "
-                f"{m['threads']} torch thread(s)); {r['seconds']:.0f} s.", "",
+                f"{m['threads']} torch thread(s)); {r['seconds']:.0f} s; "
+                + ("methods interleaved pair by pair." if r.get("timing") == "interleaved" else
+                   "each method ran over all pairs in turn (before interleaving), so the time ratio compares "
+                   "different stretches of the run."), "",
                 f"Synthetic test split: {r['synthetic'][0]['pairs']} pairs of `{r['domain']}`, seed {r['test_seed']}, "
                 f"RE < {t['rotation_deg']:g} deg and TE < {100 * t['translation_m']:g} cm "
                 f"(the first {r['synthetic'][0]['pairs']} items the generator could produce; {r['skipped_seeds']} "
