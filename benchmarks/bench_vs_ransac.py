@@ -1,12 +1,15 @@
 """Time per pair of each shipped model (plain inference) against FPFH + RANSAC (1M iterations), side by side.
 
-    python benchmarks/bench_vs_ransac.py                           # both models, 20 test pairs each, 2 threads
+    python benchmarks/bench_vs_ransac.py                           # both models, 20 test pairs each, 1 thread
     python benchmarks/bench_vs_ransac.py --models pointdsc-outdoor --pairs 40 --threads 1
 
 Issue 8's time bar: the model's plain inference at most 1/5 of RANSAC's time per pair. Both methods get the same
-thread budget (``--threads`` for torch and for Open3D's OpenMP pool, set before either is imported) and run on
-the same held-out test pairs (seed 2 of the model's training domain), one after the other on each pair, so load
-changes hit both alike. Prints the mean and median seconds per pair, the ratio of the means, and the recall of
+thread budget, ``--threads`` (default 1) for torch and for Open3D's TBB pool, and run on the same held-out test
+pairs (seed 2 of the model's training domain), one after the other on each pair, so load changes hit both alike.
+With one thread RANSAC is seeded per pair (repeatable). A seeded Open3D call runs single-threaded (its threads
+share one RNG, :mod:`pcr_tta.baselines`), so with ``--threads`` above 1 RANSAC runs unseeded on that many Open3D
+threads: its recall on these pairs may then vary between runs. (Before 2026-12-22 the script seeded RANSAC at
+every thread count, so its 2-thread runs gave the model two threads and RANSAC one.) Prints the mean and median seconds per pair, the ratio of the means, and the recall of
 both on these pairs (a sanity check; the recall bar is measured on 200+ pairs by ``experiments/results.py``).
 Run it on an otherwise idle machine: other jobs slow the two methods differently.
 """
@@ -24,10 +27,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--models", nargs="+", default=["pointdsc-indoor", "pointdsc-outdoor"])
     p.add_argument("--pairs", type=int, default=20)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=2)
     args = p.parse_args()
-    os.environ["OMP_NUM_THREADS"] = str(args.threads)  # Open3D's pool; read when open3d is first imported
+    os.environ["OMP_NUM_THREADS"] = str(args.threads)
 
     import torch
 
@@ -37,6 +40,9 @@ def main() -> None:
     from pcr_tta.metrics import PRESETS, registration_success
 
     torch.set_num_threads(args.threads)
+    import open3d as o3d
+
+    o3d.utility.set_max_threads(args.threads)  # Open3D parallelises with TBB
     print(f"{args.threads} thread(s) each, {args.pairs} test pairs per model (seed {args.seed}), "
           f"{os.cpu_count()} cores")
     print("| model | points / cloud (median) | model s/pair mean (median) | RANSAC s/pair mean (median) | "
@@ -46,7 +52,7 @@ def main() -> None:
         wrapper = pretrained(name, steps=0)
         preset = wrapper.recipe.domain.thresholds
         thr = PRESETS[preset]
-        ransac = build_method("fpfh-ransac", preset=preset, seed=0)
+        ransac = build_method("fpfh-ransac", preset=preset, seed=0 if args.threads == 1 else None)
         pairs, _ = valid_pairs(wrapper.recipe.domain.config(), args.pairs, args.seed)
         wrapper.register(pairs[0])  # warm-up (allocator, kernel maps), not timed
         times: dict[str, list[float]] = {"model": [], "ransac": []}
