@@ -365,11 +365,10 @@ class TTAWrapper(nn.Module):
         skip = ctx.constant_tasks
         per_task = {name: task.loss_from_plan(self.model, plans[name], ctx)
                     for name, task in self.aux_tasks.items() if name not in skip}
-        if not skip:
-            return self.balancer(per_task), per_task
-        # A left-out task adds a constant to L_aux: zero in its place changes no gradient and no other weight.
-        zero = next(iter(per_task.values())).new_zeros(()) if per_task else torch.zeros(())
-        return self.balancer({**per_task, **{name: zero for name in skip}}), per_task
+        if skip:  # a left-out task adds a constant to L_aux: zero in its place changes no gradient, no other weight
+            zero = next(iter(per_task.values())).new_zeros(())  # some task is left (constant_tasks refuses none)
+            return self.balancer({**per_task, **dict.fromkeys(skip, zero)}), per_task
+        return self.balancer(per_task), per_task
 
     def aux_loss_fn(
         self,
