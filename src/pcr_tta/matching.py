@@ -107,9 +107,8 @@ def mutual_nearest_neighbors(a: Tensor, b: Tensor, *, chunk: int = 2048) -> tupl
     """
     m = b.shape[0]
     a2, b2 = (a * a).sum(1), (b * b).sum(1)
-    neg_half_b2 = (-0.5 * b2).unsqueeze(0)  # (1, M)
-    # The padding columns of the row pass are cut off before the column pass.
     padded_neg_half_b2, b_t = _padded_to_groups(-0.5 * b2, b)  # (1, M'), (C, M')
+    neg_half_b2 = padded_neg_half_b2[:, :m]  # (1, M): the padding columns are cut off before the column pass
     rows, cols, own, vals = [], [], [], []
     col_best = a.new_full((m,), float("-inf"))
     for start in range(0, a.shape[0], chunk):
