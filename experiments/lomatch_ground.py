@@ -25,7 +25,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from pcr_tta import pretrained
-from pcr_tta.data.synthetic import PairGenerationError, SyntheticPairs, get_domain
+from pcr_tta.data.synthetic import valid_pairs
 from pcr_tta.methods import build_method
 from pcr_tta.metrics import PRESETS, rotation_error, translation_error
 from pcr_tta.types import RegistrationPair
@@ -60,21 +60,14 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     thr = PRESETS["outdoor"]
-    pool = SyntheticPairs(get_domain("outdoor-lomatch"), 2 * args.pairs + 16, seed=2)
+    pairs, _ = valid_pairs("outdoor-lomatch", args.pairs, seed=2)
     methods = {"fpfh-ransac": build_method("fpfh-ransac", preset="outdoor", seed=0),
                args.model: pretrained(args.model).register}
     rows: dict[str, list] = {k: [] for k in ("gt", "identity", "rotation only")}
     rows_ng: dict[str, list] = {k: [] for k in rows}
     ok: dict[str, list[bool]] = {f"{m}{s}": [] for m in methods for s in ("", " (no ground)")}
-    n = 0
-    for i in range(len(pool)):
-        if n == args.pairs:
-            break
-        try:
-            pair = pool[i]
-        except PairGenerationError:
-            continue
-        n += 1
+    n = len(pairs)
+    for pair in pairs:
         gt = pair.T_target_source.double()
         rot = gt.clone()
         rot[:3, 3] = 0
