@@ -409,3 +409,22 @@ def test_dense_table_and_sorted_lookup_build_identical_maps(monkeypatch, kernel_
         assert a.num_pairs == b.num_pairs > 0
         for ia, ib, oa, ob in zip(a.in_index, b.in_index, a.out_index, b.out_index):
             assert torch.equal(ia, ib) and torch.equal(oa, ob)
+
+
+@pytest.mark.parametrize("dense", [True, False])
+def test_kernel_map_pairs_are_every_neighbour_in_output_order(monkeypatch, dense):
+    """Per offset ``d``: int64 pairs ``(i, o)`` with ``c_in[i] = c_out[o] + d``, every such pair once, outputs
+    ascending (the order the "pairs" convolution accumulates in), on both lookup paths."""
+    import pcr_tta.backbones.sparse as sparse
+
+    if not dense:
+        monkeypatch.setattr(sparse, "_DENSE_LOOKUP_CELLS", 0)
+    g = torch.Generator().manual_seed(4)
+    coords = torch.unique(torch.randint(-6, 6, (300, 3), generator=g), dim=0)
+    kmap = sparse.CoordinateCache(coords).kernel_map(1, 3)
+    index = {tuple(c): row for row, c in enumerate(coords.tolist())}
+    for d, ins, outs in zip(kernel_offsets(3).tolist(), kmap.in_index, kmap.out_index):
+        assert ins.dtype == outs.dtype == torch.int64
+        expected = [(index[n], o) for o, c in enumerate(coords.tolist())
+                    if (n := tuple(a + b for a, b in zip(c, d))) in index]
+        assert list(zip(ins.tolist(), outs.tolist())) == expected

@@ -69,7 +69,7 @@ __all__ = [
 
 # Linear keys must fit in int64; 2**62 leaves headroom for the arithmetic on them.
 _MAX_KEY_SPACE = 2**62
-# Kernel maps over a bounding box of at most this many cells use a dense int64 row table (<= 128 MiB).
+# Kernel maps over a bounding box of at most this many cells use a dense int32 row table (<= 64 MiB).
 _DENSE_LOOKUP_CELLS = 2**24
 
 #: Number of point tensors whose voxelisation (and kernel maps) :func:`cached_voxelize` keeps.
@@ -262,11 +262,15 @@ def _build_map(in_index: _CoordinateIndex, queries_base: Tensor, offsets: Tensor
     dims = (hi - lo + 1).tolist()
     cells = math.prod(dims)
     if cells <= _DENSE_LOOKUP_CELLS:
-        table = torch.full((cells,), -1, dtype=torch.int64, device=device)
-        table[_linear_keys(coords - lo, dims)] = torch.arange(coords.shape[0], device=device)
-        # (K, n_out) keys; offsets are relative so lo is subtracted once, from the bases.
-        keys = _linear_keys(offsets, dims).unsqueeze(1) + _linear_keys(queries_base - lo, dims).unsqueeze(0)
-        found = table[keys]
+        # int32 table and keys (cells <= 2**24, rows < 2**31): half the memory to fill, touch and gather, which is
+        # what this step costs (the table is written once, then read at random).
+        table = torch.full((cells,), -1, dtype=torch.int32, device=device)
+        table[_linear_keys(coords - lo, dims)] = torch.arange(coords.shape[0], dtype=torch.int32, device=device)
+        # (K, n_out) keys; offsets are relative so lo is subtracted once, from the bases. index_select rather than
+        # table[keys]: the same gather, 4x faster on CPU for a 2-D index (5.9 vs 1.3 ms, 125 x 8.6k keys).
+        keys = (_linear_keys(offsets, dims).to(torch.int32).unsqueeze(1)
+                + _linear_keys(queries_base - lo, dims).to(torch.int32).unsqueeze(0))
+        found = table.index_select(0, keys.view(-1)).view(kv, n_out)
     elif cells < _MAX_KEY_SPACE:
         sorted_keys, order = torch.sort(_linear_keys(coords - lo, dims))
         base = _linear_keys(queries_base - lo, dims)
@@ -275,9 +279,9 @@ def _build_map(in_index: _CoordinateIndex, queries_base: Tensor, offsets: Tensor
         blocks = []
         for start in range(0, kv, step):
             keys = off[start : start + step].unsqueeze(1) + base.unsqueeze(0)
-            pos = torch.searchsorted(sorted_keys, keys).clamp_(max=sorted_keys.shape[0] - 1)
-            hit = sorted_keys[pos] == keys
-            blocks.append(torch.where(hit, order[pos], torch.full_like(pos, -1)))
+            pos = torch.searchsorted(sorted_keys, keys).clamp_(max=sorted_keys.shape[0] - 1).view(-1)
+            hit = sorted_keys.index_select(0, pos).view_as(keys) == keys
+            blocks.append(torch.where(hit, order.index_select(0, pos).view_as(keys), -1))
         found = torch.cat(blocks)
     else:
         # The padded box no longer fits int64 keys: look every query up explicitly in the inputs' own box.
@@ -287,10 +291,15 @@ def _build_map(in_index: _CoordinateIndex, queries_base: Tensor, offsets: Tensor
             q = (offsets[start : start + step].unsqueeze(1) + queries_base.unsqueeze(0)).reshape(-1, coords.shape[1])
             blocks.append(in_index.lookup(q).reshape(-1, n_out))
         found = torch.cat(blocks)
+    # One flat nonzero instead of two boolean-mask selects: row-major, so offset by offset with the output rows
+    # ascending within each offset (the same pairs in the same order), and the output row is the flat index
+    # modulo n_out.
     ok = found >= 0
-    counts = ok.sum(dim=1).tolist()
-    out_rows = torch.arange(n_out, device=device).expand(kv, n_out)
-    return tuple(found[ok].split(counts)), tuple(out_rows[ok].split(counts))
+    counts = torch.count_nonzero(ok, dim=1).tolist()
+    flat = ok.view(-1).nonzero().squeeze(1)
+    ins = found.view(-1).index_select(0, flat).to(torch.int64)
+    outs = flat.remainder(max(n_out, 1))
+    return tuple(ins.split(counts)), tuple(outs.split(counts))
 
 
 class CoordinateCache:
