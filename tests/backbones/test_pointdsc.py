@@ -16,7 +16,7 @@ from pcr_tta.backbones.pointdsc import (
     spatial_compatibility,
     spectral_matching,
 )
-from pcr_tta.geometry import InsufficientPointsError, apply_transform, random_transform
+from pcr_tta.geometry import InsufficientPointsError, apply_transform, pairwise_distances, random_transform
 from pcr_tta.metrics import rotation_error, translation_error
 from pcr_tta.protocol import RegistrationModel
 from pcr_tta.types import RegistrationResult
@@ -83,6 +83,16 @@ class TestSpatialCompatibility:
         assert C[0, 0, 1].item() == pytest.approx(0.0, abs=1e-5)
         C = spatial_compatibility(s, t, 0.20)
         assert C[0, 0, 1].item() == pytest.approx(1 - 0.25, abs=1e-5)
+
+    def test_precomputed_source_distances_give_the_same_block_and_stay_unchanged(self):
+        src, tgt, _, _ = synthetic_correspondences(40, noise=0.01)
+        src_dist = pairwise_distances(src[None], src[None])
+        kept = src_dist.clone()
+        C = spatial_compatibility(src[None], tgt[None], 0.10, src_dist=src_dist)
+        assert torch.equal(C, spatial_compatibility(src[None], tgt[None], 0.10))
+        assert torch.equal(src_dist, kept)
+        with pytest.raises(ValueError, match="src_dist"):
+            spatial_compatibility(src[None], tgt[None], 0.10, src_dist=src_dist[:, :-1])
 
 
 class TestPowerIteration:

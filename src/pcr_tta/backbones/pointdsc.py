@@ -52,20 +52,27 @@ __all__ = [
 
 
 # ------------------------------------------------------------------------------------------ pure functions
-def spatial_compatibility(src_keypts: Tensor, tgt_keypts: Tensor, sigma_d: float | Tensor) -> Tensor:
+def spatial_compatibility(
+    src_keypts: Tensor, tgt_keypts: Tensor, sigma_d: float | Tensor, *, src_dist: Tensor | None = None
+) -> Tensor:
     """Pairwise length-consistency ``clamp(1 - (||s_i - s_j|| - ||t_i - t_j||)² / σ_d², 0)``.
 
     Args:
         src_keypts: ``(B, N, 3)`` source points of the correspondences, metres.
         tgt_keypts: ``(B, N, 3)`` their target points.
         sigma_d: length tolerance σ_d, metres (0.10 on 3DMatch, 1.2 on KITTI in the official release).
+        src_dist: ``pairwise_distances(src_keypts, src_keypts)`` ``(B, N, N)`` when the caller already has it
+            (PointDSC's seed NMS needs it too); read, not modified.
 
     Returns:
         ``(B, N, N)`` compatibility in ``[0, 1]`` (1 on the diagonal).
     """
-    d = pairwise_distances(src_keypts, src_keypts) - pairwise_distances(tgt_keypts, tgt_keypts)
-    if torch.is_grad_enabled() and (src_keypts.requires_grad or tgt_keypts.requires_grad
-                                    or (isinstance(sigma_d, Tensor) and sigma_d.requires_grad)):
+    if src_dist is None:
+        src_dist = pairwise_distances(src_keypts, src_keypts)
+    else:
+        check_shape(src_dist, [src_keypts.shape[0], src_keypts.shape[1], src_keypts.shape[1]], "src_dist")
+    d = src_dist - pairwise_distances(tgt_keypts, tgt_keypts)
+    if torch.is_grad_enabled() and (d.requires_grad or (isinstance(sigma_d, Tensor) and sigma_d.requires_grad)):
         return torch.clamp(1.0 - d**2 / sigma_d**2, min=0.0)
     # Without autograd the same arithmetic in place: one (B, N, N) block instead of five.
     return d.square_().div_(sigma_d**2).neg_().add_(1.0).clamp_(min=0.0)
@@ -345,10 +352,14 @@ class PointDSC(nn.Module):
                 nn.init.constant_(m.bias, 0)
 
     # ------------------------------------------------------------------------------------ network stages
-    def compatibility(self, src_keypts: Tensor, tgt_keypts: Tensor) -> Tensor:
-        """Spatial compatibility ``(B, N, N)`` with σ_d = ``sigma_spat`` (no gradient, as officially)."""
+    def compatibility(self, src_keypts: Tensor, tgt_keypts: Tensor, *, src_dist: Tensor | None = None) -> Tensor:
+        """Spatial compatibility ``(B, N, N)`` with σ_d = ``sigma_spat`` (no gradient, as officially).
+
+        ``src_dist``: the source points' distance matrix ``(B, N, N)`` if already computed (see
+        :func:`spatial_compatibility`).
+        """
         with torch.no_grad():
-            return spatial_compatibility(src_keypts, tgt_keypts, self.sigma_spat.to(src_keypts.dtype))
+            return spatial_compatibility(src_keypts, tgt_keypts, self.sigma_spat.to(src_keypts.dtype), src_dist=src_dist)
 
     def features(self, corr_pos: Tensor, compatibility: Tensor) -> Tensor:
         """Raw SCNonlocal correspondence features ``(B, N, C)`` from ``corr_pos`` ``(B, N, 6)``.
@@ -473,13 +484,14 @@ class PointDSC(nn.Module):
             )
         testing = "testing" in data
         num_corr = corr_pos.shape[1]
-        compat = self.compatibility(src_keypts, tgt_keypts)
+        src_dist = pairwise_distances(src_keypts, src_keypts).detach() if testing else None  # compatibility + NMS
+        compat = self.compatibility(src_keypts, tgt_keypts, src_dist=src_dist)
         corr_feat = self.features(corr_pos, compat)
         confidence = self.confidence(corr_feat)
         max_num = max(1, int(num_corr * self.ratio))
         if testing:
             with torch.no_grad():
-                seeds = self.pick_seeds(pairwise_distances(src_keypts, src_keypts), confidence.detach(), self.nms_radius, max_num)
+                seeds = self.pick_seeds(src_dist, confidence.detach(), self.nms_radius, max_num)
         else:
             seeds = torch.argsort(confidence.detach(), dim=1, descending=True)[:, :max_num]
         final_trans = self.select_hypothesis(
@@ -606,8 +618,9 @@ class PointDSCModel(VoxelEncoderModel):
         s, t = self._keypoints(src_pts, tgt_pts, corr)
         check_shape(weights, [corr.shape[0]], "weights")
         with torch.no_grad():
-            feats = self.pointdsc.features(make_corr_pos(s, t), self.pointdsc.compatibility(s, t))
-            return self._solve(s, t, feats, weights.detach()[None].to(s.dtype) - 0.5)[0][0]
+            src_dist = pairwise_distances(s, s)
+            feats = self.pointdsc.features(make_corr_pos(s, t), self.pointdsc.compatibility(s, t, src_dist=src_dist))
+            return self._solve(s, t, feats, weights.detach()[None].to(s.dtype) - 0.5, src_dist)[0][0]
 
     def forward(self, source: Tensor, target: Tensor) -> RegistrationResult:
         """Register ``source`` ``(N, 3)`` onto ``target`` ``(M, 3)`` (metres); returns ``T_target_source``.
@@ -629,11 +642,13 @@ class PointDSCModel(VoxelEncoderModel):
         More than ``max_correspondences`` raises (pass fewer, e.g. via :meth:`match`).
         """
         s, t = self._keypoints(src_pts, tgt_pts, corr)
-        compat = self.pointdsc.compatibility(s, t)
+        with torch.no_grad():
+            src_dist = pairwise_distances(s, s)  # once, for the compatibility and the seed NMS
+        compat = self.pointdsc.compatibility(s, t, src_dist=src_dist)
         feats = self.pointdsc.features(make_corr_pos(s, t), compat)
         logits = self.pointdsc.confidence(feats)
         with torch.no_grad():
-            T, labels, seeds = self._solve(s, t, feats.detach(), logits.detach())
+            T, labels, seeds = self._solve(s, t, feats.detach(), logits.detach(), src_dist)
         return RegistrationResult(
             transform=T[0],
             correspondences=corr,
@@ -679,11 +694,14 @@ class PointDSCModel(VoxelEncoderModel):
             )
         return src_pts[corr[:, 0]][None], tgt_pts[corr[:, 1]][None]
 
-    def _solve(self, s: Tensor, t: Tensor, feats: Tensor, scores: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """The testing-mode back half: ``(refined T (B,4,4), pre-refinement 0/1 labels (B,K), seeds (B,S))``."""
+    def _solve(
+        self, s: Tensor, t: Tensor, feats: Tensor, scores: Tensor, src_dist: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """The testing-mode back half: ``(refined T (B,4,4), pre-refinement 0/1 labels (B,K), seeds (B,S))``;
+        ``src_dist`` is ``pairwise_distances(s, s)``."""
         p = self.pointdsc
         n = s.shape[1]
-        seeds = p.pick_seeds(pairwise_distances(s, s), scores, p.nms_radius, max(1, int(n * p.ratio)))
+        seeds = p.pick_seeds(src_dist, scores, p.nms_radius, max(1, int(n * p.ratio)))
         T = p.select_hypothesis(p.cal_seed_trans(seeds, feats, s, t), s, t)
         labels = (_residuals(T, s, t) < p.inlier_threshold).to(s.dtype)
         return p.post_refinement(T, s, t), labels, seeds
