@@ -18,7 +18,7 @@ from pcr_tta.backbones.dgr import (
     ransac_on_correspondences,
     rotation_error_rad,
 )
-from pcr_tta.geometry import InsufficientPointsError, apply_transform, random_transform
+from pcr_tta.geometry import InsufficientPointsError, apply_transform, pairwise_distances, random_transform
 from pcr_tta.metrics import rotation_error, translation_error
 
 
@@ -66,6 +66,25 @@ class TestKnnGraph:
     def test_bad_k(self):
         with pytest.raises(ValueError, match="k must be"):
             knn_graph(torch.randn(4, 6), 0)
+
+    @pytest.mark.parametrize(
+        ("low", "high", "dtype"),
+        [(-3, 3, torch.float32),  # dense lattice: ties at almost every rank
+         (-830, 830, torch.float32),  # just inside the exact matrix-product range (4 * 6 * 830² < 2**24)
+         (-900, 900, torch.float32),  # just outside it: the exact-difference path
+         (-3, 3, torch.float64)],
+    )
+    def test_lattice_rows_get_the_neighbours_of_exact_distances_ties_included(self, low, high, dtype):
+        """Integer rows (Hough bins) go through the matrix-product form; it must rank exactly as the distances."""
+        x = torch.randint(low, high, (700, 6), generator=torch.Generator().manual_seed(1)).to(dtype)
+        x = torch.cat([x, torch.full((1, 6), float(high - 1), dtype=dtype)])  # the extreme value is present
+        reference = pairwise_distances(x, x).topk(16, dim=1, largest=False).indices
+        assert torch.equal(knn_graph(x, 16, chunk=128), reference)
+
+    def test_non_integer_rows_use_exact_differences(self):
+        x = torch.randint(-3, 3, (300, 6), generator=torch.Generator().manual_seed(2)).float() + 0.5e-3
+        reference = pairwise_distances(x, x).topk(8, dim=1, largest=False).indices
+        assert torch.equal(knn_graph(x, 8), reference)
 
 
 class TestCorrespondenceCoordinates:

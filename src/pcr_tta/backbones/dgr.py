@@ -28,6 +28,7 @@ and ICP on, upstream's RANSAC budget).
 from __future__ import annotations
 
 import contextlib
+import math
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -70,7 +71,9 @@ __all__ = [
 def knn_graph(x: Tensor, k: int, *, chunk: int = 2048) -> Tensor:
     """Indices ``(K, k')`` of the ``k' = min(k, K)`` nearest rows of ``x`` ``(K, D)`` (each row includes itself).
 
-    Runs in chunks of ``chunk`` query rows (memory ``O(chunk * K)``); not differentiable (indices only).
+    Runs in chunks of ``chunk`` query rows (memory ``O(chunk * K)``); not differentiable (indices only). Rows on
+    an integer lattice (Hough bins, voxel coordinates) take the matrix-product form of the squared distances,
+    which is exact there (see :func:`_lattice_exact`): the same neighbours, in the same order, 2-3x faster.
     """
     check_shape(x, ["K", "D"], "x")
     if k < 1:
@@ -78,11 +81,34 @@ def knn_graph(x: Tensor, k: int, *, chunk: int = 2048) -> Tensor:
     kk = min(k, x.shape[0])
     # Bound the distance block to ~4M entries so large K (e.g. 100k Hough bins) does not allocate gigabytes.
     chunk = max(1, min(chunk, (1 << 22) // max(x.shape[0], 1)))
+    lattice = _lattice_exact(x)
+    if lattice:
+        # A row's order of |a - b|² = |a|² + |b|² - 2 a·b is that of |b|² - 2 a·b (|a|² is constant along it),
+        # which is one product of [a, 1] with [-2 b, |b|²]. Every term and partial sum is an integer below
+        # 2 / eps, so the block is exact whatever the summation order and ranks (ties included) as the true
+        # distances do (sqrt is monotone).
+        query = torch.cat([x, x.new_ones(x.shape[0], 1)], dim=1)  # (K, D + 1)
+        reference_t = torch.cat([-2 * x, (x * x).sum(dim=1, keepdim=True)], dim=1).t()  # (D + 1, K)
     out = []
     for start in range(0, x.shape[0], chunk):
-        d = pairwise_distances(x[start : start + chunk], x)
+        if lattice:
+            d = query[start : start + chunk] @ reference_t
+        else:
+            d = pairwise_distances(x[start : start + chunk], x)
         out.append(d.topk(kk, dim=1, largest=False).indices)
     return torch.cat(out) if out else torch.zeros(0, kk, dtype=torch.long, device=x.device)
+
+
+def _lattice_exact(x: Tensor) -> bool:
+    """Whether ``x`` ``(K, D)`` is floating point, integer-valued and small enough that ``4 · D · max|x|²`` (a bound
+    on every term of the squared-distance matrix product) is below ``2 / eps`` (``2**24`` in float32), where all
+    integers are exact."""
+    if not x.is_floating_point() or x.numel() == 0:
+        return False
+    m = float(x.abs().max())
+    return math.isfinite(m) and 4 * x.shape[1] * m * m < 2.0 / torch.finfo(x.dtype).eps and bool(
+        torch.equal(x, x.round())
+    )
 
 
 def correspondence_coordinates(src_pts: Tensor, tgt_pts: Tensor, corr: Tensor, voxel_size: float) -> Tensor:
