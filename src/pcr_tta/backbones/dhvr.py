@@ -144,8 +144,12 @@ def sample_triplets(
     if subsample not in ("random", "linspace"):
         raise ValueError(f"subsample must be 'random' or 'linspace', got {subsample!r}")
     draws = torch.randint(corr.shape[0], (int(num_trial * sample_factor), 3), generator=generator).to(corr.device)
-    s = src_pts[corr[draws, 0]]  # (T, 3, 3)
-    t = tgt_pts[corr[draws, 1]]
+    # index_select on the flattened draws: the same gathers as src_pts[corr[draws, 0]], several times faster on CPU
+    # than advanced indexing with a 2-D index (the largest cost of sampling 500k triplets).
+    # (Contiguous index columns: gathering from a strided column is 3x slower.)
+    flat = draws.view(-1)
+    s = src_pts.index_select(0, corr[:, 0].contiguous().index_select(0, flat)).view(-1, 3, 3)  # (T, 3, 3)
+    t = tgt_pts.index_select(0, corr[:, 1].contiguous().index_select(0, flat)).view(-1, 3, 3)
     keep = triplet_edge_mask(s, t, min_edge=min_edge * voxel_size, max_edge_diff=max_edge_diff * voxel_size)
     survivors = draws[keep]
     if survivors.shape[0] > num_trial:
@@ -613,7 +617,8 @@ class DHVRModel(VoxelEncoderModel):
             out.update(solver="procrustes_fallback", votes=None, bin_logits=None, peak_index=None, peak_transform=None)
         else:
             with torch.no_grad():
-                Ts = triplet_transforms(s_all[tri], t_all[tri])
+                rows = tri.view(-1)  # index_select: the gathers of s_all[tri], without 2-D advanced indexing
+                Ts = triplet_transforms(s_all.index_select(0, rows).view(-1, 3, 3), t_all.index_select(0, rows).view(-1, 3, 3))
                 votes = hough_vote(transform_to_params(Ts), c.r_binsize, c.t_binsize)
             bin_logits = self.refiner(votes.coords, votes.counts.to(src_pts.dtype))
             peak = int(bin_logits.detach().argmax())
