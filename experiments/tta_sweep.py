@@ -5,7 +5,8 @@
 
 Each positional argument is ``LABEL:key=value,...``: :class:`~pcr_tta.InnerLoopConfig` settings (``steps``, ``lr``,
 ``optimizer``, ``grad_clip``) and wrapper settings (``norm`` = frozen | batch, ``accept`` = loss_decreased |
-inlier_ratio | none, ``adapt`` = auto | all | a parameter group) and ``from`` = a folder holding ``MODEL.pt`` /
+inlier_ratio | none, ``adapt`` = auto | all | a parameter group), model settings (``max_correspondences``,
+``max_bins``: :data:`pcr_tta.zoo.MODEL_SETTINGS`) and ``from`` = a folder holding ``MODEL.pt`` /
 ``MODEL.json`` (an exported, not shipped, version of the model). Every setting runs on every pair (one model, the
 same pairs, the same seed), so the differences are paired: the table gives each setting's registration recall with
 a 95 % bootstrap interval and its difference to the first setting with the paired interval, the median RE / TE over
@@ -37,6 +38,8 @@ from pcr_tta.evaluation import bootstrap_interval
 from pcr_tta.metrics import PRESETS, rotation_error, translation_error
 
 _CONFIG_KEYS = {"steps": int, "lr": float, "optimizer": str, "grad_clip": float}
+#: Settings of the wrapped model (pcr_tta.zoo.MODEL_SETTINGS), integers.
+_MODEL_KEYS = ("max_correspondences", "max_bins")
 
 
 def parse_setting(text: str) -> tuple[str, dict[str, object], dict[str, object]]:
@@ -50,6 +53,8 @@ def parse_setting(text: str) -> tuple[str, dict[str, object], dict[str, object]]
             config[key] = None if value == "none" else _CONFIG_KEYS[key](value)
         elif key in ("norm", "accept", "adapt", "from"):
             wrapper[key] = None if value == "none" else value
+        elif key in _MODEL_KEYS:
+            wrapper[key] = None if value == "none" else int(value)
         else:
             raise SystemExit(f"unknown setting {key!r} in {text!r}")
     return label, config, wrapper

@@ -136,6 +136,17 @@ class TestExportAndLoad:
             with pytest.raises(ValueError, match="max_correspondences must be an integer >= 3"):
                 pretrained("tiny", directory=out, max_correspondences=bad)
 
+    def test_max_bins_is_a_validated_setting_of_models_with_a_hough_refiner(self, exported):
+        _, out = exported
+        with pytest.raises(ValueError, match="no Hough refiner"):
+            pretrained("tiny", directory=out, max_bins=4096)
+        dhvr = pretrained("dhvr-indoor", steps=0)
+        assert dhvr.model.refiner.max_bins == dhvr.recipe.model.head.get("max_bins", 20_000)
+        assert pretrained("dhvr-indoor", steps=0, max_bins=4096).model.refiner.max_bins == 4096
+        for bad in (1, 2.5, True, "4096"):
+            with pytest.raises(ValueError, match="max_bins must be an integer >= 2"):
+                pretrained("dhvr-indoor", max_bins=bad)
+
     def test_a_refused_setting_changes_nothing(self, exported):
         _, out = exported
         wrapper = pretrained("tiny", directory=out)

@@ -133,9 +133,11 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
 
 #: Wrapper attributes (not :class:`~pcr_tta.InnerLoopConfig` fields) that :func:`with_settings` may change.
 WRAPPER_SETTINGS = ("norm", "accept", "divergence_ratio", "early_exit")
-#: Attributes of the wrapped registration model that :func:`with_settings` may change: the cap on correspondences
-#: kept by matching (best feature distance first), an inference-time trade-off of time against recall.
-MODEL_SETTINGS = ("max_correspondences",)
+#: Settings of the wrapped registration model that :func:`with_settings` may change, inference-time trade-offs of
+#: time against recall: ``max_correspondences``, the cap on correspondences kept by matching (best feature distance
+#: first), and ``max_bins``, how many of the most-voted Hough bins DHVR's refiner runs its network on (the others
+#: keep their vote-count score; its k-NN graph costs O(max_bins²)).
+MODEL_SETTINGS = ("max_correspondences", "max_bins")
 
 
 def _check_max_correspondences(wrapper, value: Any) -> None:
@@ -145,10 +147,17 @@ def _check_max_correspondences(wrapper, value: Any) -> None:
         raise ValueError(f"max_correspondences must be an integer >= 3 or None, got {value!r}")
 
 
+def _check_max_bins(wrapper, value: Any) -> None:
+    if not hasattr(getattr(wrapper.model, "refiner", None), "max_bins"):
+        raise ValueError(f"{type(wrapper.model).__name__} has no Hough refiner with a max_bins setting")
+    if isinstance(value, bool) or not isinstance(value, int) or value < 2:
+        raise ValueError(f"max_bins must be an integer >= 2, got {value!r}")
+
+
 def with_settings(wrapper, overrides: dict[str, Any], what: str):
     """Replace test-time settings of ``wrapper`` (validated): :class:`~pcr_tta.InnerLoopConfig` fields (``steps``,
     ``lr``, ``optimizer``, ``grad_clip``, ...), the wrapper's ``norm`` / ``accept`` / ``divergence_ratio`` /
-    ``early_exit`` and the model's ``max_correspondences``.
+    ``early_exit`` and the model's ``max_correspondences`` / ``max_bins`` (:data:`MODEL_SETTINGS`).
     ``ValueError`` naming ``what`` for a setting that does not exist or an invalid value."""
     if overrides:
         config_keys = {f.name for f in dataclasses.fields(wrapper.config)}
@@ -160,7 +169,8 @@ def with_settings(wrapper, overrides: dict[str, Any], what: str):
 
         checks = {"norm": _check_norm_policy, "accept": _check_accept_rule,
                   "divergence_ratio": _check_divergence_ratio, "early_exit": _check_early_exit,
-                  "max_correspondences": lambda value: _check_max_correspondences(wrapper, value)}
+                  "max_correspondences": lambda value: _check_max_correspondences(wrapper, value),
+                  "max_bins": lambda value: _check_max_bins(wrapper, value)}
         for key in (*WRAPPER_SETTINGS, *MODEL_SETTINGS):
             if key in overrides:
                 try:
@@ -175,6 +185,8 @@ def with_settings(wrapper, overrides: dict[str, Any], what: str):
                 setattr(wrapper, key, overrides[key])
         if "max_correspondences" in overrides:
             wrapper.model.max_correspondences = overrides["max_correspondences"]
+        if "max_bins" in overrides:
+            wrapper.model.refiner.max_bins = overrides["max_bins"]
     return wrapper
 
 
