@@ -140,9 +140,9 @@ class TestExportAndLoad:
         _, out = exported
         with pytest.raises(ValueError, match="no Hough refiner"):
             pretrained("tiny", directory=out, max_bins=4096)
-        dhvr = pretrained("dhvr-indoor", steps=0)
-        assert dhvr.model.refiner.max_bins == dhvr.recipe.model.head.get("max_bins", 20_000)
-        assert pretrained("dhvr-indoor", steps=0, max_bins=4096).model.refiner.max_bins == 4096
+        shipped = model_card("dhvr-indoor")["test_time"]["settings"]["max_bins"]  # chosen on validation pairs
+        assert pretrained("dhvr-indoor", steps=0).model.refiner.max_bins == shipped
+        assert pretrained("dhvr-indoor", steps=0, max_bins=20_000).model.refiner.max_bins == 20_000
         for bad in (1, 2.5, True, "4096"):
             with pytest.raises(ValueError, match="max_bins must be an integer >= 2"):
                 pretrained("dhvr-indoor", max_bins=bad)
