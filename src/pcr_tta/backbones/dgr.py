@@ -105,6 +105,8 @@ def _lattice_exact(x: Tensor) -> bool:
     integers are exact."""
     if not x.is_floating_point() or x.numel() == 0:
         return False
+    if x.is_cuda and x.dtype == torch.float32 and torch.backends.cuda.matmul.allow_tf32:
+        return False  # TF32 products keep 10 mantissa bits: not exact
     m = float(x.abs().max())
     return math.isfinite(m) and 4 * x.shape[1] * m * m < 2.0 / torch.finfo(x.dtype).eps and bool(
         torch.equal(x, x.round())

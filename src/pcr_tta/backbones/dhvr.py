@@ -144,9 +144,9 @@ def sample_triplets(
     if subsample not in ("random", "linspace"):
         raise ValueError(f"subsample must be 'random' or 'linspace', got {subsample!r}")
     draws = torch.randint(corr.shape[0], (int(num_trial * sample_factor), 3), generator=generator).to(corr.device)
-    # index_select on the flattened draws: the same gathers as src_pts[corr[draws, 0]], several times faster on CPU
-    # than advanced indexing with a 2-D index (the largest cost of sampling 500k triplets).
-    # (Contiguous index columns: gathering from a strided column is 3x slower.)
+    # The gathers of src_pts[corr[draws, 0]] as index_select on the flattened draws and a contiguous index column:
+    # 2-D advanced indexing and gathers from a strided column are each 2-3x slower on CPU, and these gathers are
+    # the largest cost of sampling 500k triplets.
     flat = draws.view(-1)
     s = src_pts.index_select(0, corr[:, 0].contiguous().index_select(0, flat)).view(-1, 3, 3)  # (T, 3, 3)
     t = tgt_pts.index_select(0, corr[:, 1].contiguous().index_select(0, flat)).view(-1, 3, 3)
