@@ -178,7 +178,8 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("dhvr-indoor", "In-domain, indoor, second backbone: a DHVR head on the indoor encoder", DHVR,
               "indoor-varied", "indoor", ("plain", "tta", "plain[norm=batch]"), versus="indoor",
               question="`indoor`'s pairs with the shipped DHVR model (pointdsc-indoor's FCGF, a trained Hough-voting "
-                       "refiner; norm=frozen, chosen on the validation split): does TTA help a second backbone, whose "
+                       "refiner; norm=frozen and max_bins=4096, both chosen on the validation split): does TTA help a second "
+                       "backbone, whose "
                        "correspondence task carries no gradient (DHVR's logits are vote counts, so TTA leaves it out), "
                        "and how does DHVR compare with PointDSC pair by pair?"),
     Condition("dhvr-indoor-lomatch", "Low overlap, indoor, second backbone: DHVR at 10-30 % overlap", DHVR,
