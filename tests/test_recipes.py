@@ -114,6 +114,33 @@ def test_bad_head_settings_name_the_head():
         build_wrapper(recipe)
 
 
+@pytest.mark.parametrize("kind, cls", [("knn", "KNNGraphInlierNet"), ("sparse", "DGRSparseInlierNet")])
+def test_dgr_head_builds_the_inlier_network_it_names(kind, cls):
+    smoke = RECIPES["smoke"]
+    net = {"type": kind, "channels": [4, 4, 4, 4], "tr_channels": [4, 4, 4, 4]} if kind == "sparse" else \
+        {"type": kind, "channels": 8, "k": 4}
+    recipe = smoke.replace(model={**smoke.to_dict()["model"], "backbone": "dgr", "head": {"inlier_net": net}})
+    recipe = TrainingRecipe.from_json(recipe.to_json())  # the widths come back as JSON lists
+    inlier_net = build_wrapper(recipe).model.inlier_net
+    assert type(inlier_net).__name__ == cls
+    if kind == "sparse":
+        assert inlier_net.net.conv1.kernel.shape[-1] == 4  # the recipe's width, not upstream's 32
+    else:
+        assert inlier_net.k == 4
+
+
+@pytest.mark.parametrize("net, match", [
+    ({"type": "mlp"}, "type 'knn' or 'sparse'"),
+    ("sparse", "type 'knn' or 'sparse'"),
+    ({"type": "knn", "chanels": 8}, r"\['chanels'\] do not fit the knn inlier network"),
+])
+def test_bad_dgr_inlier_net_is_named(net, match):
+    smoke = RECIPES["smoke"]
+    recipe = smoke.replace(model={**smoke.to_dict()["model"], "backbone": "dgr", "head": {"inlier_net": net}})
+    with pytest.raises(ValueError, match=match):
+        build_wrapper(recipe)
+
+
 def test_builtin_inits_name_shipped_models_with_the_same_model_section():
     """A built-in recipe that starts from a shipped model can load it: the same model section (or, when it loads
     only some parts, the same encoder settings), weights present."""
@@ -135,7 +162,7 @@ def test_builtin_inits_name_shipped_models_with_the_same_model_section():
 def test_heads_on_the_shared_encoder_train_the_head_alone_first():
     """dgr-indoor / dhvr-indoor: pointdsc-indoor's encoder and auxiliary heads, a fresh head, and no descriptor loss
     in the primary stage (upstream DGR and DHVR train on a fixed FCGF)."""
-    for name in ("dgr-indoor", "dhvr-indoor"):
+    for name in ("dgr-indoor", "dgr6d-indoor", "dhvr-indoor"):
         recipe = RECIPES[name]
         assert recipe.init == "pointdsc-indoor" and recipe.init_modules == ("model.encoder", "aux_tasks")
         assert recipe.model.descriptor_weight == 0.0 and recipe.primary.steps > 0

@@ -13,8 +13,8 @@ paper:
 
 A recipe round-trips through JSON (:meth:`TrainingRecipe.to_json` / :meth:`TrainingRecipe.from_json`) and is
 stored in every checkpoint :func:`pcr_tta.training.run_recipe` writes. :data:`RECIPES` holds the built-in ones:
-``pointdsc-indoor`` / ``pointdsc-outdoor`` (the shipped models' recipes), ``dgr-indoor`` / ``dhvr-indoor`` (the
-other heads on ``pointdsc-indoor``'s encoder) and ``smoke`` (tiny models, all three stages in seconds, for tests).
+``pointdsc-indoor`` / ``pointdsc-outdoor`` (the shipped models' recipes), ``dgr-indoor`` / ``dgr6d-indoor`` /
+``dhvr-indoor`` (the other heads on ``pointdsc-indoor``'s encoder; ``dgr6d-indoor`` with DGR's 6-D inlier network) and ``smoke`` (tiny models, all three stages in seconds, for tests).
 """
 
 from __future__ import annotations
@@ -168,7 +168,10 @@ class ModelSpec:
         conv1_kernel_size: FCGF's first kernel (official: 7 indoor, 5 outdoor).
         head: keyword settings of the head: :class:`~pcr_tta.backbones.PointDSC` arguments (``num_layers``,
             ``num_channels``, ``inlier_threshold``, ``sigma_d``, ``nms_radius``, ...) for ``"pointdsc"``,
-            :class:`~pcr_tta.backbones.DGRConfig` / :class:`~pcr_tta.backbones.DHVRConfig` fields otherwise.
+            :class:`~pcr_tta.backbones.DGRConfig` / :class:`~pcr_tta.backbones.DHVRConfig` fields otherwise; for
+            ``"dgr"`` also ``inlier_net``: ``{"type": "knn" | "sparse", **arguments}``, the inlier network
+            (:class:`~pcr_tta.backbones.dgr.KNNGraphInlierNet`, the default, or DGR's 6-D
+            :class:`~pcr_tta.backbones.dgr.DGRSparseInlierNet`) and its constructor arguments.
         max_correspondences: cap on correspondences after matching (PointDSC only; ``None``: no cap).
         descriptor_weight: weight of the hardest-contrastive descriptor loss inside ``L_pri``
             (:attr:`~pcr_tta.backbones._common.VoxelEncoderModel.descriptor_weight`); ``> 0`` trains the encoder.
@@ -532,7 +535,8 @@ def _outdoor_aux() -> TrainingRecipe:
     )
 
 
-def _shared_encoder(name: str, backbone: str, description: str) -> TrainingRecipe:
+def _shared_encoder(name: str, backbone: str, description: str,
+                    inlier_net: dict[str, Any] | None = None) -> TrainingRecipe:
     """Another head on the shipped indoor model's encoder: its FCGF and auxiliary heads, a fresh head.
 
     As upstream DGR and DHVR train their networks on a fixed, pretrained FCGF, the primary stage trains the head
@@ -551,8 +555,10 @@ def _shared_encoder(name: str, backbone: str, description: str) -> TrainingRecip
         # inliers) the inlier network ranked inliers near chance (AUC 0.52-0.66 on 6 validation pairs at step 325,
         # RR 3 % at step 250; experiments/head_diagnostics.py). DGR's own "balanced" option and the cap the PointDSC head uses (best 2000 by feature distance)
         # give it a learnable signal in a CPU-sized run.
-        base = base.replace(model=dataclasses.replace(
-            base.model, head={"balanced_bce": True, "max_correspondences": base.model.max_correspondences}))
+        head: dict[str, Any] = {"balanced_bce": True, "max_correspondences": base.model.max_correspondences}
+        if inlier_net is not None:
+            head["inlier_net"] = inlier_net
+        base = base.replace(model=dataclasses.replace(base.model, head=head))
     return base.replace(
         init="pointdsc-indoor",
         init_modules=("model.encoder", "aux_tasks"),
@@ -597,6 +603,13 @@ RECIPES: dict[str, TrainingRecipe] = {
               "FCGF + PointDSC on synthetic LiDAR streets (KITTI-like, 30 cm)"),
         _outdoor_aux(),
         _shared_encoder("dgr-indoor", "dgr", "pointdsc-indoor's FCGF + a DGR head on synthetic RGB-D rooms"),
+        # The fast k-NN head above sees 16 neighbours in 6-D, where the rigidity cue is weak (AUC 0.72 against 0.96
+        # over all correspondences, experiments/dgr_receptive_field.py); DGR's own 6-D ResUNet reaches further
+        # through its strided levels. Widths an eighth to a sixteenth of upstream's: 5.2 M parameters (10 MB in
+        # float16; upstream's widths have 236 M) and ~1.2 s per pair forward + backward on one core.
+        _shared_encoder("dgr6d-indoor", "dgr",
+                        "pointdsc-indoor's FCGF + DGR's 6-D ResUNet inlier network (narrow) on synthetic RGB-D rooms",
+                        inlier_net={"type": "sparse", "channels": [8, 16, 16, 32], "tr_channels": [16, 16, 16, 16]}),
         _shared_encoder("dhvr-indoor", "dhvr", "pointdsc-indoor's FCGF + a DHVR head on synthetic RGB-D rooms"),
         _smoke(),
     ]

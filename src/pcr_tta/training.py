@@ -34,6 +34,7 @@ import math
 import shutil
 import os
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -126,12 +127,32 @@ def _head(spec: ModelSpec, encoder: torch.nn.Module):
         if spec.backbone == "dgr":
             from .backbones.dgr import DGRConfig, DGRModel
 
-            return DGRModel(encoder, voxel_size=spec.voxel_size, config=DGRConfig(**head))
+            inlier_net = _dgr_inlier_net(head.pop("inlier_net", None))
+            return DGRModel(encoder, inlier_net, voxel_size=spec.voxel_size, config=DGRConfig(**head))
         from .backbones.dhvr import DHVRConfig, DHVRModel
 
         return DHVRModel(encoder, voxel_size=spec.voxel_size, config=DHVRConfig(**head))
     except TypeError as exc:
         raise ValueError(f"model.head settings {sorted(head)} do not fit the {spec.backbone} head: {exc}") from exc
+
+
+def _dgr_inlier_net(spec: Any) -> torch.nn.Module | None:
+    """DGR's inlier network from ``model.head["inlier_net"]``: ``{"type": "knn" | "sparse", **arguments}`` builds a
+    :class:`~pcr_tta.backbones.dgr.KNNGraphInlierNet` / :class:`~pcr_tta.backbones.dgr.DGRSparseInlierNet`
+    (DGR's 6-D ResUNet) with those arguments; ``None``: the model's default (a fresh k-NN network)."""
+    if spec is None:
+        return None
+    from .backbones.dgr import DGRSparseInlierNet, KNNGraphInlierNet
+
+    kinds = {"knn": KNNGraphInlierNet, "sparse": DGRSparseInlierNet}
+    if not isinstance(spec, Mapping) or spec.get("type") not in kinds:
+        raise ValueError(f"model.head['inlier_net'] must be a dict with type 'knn' or 'sparse', got {spec!r}")
+    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.items() if k != "type"}
+    try:
+        return kinds[spec["type"]](**kwargs)
+    except TypeError as exc:
+        raise ValueError(f"model.head['inlier_net'] settings {sorted(kwargs)} do not fit the {spec['type']} "
+                         f"inlier network: {exc}") from exc
 
 
 # ---------------------------------------------------------------------------------------------------- data
