@@ -209,6 +209,15 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                        "(`indoor-steps`: +2.7 points over plain [+0.7, +5.0] on 300 pairs), which one of 20 "
                        "comparisons can do by chance. Tested here on 300 pairs of another seed, decided before the "
                        "run: it replaces the default only if its paired interval against plain excludes 0 here too."),
+    Condition("indoor-tent-confirm", "Confirmation, indoor: the TENT-style objective on fresh pairs", INDOOR,
+              "indoor-varied", "indoor", ("plain", "tta", "tta[tasks=entropy,adapt=norm,optimizer=adam,lr=1e-3]"),
+              seed=CONFIRM_SEED,
+              question="In `indoor-beyond` (300 pairs) the entropy of the inlier confidences, minimised over the norm "
+                       "affine parameters by 5 Adam steps at lr 1e-3, gave +2.3 points over plain [+0.7, +4.3] (8 "
+                       "pairs gained, 1 lost) at half the default's cost: the best of about 20 test-time "
+                       "variants tried on these pairs, which one of 20 comparisons can be by chance. Tested here on "
+                       "300 pairs of another seed, decided before the run: it replaces the default only if its paired interval against "
+                       "plain excludes 0 here too."),
     Condition("indoor-early-exit", "Beyond the paper, indoor: early exit when the model is already confident",
               INDOOR, "indoor-varied", "indoor", ("plain", "tta", "tta[early_exit=0.054]"),
               question="Skip adaptation when the unadapted inlier ratio is at least τ = 0.054, chosen on the "
