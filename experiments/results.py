@@ -216,8 +216,8 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                        "affine parameters by 5 Adam steps at lr 1e-3, gave +2.3 points over plain [+0.7, +4.3] (8 "
                        "pairs gained, 1 lost) at half the default's cost: the best of about 20 test-time "
                        "variants tried on these pairs, which one of 20 comparisons can be by chance. Tested here on "
-                       "300 pairs of another seed, decided before the run: it replaces the default only if its paired interval against "
-                       "plain excludes 0 here too."),
+                       "300 pairs of another seed, decided before the run: it replaces the default only if its "
+                       "paired interval against plain excludes 0 here too."),
     Condition("indoor-early-exit", "Beyond the paper, indoor: early exit when the model is already confident",
               INDOOR, "indoor-varied", "indoor", ("plain", "tta", "tta[early_exit=0.054]"),
               question="Skip adaptation when the unadapted inlier ratio is at least τ = 0.054, chosen on the "
