@@ -14,7 +14,8 @@ paper:
 A recipe round-trips through JSON (:meth:`TrainingRecipe.to_json` / :meth:`TrainingRecipe.from_json`) and is
 stored in every checkpoint :func:`pcr_tta.training.run_recipe` writes. :data:`RECIPES` holds the built-in ones:
 ``pointdsc-indoor`` / ``pointdsc-outdoor`` (the shipped models' recipes), ``dgr-indoor`` / ``dgr6d-indoor`` /
-``dhvr-indoor`` (the other heads on ``pointdsc-indoor``'s encoder; ``dgr6d-indoor`` with DGR's 6-D inlier network) and ``smoke`` (tiny models, all three stages in seconds, for tests).
+``dhvr-indoor`` (the other heads on ``pointdsc-indoor``'s encoder; ``dgr6d-indoor`` with DGR's 6-D inlier
+network) and ``smoke`` (tiny models, all three stages in seconds, for tests).
 """
 
 from __future__ import annotations
@@ -605,8 +606,9 @@ RECIPES: dict[str, TrainingRecipe] = {
         _shared_encoder("dgr-indoor", "dgr", "pointdsc-indoor's FCGF + a DGR head on synthetic RGB-D rooms"),
         # The fast k-NN head above sees 16 neighbours in 6-D, where the rigidity cue is weak (AUC 0.72 against 0.96
         # over all correspondences, experiments/dgr_receptive_field.py); DGR's own 6-D ResUNet reaches further
-        # through its strided levels. Widths an eighth to a sixteenth of upstream's: 5.2 M parameters (10 MB in
-        # float16; upstream's widths have 236 M) and ~1.2 s per pair forward + backward on one core.
+        # through its strided levels. Widths a quarter to an eighth of upstream's: 5.2 M parameters (10 MB in
+        # float16; upstream's widths have 236 M) and ~1.2 s per pair forward + backward on one core. Its run was
+        # stopped at step 500 with 21.9 % validation RR, by the rule set before it (docs/training.md).
         _shared_encoder("dgr6d-indoor", "dgr",
                         "pointdsc-indoor's FCGF + DGR's 6-D ResUNet inlier network (narrow) on synthetic RGB-D rooms",
                         inlier_net={"type": "sparse", "channels": [8, 16, 16, 32], "tr_channels": [16, 16, 16, 16]}),
