@@ -30,7 +30,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from head_diagnostics import auc  # noqa: E402
 
 
-def consistency_scores(coords: torch.Tensor, tolerance: float, radii: list[float], ks: list[int]) -> dict[str, torch.Tensor]:
+def consistency_scores(
+    coords: torch.Tensor, tolerance: float, radii: list[float], ks: list[int]
+) -> dict[str, torch.Tensor]:
     """Per-correspondence counts of length-consistent partners, ``(K,)`` each, keyed by neighbourhood name (a
     correspondence is its own partner, in every neighbourhood).
 
@@ -39,7 +41,8 @@ def consistency_scores(coords: torch.Tensor, tolerance: float, radii: list[float
     from pcr_tta.backbones.dgr import knn_graph
 
     d6 = torch.cdist(coords, coords).fill_diagonal_(0.0)  # (K, K) 6-D distances; cdist's diagonal can be ~1e-7
-    consistent = (torch.cdist(coords[:, :3], coords[:, :3]) - torch.cdist(coords[:, 3:], coords[:, 3:])).abs() < tolerance
+    src, tgt = coords[:, :3], coords[:, 3:]
+    consistent = (torch.cdist(src, src) - torch.cdist(tgt, tgt)).abs() < tolerance  # (K, K)
     out: dict[str, torch.Tensor] = {}
     for k in ks:
         idx = knn_graph(coords, k)  # (K, k), what KNNGraphInlierNet connects
@@ -92,7 +95,8 @@ def main() -> None:
     cap = "every one-way match" if args.no_cap else f"best {model.max_correspondences}"
     print(f"`python experiments/dgr_receptive_field.py {' '.join(sys.argv[1:])}`: {len(sizes)} validation pairs of "
           f"dgr-indoor's recipe, correspondences: {cap} (K median {statistics.median(sizes):.0f}), inlier ratio "
-          f"median {statistics.median(ratios):.3f}, tolerance {args.tolerance:g} voxels; {time.perf_counter() - t0:.0f} s")
+          f"median {statistics.median(ratios):.3f}, tolerance {args.tolerance:g} voxels; "
+          f"{time.perf_counter() - t0:.0f} s")
     print()
     print("| neighbourhood of each correspondence | AUC median | min | max |")
     print("|---|---|---|---|")

@@ -77,6 +77,15 @@ _EDGES = ((0, 1), (1, 2), (2, 0))
 
 
 # ------------------------------------------------------------------------------------------------ triplets
+def _gather_rows(points: Tensor, index: Tensor) -> Tensor:
+    """``points[index]`` ``(*index.shape, C)`` for ``(N, C)`` points and an integer index of any shape.
+
+    As ``index_select`` on the flattened index: 2-D advanced indexing is 2-3x slower on CPU, and these gathers
+    (500k triplets) are the largest cost of DHVR's sampling and voting.
+    """
+    return points.index_select(0, index.reshape(-1)).view(*index.shape, points.shape[-1])
+
+
 def triplet_edge_mask(src_tri: Tensor, tgt_tri: Tensor, *, min_edge: float, max_edge_diff: float) -> Tensor:
     """DHVR's edge checks for candidate triplets.
 
@@ -144,12 +153,9 @@ def sample_triplets(
     if subsample not in ("random", "linspace"):
         raise ValueError(f"subsample must be 'random' or 'linspace', got {subsample!r}")
     draws = torch.randint(corr.shape[0], (int(num_trial * sample_factor), 3), generator=generator).to(corr.device)
-    # The gathers of src_pts[corr[draws, 0]] as index_select on the flattened draws and a contiguous index column:
-    # 2-D advanced indexing and gathers from a strided column are each 2-3x slower on CPU, and these gathers are
-    # the largest cost of sampling 500k triplets.
-    flat = draws.view(-1)
-    s = src_pts.index_select(0, corr[:, 0].contiguous().index_select(0, flat)).view(-1, 3, 3)  # (T, 3, 3)
-    t = tgt_pts.index_select(0, corr[:, 1].contiguous().index_select(0, flat)).view(-1, 3, 3)
+    # src_pts[corr[draws, 0]], with a contiguous index column (a gather from a strided column is slower too).
+    s = _gather_rows(src_pts, corr[:, 0].contiguous().index_select(0, draws.view(-1)).view_as(draws))  # (T, 3, 3)
+    t = _gather_rows(tgt_pts, corr[:, 1].contiguous().index_select(0, draws.view(-1)).view_as(draws))
     keep = triplet_edge_mask(s, t, min_edge=min_edge * voxel_size, max_edge_diff=max_edge_diff * voxel_size)
     survivors = draws[keep]
     if survivors.shape[0] > num_trial:
@@ -617,8 +623,7 @@ class DHVRModel(VoxelEncoderModel):
             out.update(solver="procrustes_fallback", votes=None, bin_logits=None, peak_index=None, peak_transform=None)
         else:
             with torch.no_grad():
-                rows = tri.view(-1)  # index_select: the gathers of s_all[tri], without 2-D advanced indexing
-                Ts = triplet_transforms(s_all.index_select(0, rows).view(-1, 3, 3), t_all.index_select(0, rows).view(-1, 3, 3))
+                Ts = triplet_transforms(_gather_rows(s_all, tri), _gather_rows(t_all, tri))
                 votes = hough_vote(transform_to_params(Ts), c.r_binsize, c.t_binsize)
             bin_logits = self.refiner(votes.coords, votes.counts.to(src_pts.dtype))
             peak = int(bin_logits.detach().argmax())

@@ -359,7 +359,8 @@ class PointDSC(nn.Module):
         :func:`spatial_compatibility`).
         """
         with torch.no_grad():
-            return spatial_compatibility(src_keypts, tgt_keypts, self.sigma_spat.to(src_keypts.dtype), src_dist=src_dist)
+            sigma = self.sigma_spat.to(src_keypts.dtype)
+            return spatial_compatibility(src_keypts, tgt_keypts, sigma, src_dist=src_dist)
 
     def features(self, corr_pos: Tensor, compatibility: Tensor) -> Tensor:
         """Raw SCNonlocal correspondence features ``(B, N, C)`` from ``corr_pos`` ``(B, N, 6)``.
