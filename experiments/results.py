@@ -97,6 +97,8 @@ class Condition:
     weights: str | None = None
     training_seed: int | None = None
     stage: str | None = None
+    #: The shipped models a retrained condition stands beside (a key of :data:`SEED_FAMILIES`).
+    family: str | None = None
     #: Another condition on the same pairs with another model: the page compares the two models' plain recall
     #: pair by pair (e.g. what auxiliary training cost the outdoor model without TTA).
     versus: str | None = None
@@ -127,6 +129,19 @@ DHVR = "dhvr-indoor"
 _CLASSICAL = ("fpfh-ransac", "fgr")
 #: Where experiments/train_seeds.py exports the retrained stages (not committed: rerun it to make them).
 SEED_WEIGHTS = "runs/seeds/weights"
+#: Family -> the conditions that test training seed 0 (the shipped models), by stage, and the train_seeds.py
+#: command that makes the other seeds. Seed 0's indoor intermediate stages and outdoor joint stage were not kept.
+SEED_FAMILIES: dict[str, dict[str, Any]] = {
+    "indoor": {"shipped": {"meta": "indoor"}, "pairs": "indoor",
+               "train": "python experiments/train_seeds.py --seeds 1 2",
+               "what": "The shipped indoor recipe (`pointdsc-indoor`)"},
+    "outdoor": {"shipped": {"primary": "outdoor", "meta": "outdoor-aux"}, "pairs": "outdoor",
+                "train": "python experiments/train_seeds.py --recipe pointdsc-outdoor --seeds 1 2, then "
+                         "--recipe pointdsc-outdoor-aux --seeds 1 2",
+                "what": "The shipped outdoor recipes (`pointdsc-outdoor` for the primary stage, "
+                        "`pointdsc-outdoor-aux` for joint and meta; seed 0's primary run was 500 steps extended to "
+                        "1000 with a fresh Adam, the retrained seeds run the 1000 steps with one)"},
+}
 _STAGE_QUESTION = {
     "primary": "Encoder + head after primary training only (no auxiliary training): the components' baseline.",
     "joint": "After joint training (L_pri + L_aux), before meta-auxiliary training: the paper's \"joint\" rows.",
@@ -227,7 +242,16 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     *[Condition(f"indoor-seed{seed}" + ("" if stage == "meta" else f"-{stage}"),
                 f"Training seed {seed}, {stage} stage: the indoor recipe retrained", f"{INDOOR}-s{seed}-{stage}",
                 "indoor-varied", "indoor", ("plain",) if stage == "primary" else ("plain", "tta"),
-                question=_STAGE_QUESTION[stage], ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage=stage)
+                question=_STAGE_QUESTION[stage], ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage=stage,
+                family="indoor")
+      for seed in (1, 2) for stage in ("meta", "joint", "primary")],
+    *[Condition(f"outdoor-seed{seed}" + ("" if stage == "meta" else f"-{stage}"),
+                f"Training seed {seed}, {stage} stage: the outdoor recipes retrained",
+                f"{OUTDOOR if stage == 'primary' else OUTDOOR_AUX}-s{seed}-{stage}",
+                "outdoor-varied", "outdoor", ("plain",) if stage == "primary" else ("plain", "tta"),
+                question=_STAGE_QUESTION[stage].replace("as the shipped model (seed 0)",
+                                                        "as the shipped pointdsc-outdoor-aux (seed 0)"),
+                ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage=stage, family="outdoor")
       for seed in (1, 2) for stage in ("meta", "joint", "primary")],
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
@@ -400,7 +424,7 @@ def _score(fn, pair: RegistrationPair, thr) -> dict[str, Any]:
 def _identity(condition: Condition, pairs: int) -> dict[str, Any]:
     if condition.directory is not None and not (condition.directory / f"{condition.model}.json").is_file():
         raise SystemExit(f"{condition.name}: no exported weights {condition.model} in {condition.directory}; train "
-                         f"and export them with `python experiments/train_seeds.py --seeds {condition.training_seed}`")
+                         f"and export them with `{_train_command(condition)}`")
     card = model_card(condition.model, condition.directory)
     return {"condition": condition.name, "model": condition.model, "sha256": card["sha256"],
             "test_time": (card.get("test_time") or {}).get("settings", {}), "domain": condition.domain,
@@ -682,23 +706,55 @@ def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str,
     return lines + [""]
 
 
+def _train_command(condition: Condition) -> str:
+    """The train_seeds.py command that makes a retrained condition's weights."""
+    recipe = condition.model.rsplit("-s", 1)[0]
+    flag = "" if recipe == INDOOR else f" --recipe {recipe}"
+    command = f"python experiments/train_seeds.py{flag} --seeds {condition.training_seed}"
+    if recipe == OUTDOOR_AUX:  # it continues the seed's pointdsc-outdoor run
+        command = f"python experiments/train_seeds.py --recipe {OUTDOOR} --seeds {condition.training_seed} && {command}"
+    return command
+
+
 def _by_index(records: list[dict]) -> dict[int, bool]:
     return {r["index"]: bool(r["success"]) for r in records}
 
 
 def seeds_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
-    """Training seeds and components: the shipped model (seed 0, from ``indoor``) and the retrained seeds' stages.
+    """Training seeds and components: per family (:data:`SEED_FAMILIES`), the shipped models (seed 0) and the
+    retrained seeds' stages, on the pairs of the family's shipped condition.
 
-    Each row of the table compares TTA with plain on the pairs that row's condition finished. The across-seeds
+    Each row of a table compares TTA with plain on the pairs that row's condition finished. The across-seeds
     line and the components table use the pairs all their rows finished; there, outcomes are first averaged per
     pair over seeds (each pair is scored once per seed), so the paired interval still resamples pairs."""
-    retrained = [c for c in CONDITIONS.values() if c.training_seed is not None and c.name in records]
-    if not retrained or "indoor" not in records:
+    parts = [_seed_family(records, family) for family in SEED_FAMILIES]
+    parts = [p for p in parts if p]
+    if not parts:
+        return []
+    lines = ["## Training seeds and components", "",
+             "Shipped recipes trained again with other training seeds (weight initialisation, augmentation and the "
+             "trainers' draws change; the training data does not), every stage exported and tested on the same "
+             "pairs as the shipped model's condition. Seed 0 is the shipped model. Stages: *primary* = encoder + "
+             "head only (no auxiliary training), *joint* = after L_pri + L_aux, *meta* = after meta-auxiliary "
+             "training.", ""]
+    for part in parts:
+        lines += part
+    return lines
+
+
+def _seed_family(records: dict[str, dict[str, list[dict]]], family: str) -> list[str]:
+    spec = SEED_FAMILIES[family]
+    retrained = [c for c in CONDITIONS.values() if c.family == family and c.name in records]
+    if not retrained or not any(name in records for name in spec["shipped"].values()):
         return []
     # outcome[(seed, stage, method)] = {pair index: success}
-    outcome: dict[tuple[int, str, str], dict[int, bool]] = {
-        (0, "meta", m): _by_index(records["indoor"][m]) for m in ("plain", "tta") if m in records["indoor"]}
-    conds = {(0, "meta"): "indoor"}
+    outcome: dict[tuple[int, str, str], dict[int, bool]] = {}
+    conds: dict[tuple[int, str], str] = {}
+    for stage, name in spec["shipped"].items():
+        if name in records:
+            conds[(0, stage)] = name
+            outcome.update({(0, stage, m): _by_index(records[name][m]) for m in ("plain", "tta")
+                            if m in records[name]})
     for c in retrained:
         conds[(c.training_seed, c.stage)] = c.name
         for m in c.methods:
@@ -711,13 +767,10 @@ def seeds_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
         return np.array([outcome[(seed, stage, method)][i] for i in pairs], dtype=float)
 
     seeds = sorted({k[0] for k in outcome})
-    lines = ["## Training seeds and components", "",
-             "The shipped indoor recipe trained again with other training seeds (`python experiments/train_seeds.py "
-             "--seeds 1 2`: weight initialisation, augmentation and the trainers' draws change; the training data "
-             "does not), every stage exported and tested on the same pairs as `indoor` "
-             "(`python experiments/results.py run indoor-seed1 indoor-seed1-joint indoor-seed1-primary ...`). "
-             "Seed 0 is the shipped model; its intermediate stages were not kept. Stages: *primary* = encoder + head "
-             "only (no auxiliary training), *joint* = after L_pri + L_aux, *meta* = after meta-auxiliary training.", "",
+    examples = " ".join(sorted(c.name for c in retrained if c.training_seed == retrained[0].training_seed))
+    lines = [f"### {family.capitalize()}", "",
+             f"{spec['what']}, retrained by `{spec['train']}` and tested on `{spec['pairs']}`'s pairs "
+             f"(`python experiments/results.py run {examples} ...`).", "",
              "| training seed | stage | pairs | plain RR % [95 %] | TTA RR % | TTA − plain [paired 95 %] | "
              "gained / lost | condition |", "|---|---|---|---|---|---|---|---|"]
     for (seed, stage), name in sorted(conds.items(), key=lambda kv: (kv[0][0], STAGES.index(kv[0][1]))):
@@ -736,22 +789,37 @@ def seeds_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
         lines.append(f"| {seed}{' (shipped)' if seed == 0 else ''} | {stage} | {len(pairs)} | "
                      f"{_pct(p.mean())} [{_pct(lo)}, {_pct(hi)}] | "
                      + " | ".join(cells) + f" | [{name}](#{name}) |")
-    meta = [s for s in seeds if (s, "meta", "tta") in outcome]
-    common = on([(s, "meta", m) for s in meta for m in ("plain", "tta")]) if meta else []
-    if len(meta) > 1 and common:
-        plain = [vec(s, "meta", "plain", common) for s in meta]
-        tta = [vec(s, "meta", "tta", common) for s in meta]
-        diffs = [100 * (t.mean() - p.mean()) for t, p in zip(tta, plain)]
-        pm, tm = np.mean(plain, axis=0), np.mean(tta, axis=0)  # per pair, averaged over the seeds
-        ci = bootstrap_interval(tm, pm, seed=1)
-        spread = 100 * (max(p.mean() for p in plain) - min(p.mean() for p in plain))
-        lines += ["", f"- **Across {len(meta)} training seeds** ({', '.join(map(str, meta))}; the meta-trained "
-                  f"models, the {len(common)} pairs all of them finished): plain RR {100 * pm.mean():.1f} % on average "
-                  f"(seeds {', '.join(_pct(p.mean()) for p in plain)}), TTA − plain per seed "
-                  f"{', '.join(f'{d:+.1f}' for d in diffs)} points; averaged over the seeds "
-                  f"{100 * (tm.mean() - pm.mean()):+.1f} {_interval(ci)} ({_verdict(ci)}). The spread of plain RR "
-                  f"between seeds, {spread:.1f} points, is the training randomness that one seed's interval does not "
-                  "cover."]
+    for stage in spec["shipped"]:  # across seeds, at each stage a shipped model is
+        with_tta = [s for s in seeds if (s, stage, "tta") in outcome]
+        only = [s for s in seeds if (s, stage, "plain") in outcome]
+        if len(with_tta) > 1 and len(with_tta) == len(only):
+            common = on([(s, stage, m) for s in with_tta for m in ("plain", "tta")])
+            if not common:
+                continue
+            plain = [vec(s, stage, "plain", common) for s in with_tta]
+            tta = [vec(s, stage, "tta", common) for s in with_tta]
+            diffs = [100 * (t.mean() - p.mean()) for t, p in zip(tta, plain)]
+            pm, tm = np.mean(plain, axis=0), np.mean(tta, axis=0)  # per pair, averaged over the seeds
+            ci = bootstrap_interval(tm, pm, seed=1)
+            spread = 100 * (max(p.mean() for p in plain) - min(p.mean() for p in plain))
+            lines += ["", f"- **Across {len(with_tta)} training seeds** ({', '.join(map(str, with_tta))}; the "
+                      f"{stage}-trained models, the {len(common)} pairs all of them finished): plain RR "
+                      f"{100 * pm.mean():.1f} % on average (seeds {', '.join(_pct(p.mean()) for p in plain)}), "
+                      f"TTA − plain per seed {', '.join(f'{d:+.1f}' for d in diffs)} points; averaged over the seeds "
+                      f"{100 * (tm.mean() - pm.mean()):+.1f} {_interval(ci)} ({_verdict(ci)}). The spread of plain "
+                      f"RR between seeds, {spread:.1f} points, is the training randomness that one seed's interval "
+                      "does not cover."]
+        elif len(only) > 1:
+            common = on([(s, stage, "plain") for s in only])
+            if not common:
+                continue
+            plain = [vec(s, stage, "plain", common) for s in only]
+            spread = 100 * (max(p.mean() for p in plain) - min(p.mean() for p in plain))
+            lines += ["", f"- **Across {len(only)} training seeds** ({', '.join(map(str, only))}; the "
+                      f"{stage}-trained models, the {len(common)} pairs all of them finished): plain RR "
+                      f"{100 * np.mean(plain):.1f} % on average (seeds {', '.join(_pct(p.mean()) for p in plain)}); "
+                      f"the spread between seeds, {spread:.1f} points, is the training randomness that one seed's "
+                      "interval does not cover."]
     rows = [("primary (no auxiliary training)", "primary", "plain"), ("joint, no TTA", "joint", "plain"),
             ("joint + TTA", "joint", "tta"), ("meta-auxiliary, no TTA", "meta", "plain"),
             ("meta-auxiliary + TTA", "meta", "tta")]
@@ -908,15 +976,18 @@ def _carried_note(state: dict) -> str:
 
 
 def _seed_limit(states: dict[str, dict]) -> str:
-    seeds = sorted({c.training_seed for n, c in CONDITIONS.items() if c.training_seed is not None and n in states})
-    if not seeds:
+    done = {f: sorted({c.training_seed for n, c in CONDITIONS.items() if c.family == f and n in states})
+            for f in SEED_FAMILIES}
+    if not any(done.values()):
         return ("every row depends on **one training run per model** (training seed 0; a second and third seed "
                 "were not trained here, each costs hours of CPU), so the intervals cover the test pairs, not training "
                 "randomness.")
+    said = [f"the {f} recipe{'s were' if f == 'outdoor' else ' was'} trained again with seed(s) "
+            f"{', '.join(map(str, s))}" if s else f"the {f} recipe{'s were' if f == 'outdoor' else ' was'} not"
+            for f, s in done.items()]
     return ("every headline row depends on **one training run per model** (training seed 0), so its interval covers "
-            "the test pairs, not training randomness; the indoor recipe was trained again with seed(s) "
-            f"{', '.join(map(str, seeds))} (see [training seeds and components](#training-seeds-and-components)), "
-            "the outdoor recipe was not.")
+            "the test pairs, not training randomness; " + ", ".join(said)
+            + " (see [training seeds and components](#training-seeds-and-components)).")
 
 
 def render() -> str:
@@ -1005,8 +1076,7 @@ def render() -> str:
         out += ["## Not run yet", "", "These conditions are defined in `experiments/results.py` but have no records "
                 "on this page's run:", ""]
         for c in missing:
-            train = (f"`python experiments/train_seeds.py --seeds {c.training_seed}`, then "
-                     if getattr(c, "training_seed", None) is not None else "")
+            train = f"`{_train_command(c)}`, then " if getattr(c, "training_seed", None) is not None else ""
             out.append(f"- `{c.name}` ({c.title}): {train}`python experiments/results.py run {c.name}`")
         out.append("")
     return "\n".join(out)

@@ -1,21 +1,31 @@
-"""Train the shipped indoor recipe again with other training seeds, and export every stage for evaluation.
+"""Train a shipped recipe again with other training seeds, and export every stage for evaluation.
 
     python experiments/train_seeds.py --seeds 1 2                 # one process per seed is faster on 2 cores
     python experiments/train_seeds.py --seeds 1 --threads 1 --max-seconds 3600   # one sitting; rerun to resume
+    python experiments/train_seeds.py --recipe pointdsc-outdoor --seeds 1 --threads 1
+    python experiments/train_seeds.py --recipe pointdsc-outdoor-aux --seeds 1 --threads 1   # after the line above
 
-The recipe is `pointdsc-indoor` with only ``seed`` changed. The seed drives the weight initialisation, the
+The recipe (``pointdsc-indoor`` unless ``--recipe`` says otherwise) is run with only ``seed`` changed. The seed drives the weight initialisation, the
 per-step augmentation and the trainers' per-item draws; the training data (domain seed 0) and the validation
-split stay the same. Each run goes to ``runs/seeds/seed<S>/`` (resumable: rerun the same command). When a run has
-finished, its three stages are exported to ``runs/seeds/weights/`` as ``pointdsc-indoor-s<S>-<stage>`` (float16,
-with model cards, exactly as the shipped model is stored), where the ``indoor-seed<S>*`` conditions of
-``experiments/results.py`` load them:
+split stay the same. Each run goes to ``runs/seeds/seed<S>/`` (indoor) or ``runs/seeds/<recipe>-seed<S>/`` (resumable: rerun the
+same command). When a run has finished, each stage it trained is exported to ``runs/seeds/weights/`` as
+``<recipe>-s<S>-<stage>`` (float16, with model cards, exactly as the shipped models are stored), where the
+``indoor-seed<S>*`` / ``outdoor-seed<S>*`` conditions of ``experiments/results.py`` load them:
 
 * ``-primary``: encoder + PointDSC head after primary training only (no auxiliary training: the baseline);
 * ``-joint``: after joint training L_pri + L_aux (the paper's "joint auxiliary" row);
 * ``-meta``: after meta-auxiliary training (what the shipped model is, for seed 0).
 
-The weights are not committed (``runs/`` is ignored): rerunning this script makes them again. The shipped model
-is seed 0; its intermediate stages were not kept, so its components are not in the ablation.
+``pointdsc-outdoor`` trains the primary stage only (its joint and meta stages have 0 steps, as the shipped
+outdoor model), so it exports ``-primary`` alone; ``pointdsc-outdoor-aux`` then adds the joint and meta stages
+to that seed's finished ``pointdsc-outdoor`` run (its ``init``, as the shipped ``pointdsc-outdoor-aux`` starts
+from the shipped ``pointdsc-outdoor``; here from the run's float32 ``final.pt``, there from the float16 export)
+and exports ``-joint`` and ``-meta``. Its shipped run (seed 0) differs in one way a retrained seed
+cannot copy: it was trained 500 steps and then extended to 1000 with a fresh Adam (``tools/extend_run.py``),
+while the recipe now runs the 1000 steps with one optimizer.
+
+The weights are not committed (``runs/`` is ignored): rerunning this script makes them again. The shipped models
+are seed 0; the indoor one's intermediate stages were not kept, so its components are not in the ablation.
 """
 
 from __future__ import annotations
@@ -33,16 +43,24 @@ from pcr_tta.zoo import export_pretrained
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = ROOT / "runs" / "seeds"
 WEIGHTS = RUNS / "weights"
-RECIPE = "pointdsc-indoor"
+RECIPES = ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux")
+#: A recipe that continues another's run of the same seed (its ``init``).
+CONTINUES = {"pointdsc-outdoor-aux": "pointdsc-outdoor"}
 
 
-def model_name(seed: int, stage: str) -> str:
-    return f"{RECIPE}-s{seed}-{stage}"
+def model_name(seed: int, stage: str, recipe: str = RECIPES[0]) -> str:
+    return f"{recipe}-s{seed}-{stage}"
+
+
+def run_dir(seed: int, recipe: str = RECIPES[0]) -> Path:
+    # The indoor runs predate --recipe; their folder name is kept so earlier runs resume.
+    return RUNS / (f"seed{seed}" if recipe == RECIPES[0] else f"{recipe}-seed{seed}")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", required=True, help="training seeds (the shipped model is 0)")
+    ap.add_argument("--recipe", choices=RECIPES, default=RECIPES[0])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-seconds", type=float, default=None, help="budget of this sitting per seed")
     ap.add_argument("--no-progress", action="store_true")
@@ -52,17 +70,24 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     unfinished = 0
     for seed in args.seeds:
-        out = RUNS / f"seed{seed}"
+        out = run_dir(seed, args.recipe)
+        recipe = get_recipe(args.recipe).replace(seed=seed)
+        if args.recipe in CONTINUES:
+            init = run_dir(seed, CONTINUES[args.recipe]) / FINAL
+            if not init.is_file():
+                raise SystemExit(f"seed {seed}: {args.recipe} continues {CONTINUES[args.recipe]}'s run, which has "
+                                 f"not finished ({init} is missing): train --recipe {CONTINUES[args.recipe]} first")
+            recipe = recipe.replace(init=str(init))
         if not (out / FINAL).is_file():
-            recipe = get_recipe(RECIPE).replace(seed=seed)
             result = run_recipe(recipe, out, resume=(out / "checkpoint.pt").is_file(), max_seconds=args.max_seconds,
                                 progress=not args.no_progress)
             if not result.finished:
                 print(f"seed {seed}: stopped at {result.stage} step {result.step}; rerun to resume")
                 unfinished += 1
                 continue
-        for stage in STAGES:
-            path = export_pretrained(out, model_name(seed, stage), WEIGHTS, threads=args.threads, stage=stage)
+        for stage in (s for s in STAGES if getattr(recipe, s).steps > 0):
+            path = export_pretrained(out, model_name(seed, stage, args.recipe), WEIGHTS, threads=args.threads,
+                                     stage=stage)
             print(f"seed {seed}: {stage} -> {path}")
     return 3 if unfinished else 0
 

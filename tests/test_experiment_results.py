@@ -40,9 +40,15 @@ def test_every_condition_is_well_formed(results):
         if c.directory is None:
             assert c.model in available()
         else:  # a retrained stage: the name experiments/train_seeds.py exports it under, in the folder it uses
-            assert c.stage in STAGES and c.training_seed not in (None, 0)
-            assert c.model == train_seeds.model_name(c.training_seed, c.stage)
+            assert c.stage in STAGES and c.training_seed not in (None, 0) and c.family in results.SEED_FAMILIES
+            recipe = c.model.rsplit("-s", 1)[0]
+            assert recipe in train_seeds.RECIPES and c.model == train_seeds.model_name(c.training_seed, c.stage, recipe)
             assert c.directory == train_seeds.WEIGHTS
+            # the family's seed-0 conditions test the same pairs with the shipped models
+            for shipped in results.SEED_FAMILIES[c.family]["shipped"].values():
+                o = results.CONDITIONS[shipped]
+                assert (o.domain, o.knobs, o.scale, o.thresholds, o.seed) == \
+                    (c.domain, c.knobs, c.scale, c.thresholds, c.seed), name
         if not c.real:
             c.domain_config()  # the shift validates its knobs
         if c.versus is not None:  # compared pair by pair: the other condition must score the very same pairs
@@ -246,3 +252,50 @@ def test_seeds_section_compares_seeds_and_components_on_the_pairs_all_of_them_fi
     assert "| meta-auxiliary + TTA | 25.0 | +25.0 [" in text
     # nothing retrained yet: no section
     assert results.seeds_section({"indoor": recs["indoor"]}) == []
+    assert "### Outdoor" not in text
+
+
+def test_seeds_section_outdoor_family_pairs_the_primary_and_the_aux_model_with_their_seeds(results):
+    """Outdoor's seed 0 is two shipped models: ``outdoor`` (primary only, no TTA) and ``outdoor-aux`` (meta, TTA);
+    the across-seeds line is plain-only at the primary stage and paired at the meta stage."""
+    recs = {"outdoor": {"plain": _records([1, 1, 1, 0])},
+            "outdoor-aux": {"plain": _records([1, 1, 1, 1]), "tta": _records([1, 1, 1, 1])},
+            "outdoor-seed1-primary": {"plain": _records([1, 1, 0, 0])},
+            "outdoor-seed1": {"plain": _records([1, 1, 0, 1]), "tta": _records([1, 1, 1, 1])},
+            "outdoor-seed2-primary": {"plain": _records([1, 1, 1, 1])}}
+    text = "\n".join(results.seeds_section(recs))
+    assert "### Outdoor" in text and "### Indoor" not in text
+    assert "--recipe pointdsc-outdoor --seeds 1 2, then --recipe pointdsc-outdoor-aux --seeds 1 2" in text
+    assert "| 0 (shipped) | primary | 4 | 75.0 [" in text and "[outdoor](#outdoor) |" in text
+    assert "| 0 (shipped) | meta | 4 | 100.0 [100.0, 100.0] | 100.0 | +0.0 [+0.0, +0.0] | 0 / 0 | [outdoor-aux](#outdoor-aux) |" in text
+    assert "| 1 | meta | 4 | 75.0 [" in text and "| 1 / 0 | [outdoor-seed1](#outdoor-seed1) |" in text
+    assert ("**Across 3 training seeds** (0, 1, 2; the primary-trained models, the 4 pairs all of them finished): "
+            "plain RR 75.0 % on average (seeds 75.0, 50.0, 100.0); the spread between seeds, 50.0 points") in text
+    assert ("**Across 2 training seeds** (0, 1; the meta-trained models, the 4 pairs all of them finished): plain RR "
+            "87.5 % on average (seeds 100.0, 75.0), TTA − plain per seed +0.0, +25.0 points") in text
+    assert "**Components**" not in text  # no seed has every stage (seed 1 lacks joint)
+    # the limits sentence names what was retrained
+    limit = results._seed_limit({"outdoor-seed1": {}, "indoor-seed2": {}})
+    assert "the indoor recipe was trained again with seed(s) 2, the outdoor recipes were trained again with seed(s) 1" in limit
+    assert "the outdoor recipes were not" in results._seed_limit({"indoor-seed1": {}})
+
+
+def test_train_command_of_a_retrained_condition_trains_what_it_continues_first(results):
+    assert results._train_command(results.CONDITIONS["indoor-seed1"]) == "python experiments/train_seeds.py --seeds 1"
+    assert results._train_command(results.CONDITIONS["outdoor-seed2-primary"]) == \
+        "python experiments/train_seeds.py --recipe pointdsc-outdoor --seeds 2"
+    assert results._train_command(results.CONDITIONS["outdoor-seed2-joint"]) == (
+        "python experiments/train_seeds.py --recipe pointdsc-outdoor --seeds 2 && "
+        "python experiments/train_seeds.py --recipe pointdsc-outdoor-aux --seeds 2")
+
+
+def test_train_seeds_refuses_a_continuation_whose_first_run_has_not_finished(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(EXPERIMENTS))
+    train_seeds = importlib.import_module("train_seeds")
+    monkeypatch.setattr(train_seeds, "RUNS", tmp_path)
+    with pytest.raises(SystemExit, match="continues pointdsc-outdoor's run, which has not finished"):
+        train_seeds.main(["--recipe", "pointdsc-outdoor-aux", "--seeds", "1"])
+    with pytest.raises(SystemExit, match="seed 0 is the shipped model"):
+        train_seeds.main(["--recipe", "pointdsc-outdoor", "--seeds", "0"])
+    assert train_seeds.run_dir(3) == tmp_path / "seed3"  # the indoor runs keep their folder name
+    assert train_seeds.run_dir(3, "pointdsc-outdoor") == tmp_path / "pointdsc-outdoor-seed3"
