@@ -133,11 +133,11 @@ SEED_WEIGHTS = "runs/seeds/weights"
 #: command that makes the other seeds. Seed 0's indoor intermediate stages and outdoor joint stage were not kept.
 SEED_FAMILIES: dict[str, dict[str, Any]] = {
     "indoor": {"shipped": {"meta": "indoor"}, "pairs": "indoor",
-               "train": "python experiments/train_seeds.py --seeds 1 2",
+               "train": ("python experiments/train_seeds.py --seeds 1 2",),
                "what": "The shipped indoor recipe (`pointdsc-indoor`)"},
     "outdoor": {"shipped": {"primary": "outdoor", "meta": "outdoor-aux"}, "pairs": "outdoor",
-                "train": "python experiments/train_seeds.py --recipe pointdsc-outdoor --seeds 1 2, then "
-                         "--recipe pointdsc-outdoor-aux --seeds 1 2",
+                "train": ("python experiments/train_seeds.py --recipe pointdsc-outdoor --seeds 1 2",
+                          "python experiments/train_seeds.py --recipe pointdsc-outdoor-aux --seeds 1 2"),
                 "what": "The shipped outdoor recipes (`pointdsc-outdoor` for the primary stage, "
                         "`pointdsc-outdoor-aux` for joint and meta; seed 0's primary run was 500 steps extended to "
                         "1000 with a fresh Adam, the retrained seeds run the 1000 steps with one)"},
@@ -769,7 +769,7 @@ def _seed_family(records: dict[str, dict[str, list[dict]]], family: str) -> list
     seeds = sorted({k[0] for k in outcome})
     examples = " ".join(sorted(c.name for c in retrained if c.training_seed == retrained[0].training_seed))
     lines = [f"### {family.capitalize()}", "",
-             f"{spec['what']}, retrained by `{spec['train']}` and tested on `{spec['pairs']}`'s pairs "
+             f"{spec['what']}, retrained by {', then '.join(f'`{c}`' for c in spec['train'])} and tested on `{spec['pairs']}`'s pairs "
              f"(`python experiments/results.py run {examples} ...`).", "",
              "| training seed | stage | pairs | plain RR % [95 %] | TTA RR % | TTA − plain [paired 95 %] | "
              "gained / lost | condition |", "|---|---|---|---|---|---|---|---|"]

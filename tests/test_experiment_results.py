@@ -265,7 +265,8 @@ def test_seeds_section_outdoor_family_pairs_the_primary_and_the_aux_model_with_t
             "outdoor-seed2-primary": {"plain": _records([1, 1, 1, 1])}}
     text = "\n".join(results.seeds_section(recs))
     assert "### Outdoor" in text and "### Indoor" not in text
-    assert "--recipe pointdsc-outdoor --seeds 1 2, then --recipe pointdsc-outdoor-aux --seeds 1 2" in text
+    assert ("`python experiments/train_seeds.py --recipe pointdsc-outdoor --seeds 1 2`, then "
+            "`python experiments/train_seeds.py --recipe pointdsc-outdoor-aux --seeds 1 2`") in text
     assert "| 0 (shipped) | primary | 4 | 75.0 [" in text and "[outdoor](#outdoor) |" in text
     assert "| 0 (shipped) | meta | 4 | 100.0 [100.0, 100.0] | 100.0 | +0.0 [+0.0, +0.0] | 0 / 0 | [outdoor-aux](#outdoor-aux) |" in text
     assert "| 1 | meta | 4 | 75.0 [" in text and "| 1 / 0 | [outdoor-seed1](#outdoor-seed1) |" in text
