@@ -134,7 +134,7 @@ SEED_WEIGHTS = "runs/seeds/weights"
 SEED_FAMILIES: dict[str, dict[str, Any]] = {
     "indoor": {"shipped": {"meta": "indoor"}, "pairs": "indoor",
                "train": ("python experiments/train_seeds.py --seeds 1 2",),
-               "what": "The shipped indoor recipe (`pointdsc-indoor`)"},
+               "what": "The shipped indoor recipe (`pointdsc-indoor`; seed 0's intermediate stages were not kept)"},
     "outdoor": {"shipped": {"primary": "outdoor", "meta": "outdoor-aux"}, "pairs": "outdoor",
                 "train": ("python experiments/train_seeds.py --recipe pointdsc-outdoor --seeds 1 2",
                           "python experiments/train_seeds.py --recipe pointdsc-outdoor-aux --seeds 1 2"),
@@ -769,8 +769,8 @@ def _seed_family(records: dict[str, dict[str, list[dict]]], family: str) -> list
     seeds = sorted({k[0] for k in outcome})
     examples = " ".join(sorted(c.name for c in retrained if c.training_seed == retrained[0].training_seed))
     lines = [f"### {family.capitalize()}", "",
-             f"{spec['what']}, retrained by {', then '.join(f'`{c}`' for c in spec['train'])} and tested on `{spec['pairs']}`'s pairs "
-             f"(`python experiments/results.py run {examples} ...`).", "",
+             f"{spec['what']}, retrained by {', then '.join(f'`{c}`' for c in spec['train'])} and tested on "
+             f"`{spec['pairs']}`'s pairs (`python experiments/results.py run {examples} ...`).", "",
              "| training seed | stage | pairs | plain RR % [95 %] | TTA RR % | TTA − plain [paired 95 %] | "
              "gained / lost | condition |", "|---|---|---|---|---|---|---|---|"]
     for (seed, stage), name in sorted(conds.items(), key=lambda kv: (kv[0][0], STAGES.index(kv[0][1]))):

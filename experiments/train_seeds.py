@@ -5,24 +5,25 @@
     python experiments/train_seeds.py --recipe pointdsc-outdoor --seeds 1 --threads 1
     python experiments/train_seeds.py --recipe pointdsc-outdoor-aux --seeds 1 --threads 1   # after the line above
 
-The recipe (``pointdsc-indoor`` unless ``--recipe`` says otherwise) is run with only ``seed`` changed. The seed drives the weight initialisation, the
-per-step augmentation and the trainers' per-item draws; the training data (domain seed 0) and the validation
-split stay the same. Each run goes to ``runs/seeds/seed<S>/`` (indoor) or ``runs/seeds/<recipe>-seed<S>/`` (resumable: rerun the
-same command). When a run has finished, each stage it trained is exported to ``runs/seeds/weights/`` as
-``<recipe>-s<S>-<stage>`` (float16, with model cards, exactly as the shipped models are stored), where the
-``indoor-seed<S>*`` / ``outdoor-seed<S>*`` conditions of ``experiments/results.py`` load them:
+The recipe (``pointdsc-indoor`` unless ``--recipe`` says otherwise) is run with only ``seed`` changed. The seed
+drives the weight initialisation, the per-step augmentation and the trainers' per-item draws; the training data
+(domain seed 0) and the validation split stay the same. Each run goes to ``runs/seeds/seed<S>/`` (indoor) or
+``runs/seeds/<recipe>-seed<S>/`` (resumable: rerun the same command). When a run has finished, each stage it trained
+is exported to ``runs/seeds/weights/`` as ``<recipe>-s<S>-<stage>`` (float16, with model cards, exactly as the
+shipped models are stored), where the ``indoor-seed<S>*`` / ``outdoor-seed<S>*`` conditions of
+``experiments/results.py`` load them:
 
 * ``-primary``: encoder + PointDSC head after primary training only (no auxiliary training: the baseline);
 * ``-joint``: after joint training L_pri + L_aux (the paper's "joint auxiliary" row);
 * ``-meta``: after meta-auxiliary training (what the shipped model is, for seed 0).
 
-``pointdsc-outdoor`` trains the primary stage only (its joint and meta stages have 0 steps, as the shipped
-outdoor model), so it exports ``-primary`` alone; ``pointdsc-outdoor-aux`` then adds the joint and meta stages
-to that seed's finished ``pointdsc-outdoor`` run (its ``init``, as the shipped ``pointdsc-outdoor-aux`` starts
-from the shipped ``pointdsc-outdoor``; here from the run's float32 ``final.pt``, there from the float16 export)
-and exports ``-joint`` and ``-meta``. Its shipped run (seed 0) differs in one way a retrained seed
-cannot copy: it was trained 500 steps and then extended to 1000 with a fresh Adam (``tools/extend_run.py``),
-while the recipe now runs the 1000 steps with one optimizer.
+``pointdsc-outdoor`` trains the primary stage only (its joint and meta stages have 0 steps, as the shipped outdoor
+model), so it exports ``-primary`` alone; ``pointdsc-outdoor-aux`` then adds the joint and meta stages to that
+seed's finished ``pointdsc-outdoor`` run (its ``init``, as the shipped ``pointdsc-outdoor-aux`` starts from the
+shipped ``pointdsc-outdoor``; here from the run's float32 ``final.pt``, there from the float16 export) and exports
+``-joint`` and ``-meta``. The shipped ``pointdsc-outdoor`` run (seed 0) differs in one way a retrained seed cannot
+copy: it was trained 500 steps and then extended to 1000 with a fresh Adam (``tools/extend_run.py``), while the
+recipe now runs the 1000 steps with one optimizer.
 
 The weights are not committed (``runs/`` is ignored): rerunning this script makes them again. The shipped models
 are seed 0; the indoor one's intermediate stages were not kept, so its components are not in the ablation.
