@@ -790,36 +790,29 @@ def _seed_family(records: dict[str, dict[str, list[dict]]], family: str) -> list
                      f"{_pct(p.mean())} [{_pct(lo)}, {_pct(hi)}] | "
                      + " | ".join(cells) + f" | [{name}](#{name}) |")
     for stage in spec["shipped"]:  # across seeds, at each stage a shipped model is
-        with_tta = [s for s in seeds if (s, stage, "tta") in outcome]
-        only = [s for s in seeds if (s, stage, "plain") in outcome]
-        if len(with_tta) > 1 and len(with_tta) == len(only):
-            common = on([(s, stage, m) for s in with_tta for m in ("plain", "tta")])
-            if not common:
-                continue
-            plain = [vec(s, stage, "plain", common) for s in with_tta]
-            tta = [vec(s, stage, "tta", common) for s in with_tta]
-            diffs = [100 * (t.mean() - p.mean()) for t, p in zip(tta, plain)]
-            pm, tm = np.mean(plain, axis=0), np.mean(tta, axis=0)  # per pair, averaged over the seeds
+        ran = [s for s in seeds if (s, stage, "plain") in outcome]
+        paired = all((s, stage, "tta") in outcome for s in ran)
+        common = on([(s, stage, m) for s in ran for m in (("plain", "tta") if paired else ("plain",))]) if ran else []
+        if len(ran) < 2 or not common:
+            continue
+        plain = [vec(s, stage, "plain", common) for s in ran]
+        pm = np.mean(plain, axis=0)  # per pair, averaged over the seeds
+        spread = 100 * (max(p.mean() for p in plain) - min(p.mean() for p in plain))
+        line = (f"- **Across {len(ran)} training seeds** ({', '.join(map(str, ran))}; the {stage}-trained models, "
+                f"the {len(common)} pairs all of them finished): plain RR {100 * pm.mean():.1f} % on average (seeds "
+                f"{', '.join(_pct(p.mean()) for p in plain)})")
+        if paired:
+            tta = [vec(s, stage, "tta", common) for s in ran]
+            tm = np.mean(tta, axis=0)
             ci = bootstrap_interval(tm, pm, seed=1)
-            spread = 100 * (max(p.mean() for p in plain) - min(p.mean() for p in plain))
-            lines += ["", f"- **Across {len(with_tta)} training seeds** ({', '.join(map(str, with_tta))}; the "
-                      f"{stage}-trained models, the {len(common)} pairs all of them finished): plain RR "
-                      f"{100 * pm.mean():.1f} % on average (seeds {', '.join(_pct(p.mean()) for p in plain)}), "
-                      f"TTA − plain per seed {', '.join(f'{d:+.1f}' for d in diffs)} points; averaged over the seeds "
-                      f"{100 * (tm.mean() - pm.mean()):+.1f} {_interval(ci)} ({_verdict(ci)}). The spread of plain "
-                      f"RR between seeds, {spread:.1f} points, is the training randomness that one seed's interval "
-                      "does not cover."]
-        elif len(only) > 1:
-            common = on([(s, stage, "plain") for s in only])
-            if not common:
-                continue
-            plain = [vec(s, stage, "plain", common) for s in only]
-            spread = 100 * (max(p.mean() for p in plain) - min(p.mean() for p in plain))
-            lines += ["", f"- **Across {len(only)} training seeds** ({', '.join(map(str, only))}; the "
-                      f"{stage}-trained models, the {len(common)} pairs all of them finished): plain RR "
-                      f"{100 * np.mean(plain):.1f} % on average (seeds {', '.join(_pct(p.mean()) for p in plain)}); "
-                      f"the spread between seeds, {spread:.1f} points, is the training randomness that one seed's "
-                      "interval does not cover."]
+            diffs = ", ".join(f"{100 * (t.mean() - p.mean()):+.1f}" for t, p in zip(tta, plain))
+            line += (f", TTA − plain per seed {diffs} points; averaged over the seeds {100 * (tm.mean() - pm.mean()):+.1f} {_interval(ci)} "
+                     f"({_verdict(ci)}). The spread of plain RR between seeds, {spread:.1f} points, is the training "
+                     "randomness that one seed's interval does not cover.")
+        else:
+            line += (f"; the spread between seeds, {spread:.1f} points, is the training randomness that one seed's "
+                     "interval does not cover.")
+        lines += ["", line]
     rows = [("primary (no auxiliary training)", "primary", "plain"), ("joint, no TTA", "joint", "plain"),
             ("joint + TTA", "joint", "tta"), ("meta-auxiliary, no TTA", "meta", "plain"),
             ("meta-auxiliary + TTA", "meta", "tta")]
