@@ -44,6 +44,7 @@ import torch
 from tqdm.auto import tqdm
 
 from _provenance import commit
+from train_seeds import CONTINUES
 
 from pcr_tta._atomic import atomic_write
 from pcr_tta.data.folder import FolderPairs
@@ -110,6 +111,11 @@ class Condition:
     def directory(self) -> Path | None:
         return ROOT / self.weights if self.weights else None
 
+    @property
+    def recipe(self) -> str | None:
+        """The recipe a retrained condition's model comes from (``<recipe>-s<seed>-<stage>``); None if shipped."""
+        return self.model.rsplit("-s", 1)[0] if self.training_seed is not None else None
+
     def domain_config(self):
         base = get_domain(self.domain)
         return shift(base, **self.knobs) if self.knobs else base
@@ -129,13 +135,14 @@ DHVR = "dhvr-indoor"
 _CLASSICAL = ("fpfh-ransac", "fgr")
 #: Where experiments/train_seeds.py exports the retrained stages (not committed: rerun it to make them).
 SEED_WEIGHTS = "runs/seeds/weights"
-#: Family -> the conditions that test training seed 0 (the shipped models), by stage, and the train_seeds.py
-#: command that makes the other seeds. Seed 0's indoor intermediate stages and outdoor joint stage were not kept.
+#: Family -> the conditions that test training seed 0 (the shipped models), by stage (all on the same pairs), the
+#: train_seeds.py commands that make the other seeds, and how the page names its recipes. Seed 0's indoor
+#: intermediate stages and outdoor joint stage were not kept.
 SEED_FAMILIES: dict[str, dict[str, Any]] = {
-    "indoor": {"shipped": {"meta": "indoor"}, "pairs": "indoor",
+    "indoor": {"shipped": {"meta": "indoor"}, "recipes": "the indoor recipe was",
                "train": ("python experiments/train_seeds.py --seeds 1 2",),
                "what": "The shipped indoor recipe (`pointdsc-indoor`; seed 0's intermediate stages were not kept)"},
-    "outdoor": {"shipped": {"primary": "outdoor", "meta": "outdoor-aux"}, "pairs": "outdoor",
+    "outdoor": {"shipped": {"primary": "outdoor", "meta": "outdoor-aux"}, "recipes": "the outdoor recipes were",
                 "train": ("python experiments/train_seeds.py --recipe pointdsc-outdoor --seeds 1 2",
                           "python experiments/train_seeds.py --recipe pointdsc-outdoor-aux --seeds 1 2"),
                 "what": "The shipped outdoor recipes (`pointdsc-outdoor` for the primary stage, "
@@ -707,13 +714,13 @@ def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str,
 
 
 def _train_command(condition: Condition) -> str:
-    """The train_seeds.py command that makes a retrained condition's weights."""
-    recipe = condition.model.rsplit("-s", 1)[0]
-    flag = "" if recipe == INDOOR else f" --recipe {recipe}"
-    command = f"python experiments/train_seeds.py{flag} --seeds {condition.training_seed}"
-    if recipe == OUTDOOR_AUX:  # it continues the seed's pointdsc-outdoor run
-        command = f"python experiments/train_seeds.py --recipe {OUTDOOR} --seeds {condition.training_seed} && {command}"
-    return command
+    """The train_seeds.py commands that make a retrained condition's weights: the runs its recipe continues
+    (``train_seeds.CONTINUES``) first."""
+    chain = [condition.recipe]
+    while chain[0] in CONTINUES:
+        chain.insert(0, CONTINUES[chain[0]])
+    return " && ".join(f"python experiments/train_seeds.py{'' if r == INDOOR else f' --recipe {r}'} "
+                       f"--seeds {condition.training_seed}" for r in chain)
 
 
 def _by_index(records: list[dict]) -> dict[int, bool]:
@@ -770,7 +777,8 @@ def _seed_family(records: dict[str, dict[str, list[dict]]], family: str) -> list
     examples = " ".join(sorted(c.name for c in retrained if c.training_seed == retrained[0].training_seed))
     lines = [f"### {family.capitalize()}", "",
              f"{spec['what']}, retrained by {', then '.join(f'`{c}`' for c in spec['train'])} and tested on "
-             f"`{spec['pairs']}`'s pairs (`python experiments/results.py run {examples} ...`).", "",
+             f"`{next(iter(spec['shipped'].values()))}`'s pairs "
+             f"(`python experiments/results.py run {examples} ...`).", "",
              "| training seed | stage | pairs | plain RR % [95 %] | TTA RR % | TTA − plain [paired 95 %] | "
              "gained / lost | condition |", "|---|---|---|---|---|---|---|---|"]
     for (seed, stage), name in sorted(conds.items(), key=lambda kv: (kv[0][0], STAGES.index(kv[0][1]))):
@@ -806,9 +814,10 @@ def _seed_family(records: dict[str, dict[str, list[dict]]], family: str) -> list
             tm = np.mean(tta, axis=0)
             ci = bootstrap_interval(tm, pm, seed=1)
             diffs = ", ".join(f"{100 * (t.mean() - p.mean()):+.1f}" for t, p in zip(tta, plain))
-            line += (f", TTA − plain per seed {diffs} points; averaged over the seeds {100 * (tm.mean() - pm.mean()):+.1f} {_interval(ci)} "
-                     f"({_verdict(ci)}). The spread of plain RR between seeds, {spread:.1f} points, is the training "
-                     "randomness that one seed's interval does not cover.")
+            line += (f", TTA − plain per seed {diffs} points; averaged over the seeds "
+                     f"{100 * (tm.mean() - pm.mean()):+.1f} {_interval(ci)} ({_verdict(ci)}). The spread of plain RR "
+                     f"between seeds, {spread:.1f} points, is the training randomness that one seed's interval does not "
+                     "cover.")
         else:
             line += (f"; the spread between seeds, {spread:.1f} points, is the training randomness that one seed's "
                      "interval does not cover.")
@@ -975,8 +984,7 @@ def _seed_limit(states: dict[str, dict]) -> str:
         return ("every row depends on **one training run per model** (training seed 0; a second and third seed "
                 "were not trained here, each costs hours of CPU), so the intervals cover the test pairs, not training "
                 "randomness.")
-    said = [f"the {f} recipe{'s were' if f == 'outdoor' else ' was'} trained again with seed(s) "
-            f"{', '.join(map(str, s))}" if s else f"the {f} recipe{'s were' if f == 'outdoor' else ' was'} not"
+    said = [f"{SEED_FAMILIES[f]['recipes']} " + (f"trained again with seed(s) {', '.join(map(str, s))}" if s else "not")
             for f, s in done.items()]
     return ("every headline row depends on **one training run per model** (training seed 0), so its interval covers "
             "the test pairs, not training randomness; " + ", ".join(said)

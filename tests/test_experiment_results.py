@@ -41,8 +41,8 @@ def test_every_condition_is_well_formed(results):
             assert c.model in available()
         else:  # a retrained stage: the name experiments/train_seeds.py exports it under, in the folder it uses
             assert c.stage in STAGES and c.training_seed not in (None, 0) and c.family in results.SEED_FAMILIES
-            recipe = c.model.rsplit("-s", 1)[0]
-            assert recipe in train_seeds.RECIPES and c.model == train_seeds.model_name(c.training_seed, c.stage, recipe)
+            assert c.recipe in train_seeds.RECIPES
+            assert c.model == train_seeds.model_name(c.training_seed, c.stage, c.recipe)
             assert c.directory == train_seeds.WEIGHTS
             # the family's seed-0 conditions test the same pairs with the shipped models
             for shipped in results.SEED_FAMILIES[c.family]["shipped"].values():
