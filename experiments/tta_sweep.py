@@ -6,8 +6,9 @@
 Each positional argument is ``LABEL:key=value,...``: :class:`~pcr_tta.InnerLoopConfig` settings (``steps``, ``lr``,
 ``optimizer``, ``grad_clip``) and wrapper settings (``norm`` = frozen | batch, ``accept`` = loss_decreased |
 inlier_ratio | none, ``adapt`` = auto | all | a parameter group), model settings (``max_correspondences``,
-``max_bins``: :data:`pcr_tta.zoo.MODEL_SETTINGS`) and ``from`` = a folder holding ``MODEL.pt`` /
-``MODEL.json`` (an exported, not shipped, version of the model). Every setting runs on every pair (one model, the
+``max_bins``; ``global_refine`` / ``icp_refine`` = true | false: :data:`pcr_tta.zoo.MODEL_SETTINGS`) and ``from`` =
+a folder holding ``MODEL.pt`` / ``MODEL.json`` (an exported, not shipped, version of the model; the first setting's
+folder also gives the card, so the split and thresholds). Every setting runs on every pair (one model, the
 same pairs, the same seed), so the differences are paired: the table gives each setting's registration recall with
 a 95 % bootstrap interval and its difference to the first setting with the paired interval, the median RE / TE over
 successful pairs, seconds per pair and how often the fallback fired.
@@ -38,8 +39,9 @@ from pcr_tta.evaluation import bootstrap_interval
 from pcr_tta.metrics import PRESETS, rotation_error, translation_error
 
 _CONFIG_KEYS = {"steps": int, "lr": float, "optimizer": str, "grad_clip": float}
-#: Settings of the wrapped model (pcr_tta.zoo.MODEL_SETTINGS), integers.
+#: Settings of the wrapped model (pcr_tta.zoo.MODEL_SETTINGS): integers, and switches.
 _MODEL_KEYS = ("max_correspondences", "max_bins")
+_MODEL_SWITCHES = ("global_refine", "icp_refine")
 
 
 def parse_setting(text: str) -> tuple[str, dict[str, object], dict[str, object]]:
@@ -55,6 +57,10 @@ def parse_setting(text: str) -> tuple[str, dict[str, object], dict[str, object]]
             wrapper[key] = None if value == "none" else value
         elif key in _MODEL_KEYS:
             wrapper[key] = None if value == "none" else int(value)
+        elif key in _MODEL_SWITCHES:
+            if value not in ("true", "false"):
+                raise SystemExit(f"{key} takes true or false, got {value!r} in {text!r}")
+            wrapper[key] = value == "true"
         else:
             raise SystemExit(f"unknown setting {key!r} in {text!r}")
     return label, config, wrapper
@@ -116,11 +122,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.merge:
         return merge(args.settings)
     torch.set_num_threads(args.threads)
-    card = pcr_tta.zoo.model_card(args.model)
+    settings = [parse_setting(s) for s in args.settings]
+    # An exported, not yet shipped model has its card beside its weights (the first setting's "from").
+    card = pcr_tta.zoo.model_card(args.model, settings[0][2].get("from"))
     domain = args.domain or card["recipe"]["domain"]["name"]
     thr = PRESETS[card["recipe"]["domain"]["thresholds"]]
     pairs, skipped = valid_pairs(domain, args.pairs, seed=args.seed)
-    settings = [parse_setting(s) for s in args.settings]
     wrappers = [build(args.model, c, a) for _, c, a in settings]
     records: dict[str, list[dict]] = {label: [] for label, _, _ in settings}
     t0 = time.perf_counter()

@@ -148,7 +148,7 @@ def test_builtin_inits_name_shipped_models_with_the_same_model_section():
     from pcr_tta.zoo import available, model_card
 
     inits = {name: r.init for name, r in RECIPES.items() if r.init}
-    assert {"pointdsc-outdoor-aux", "dgr-indoor", "dhvr-indoor"} <= set(inits)
+    assert {"pointdsc-outdoor-aux", "dgr-indoor", "dhvr-indoor", "dgr-outdoor", "dhvr-outdoor"} <= set(inits)
     for name, init in inits.items():
         assert init in available(), (name, init)
         theirs, ours = TrainingRecipe.from_dict(model_card(init)["recipe"]).model, RECIPES[name].model
@@ -160,12 +160,31 @@ def test_builtin_inits_name_shipped_models_with_the_same_model_section():
 
 
 def test_heads_on_the_shared_encoder_train_the_head_alone_first():
-    """dgr-indoor / dhvr-indoor: pointdsc-indoor's encoder and auxiliary heads, a fresh head, and no descriptor loss
-    in the primary stage (upstream DGR and DHVR train on a fixed FCGF)."""
-    for name in ("dgr-indoor", "dgr6d-indoor", "dhvr-indoor"):
+    """dgr-* / dhvr-*: a shipped PointDSC model's encoder and auxiliary heads (pointdsc-indoor, or the outdoor model
+    with trained auxiliary heads), a fresh head, and no descriptor loss in the primary stage (upstream DGR and DHVR
+    train on a fixed FCGF)."""
+    for name, init in [("dgr-indoor", "pointdsc-indoor"), ("dgr6d-indoor", "pointdsc-indoor"),
+                       ("dhvr-indoor", "pointdsc-indoor"), ("dgr-outdoor", "pointdsc-outdoor-aux"),
+                       ("dhvr-outdoor", "pointdsc-outdoor-aux")]:
         recipe = RECIPES[name]
-        assert recipe.init == "pointdsc-indoor" and recipe.init_modules == ("model.encoder", "aux_tasks")
-        assert recipe.model.descriptor_weight == 0.0 and recipe.primary.steps > 0
+        assert recipe.init == init and recipe.init_modules == ("model.encoder", "aux_tasks"), name
+        assert recipe.model.descriptor_weight == 0.0 and recipe.primary.steps > 0, name
+        assert recipe.tta.steps > 0 and recipe.joint.steps > 0 and recipe.meta.steps > 0, name  # aux heads come trained
+
+
+def test_outdoor_heads_use_the_outdoor_domain_and_dhvr_bins_scaled_to_the_voxel():
+    """The outdoor heads train on the outdoor model's data and voxel; DHVR's translation bin is the same fraction
+    of a voxel (0.4) in both domains, its rotation bin the same."""
+    indoor, outdoor = RECIPES["dhvr-indoor"], RECIPES["dhvr-outdoor"]
+    assert outdoor.domain == RECIPES["pointdsc-outdoor"].domain and outdoor.domain.thresholds == "outdoor"
+    assert RECIPES["dgr-outdoor"].model.voxel_size == outdoor.model.voxel_size == 0.30
+    assert "t_binsize" not in indoor.model.head  # upstream's 0.02 m
+    from pcr_tta.backbones.dhvr import DHVRConfig
+
+    default = DHVRConfig()
+    ratio = outdoor.model.head["t_binsize"] / outdoor.model.voxel_size
+    assert ratio == pytest.approx(default.t_binsize / indoor.model.voxel_size)
+    assert outdoor.model.head["r_binsize"] == default.r_binsize
 
 
 def test_init_modules_are_validated_and_kept_out_of_json_when_unset():

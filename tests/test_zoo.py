@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -18,6 +19,7 @@ from pcr_tta.zoo import (
     model_card,
     pretrained,
     weights_dir,
+    with_settings,
 )
 from pcr_tta.training import load_trained, run_recipe
 
@@ -146,6 +148,26 @@ class TestExportAndLoad:
         for bad in (1, 2.5, True, "4096"):
             with pytest.raises(ValueError, match="max_bins must be an integer >= 2"):
                 pretrained("dhvr-indoor", max_bins=bad)
+
+    def test_dgr_refinements_are_validated_settings_of_dgr_models(self, exported):
+        _, out = exported
+        for name in ("global_refine", "icp_refine"):
+            with pytest.raises(ValueError, match=f"no {name} setting"):
+                pretrained("tiny", directory=out, **{name: True})
+        from pcr_tta.recipes import RECIPES
+        from pcr_tta.training import build_wrapper
+
+        smoke = RECIPES["smoke"]
+        wrapper = build_wrapper(smoke.replace(model=dataclasses.replace(smoke.model, backbone="dgr", head={})))
+        before = wrapper.model.config
+        assert not before.global_refine and not before.icp_refine  # DGR's training settings
+        config = with_settings(wrapper, {"global_refine": True}, "x").model.config
+        assert config.global_refine and not config.icp_refine
+        assert with_settings(wrapper, {"icp_refine": True}, "x").model.config.icp_refine
+        assert not before.global_refine  # a new config, the old one untouched
+        for bad in (1, "true", None):
+            with pytest.raises(ValueError, match="icp_refine must be True or False"):
+                with_settings(wrapper, {"icp_refine": bad}, "x")
 
     def test_a_refused_setting_changes_nothing(self, exported):
         _, out = exported

@@ -7,7 +7,8 @@ target). The callable never reads ``pair.T_target_source`` (the evaluator hides 
 Registered names: ``fpfh-ransac`` (1M iterations), ``fpfh-ransac-4m`` (4M), ``fgr``, ``fpfh-ransac-icp``,
 ``reference`` (the library's :class:`~pcr_tta.models.ReferenceModel` inside a :class:`~pcr_tta.TTAWrapper`),
 ``dgr`` and ``dhvr``, the shipped models ``pointdsc-indoor`` / ``pointdsc-outdoor`` / ``pointdsc-outdoor-aux`` /
-``dhvr-indoor`` (:func:`pcr_tta.pretrained`) and ``trained`` (a ``final.pt`` written by ``pcr-tta train``, given as ``checkpoint=``).
+``dhvr-indoor`` / ``dgr-outdoor`` (:func:`pcr_tta.pretrained`) and ``trained`` (a ``final.pt``
+written by ``pcr-tta train``, given as ``checkpoint=``).
 
 ``dgr`` and ``dhvr`` run an official DGR / DHVR checkpoint (pure PyTorch, no MinkowskiEngine), see
 :func:`pcr_tta.adapters._common.official_method`; ``dhvr`` also needs ``fcgf_checkpoint=``.
@@ -278,7 +279,7 @@ def _pretrained_builder(model_name: str) -> _Builder:
 
 # The shipped models (pcr_tta.pretrained); registered by name so that they are listed even where weights are
 # missing, in which case building them says so.
-for _name in ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dhvr-indoor"):
+for _name in ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dhvr-indoor", "dgr-outdoor"):
     register_method(_name)(_pretrained_builder(_name))
 
 

@@ -13,9 +13,10 @@ paper:
 
 A recipe round-trips through JSON (:meth:`TrainingRecipe.to_json` / :meth:`TrainingRecipe.from_json`) and is
 stored in every checkpoint :func:`pcr_tta.training.run_recipe` writes. :data:`RECIPES` holds the built-in ones:
-``pointdsc-indoor`` / ``pointdsc-outdoor`` (the shipped models' recipes), ``dgr-indoor`` / ``dgr6d-indoor`` /
-``dhvr-indoor`` (the other heads on ``pointdsc-indoor``'s encoder; ``dgr6d-indoor`` with DGR's 6-D inlier
-network) and ``smoke`` (tiny models, all three stages in seconds, for tests).
+``pointdsc-indoor`` / ``pointdsc-outdoor`` / ``pointdsc-outdoor-aux`` (the shipped PointDSC models' recipes),
+``dgr-indoor`` / ``dgr6d-indoor`` / ``dhvr-indoor`` (the other heads on ``pointdsc-indoor``'s encoder;
+``dgr6d-indoor`` with DGR's 6-D inlier network), ``dgr-outdoor`` / ``dhvr-outdoor`` (the same heads on
+``pointdsc-outdoor-aux``'s encoder) and ``smoke`` (tiny models, all three stages in seconds, for tests).
 """
 
 from __future__ import annotations
@@ -536,40 +537,68 @@ def _outdoor_aux() -> TrainingRecipe:
     )
 
 
-def _shared_encoder(name: str, backbone: str, description: str,
+#: DHVR's Hough bins at 30 cm voxels. Upstream has no KITTI setting (its 0.02 m / 0.02 rad are for 5 cm voxels).
+#: Translation votes scatter with the voxel, so the translation bin scales with it (0.4 voxel in both domains);
+#: rotation votes scatter with noise over triplet edge length, both in voxels, so that bin stays. Untrained refiner
+#: (plain Hough voting) on the recipe's 32 validation pairs, 2026-12-23: 100 % RR with 0.02 m and with 0.12 m bins;
+#: on the first 4 pairs 0.12 m gives 9.5k-22k occupied bins instead of 12k-30k and 1.3-2.9 s instead of 1.9-3.8 s.
+_DHVR_OUTDOOR_BINS: dict[str, Any] = {"t_binsize": 0.12, "r_binsize": 0.02}
+
+
+def _shared_encoder(name: str, backbone: str, description: str, indoor: bool = True,
                     inlier_net: dict[str, Any] | None = None) -> TrainingRecipe:
-    """Another head on the shipped indoor model's encoder: its FCGF and auxiliary heads, a fresh head.
+    """Another head on a shipped PointDSC model's encoder: its FCGF and auxiliary heads, a fresh head.
+
+    Indoor heads start from ``pointdsc-indoor``, outdoor ones from ``pointdsc-outdoor-aux`` (the outdoor model with
+    trained auxiliary heads).
 
     As upstream DGR and DHVR train their networks on a fixed, pretrained FCGF, the primary stage trains the head
     alone (``descriptor_weight = 0``: neither head's loss reaches the encoder, see their module docstrings). Without
     the encoder's backward pass a primary step costs ~1-2 s instead of the 13-22 s the full recipe measured (two
     jobs on two cores), which is what makes both heads trainable here.
     """
-    base = _real(name, backbone, True, description)
+    base = _real(name, backbone, indoor, description)
     if backbone == "dhvr":
         # One positive bin among tens of thousands: plain BCE (upstream's) drove validation RR from 34 % (the
         # untrained refiner is plain Hough voting) to 16 % in 250 steps; the balanced positive keeps the ranking.
-        base = base.replace(model=dataclasses.replace(base.model, head={"bin_pos_weight": "balanced"}),
-                            primary=dataclasses.replace(base.primary, val_every=200))
+        head: dict[str, Any] = {"bin_pos_weight": "balanced"}
+        if not indoor:
+            head.update(_DHVR_OUTDOOR_BINS)
+        base = base.replace(model=dataclasses.replace(base.model, head=head),
+                            primary=dataclasses.replace(base.primary, val_every=200 if indoor else 100))
     else:
         # After 300 steps with upstream's defaults (unbalanced BCE, every one-way match: K ~ 5k at 5-20 %
         # inliers) the inlier network ranked inliers near chance (AUC 0.52-0.66 on 6 validation pairs at step 325,
-        # RR 3 % at step 250; experiments/head_diagnostics.py). DGR's own "balanced" option and the cap the PointDSC head uses (best 2000 by feature distance)
-        # give it a learnable signal in a CPU-sized run.
-        head: dict[str, Any] = {"balanced_bce": True, "max_correspondences": base.model.max_correspondences}
+        # RR 3 % at step 250; experiments/head_diagnostics.py). DGR's own "balanced" option and the cap the PointDSC
+        # head uses (best 2000 by feature distance) give it a learnable signal in a CPU-sized run.
+        head = {"balanced_bce": True, "max_correspondences": base.model.max_correspondences}
         if inlier_net is not None:
             head["inlier_net"] = inlier_net
         base = base.replace(model=dataclasses.replace(base.model, head=head))
+    if indoor:
+        return base.replace(
+            init="pointdsc-indoor",
+            init_modules=("model.encoder", "aux_tasks"),
+            model=dataclasses.replace(base.model, descriptor_weight=0.0),
+            primary=dataclasses.replace(base.primary, steps=1000, cpu_budget_hours=0.6),
+            # lr 1e-4 as in pointdsc-outdoor-aux: the encoder and the auxiliary heads come trained; the joint stage
+            # mainly fits the balancer and the correspondence task on the new head.
+            # Probe (two jobs on two cores): joint ~6-11 s and meta ~10 s per step.
+            joint=dataclasses.replace(base.joint, steps=60, lr=1e-4, cpu_budget_hours=0.25, val_every=30),
+            meta=dataclasses.replace(base.meta, steps=40, cpu_budget_hours=0.3, val_every=20),
+        )
+    # Outdoor: the joint and meta stages of pointdsc-outdoor-aux, whose encoder and auxiliary heads it starts from.
+    # DHVR's primary stage is short: untrained, its refiner already registers all 32 validation pairs (see
+    # _DHVR_OUTDOOR_BINS), and dhvr-indoor's validation RR was 6 points short of its final value at step 200.
+    steps = 300 if backbone == "dhvr" else 1000
     return base.replace(
-        init="pointdsc-indoor",
+        init="pointdsc-outdoor-aux",
         init_modules=("model.encoder", "aux_tasks"),
         model=dataclasses.replace(base.model, descriptor_weight=0.0),
-        primary=dataclasses.replace(base.primary, steps=1000, cpu_budget_hours=0.6),
-        # lr 1e-4 as in pointdsc-outdoor-aux: the encoder and the auxiliary heads come trained; the joint stage
-        # mainly fits the balancer and the correspondence task on the new head.
-        # Probe (two jobs on two cores): joint ~6-11 s and meta ~10 s per step.
-        joint=dataclasses.replace(base.joint, steps=60, lr=1e-4, cpu_budget_hours=0.25, val_every=30),
-        meta=dataclasses.replace(base.meta, steps=40, cpu_budget_hours=0.3, val_every=20),
+        primary=dataclasses.replace(base.primary, steps=steps, cpu_budget_hours=0.6),
+        joint=dataclasses.replace(base.joint, steps=60, lr=1e-4, cpu_budget_hours=0.4, val_every=30),
+        meta=dataclasses.replace(base.meta, steps=24, cpu_budget_hours=0.35, val_every=12),
+        tta=dataclasses.replace(base.tta, steps=5),
     )
 
 
@@ -613,6 +642,10 @@ RECIPES: dict[str, TrainingRecipe] = {
                         "pointdsc-indoor's FCGF + DGR's 6-D ResUNet inlier network (narrow) on synthetic RGB-D rooms",
                         inlier_net={"type": "sparse", "channels": [8, 16, 16, 32], "tr_channels": [16, 16, 16, 16]}),
         _shared_encoder("dhvr-indoor", "dhvr", "pointdsc-indoor's FCGF + a DHVR head on synthetic RGB-D rooms"),
+        _shared_encoder("dgr-outdoor", "dgr", "pointdsc-outdoor-aux's FCGF + a DGR head on synthetic LiDAR streets",
+                        indoor=False),
+        _shared_encoder("dhvr-outdoor", "dhvr", "pointdsc-outdoor-aux's FCGF + a DHVR head on synthetic LiDAR streets",
+                        indoor=False),
         _smoke(),
     ]
 }

@@ -16,6 +16,7 @@ auxiliary heads, loss balancer and the test-time settings it was meta-trained wi
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -85,13 +86,16 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
         name: one of :func:`available` (``"pointdsc-indoor"``: 3DMatch-like RGB-D scans, 5 cm voxels;
             ``"pointdsc-outdoor"``: KITTI-like LiDAR sweeps, 30 cm voxels, primary training only, TTA off;
             ``"pointdsc-outdoor-aux"``: the same model after joint and meta-auxiliary training, TTA on;
-            ``"dhvr-indoor"``: ``pointdsc-indoor``'s encoder with a trained DHVR Hough-voting head, TTA on).
+            ``"dhvr-indoor"``: ``pointdsc-indoor``'s encoder with a trained DHVR Hough-voting head, TTA on;
+            ``"dgr-outdoor"``: ``pointdsc-outdoor-aux``'s encoder with a trained DGR inlier network, TTA on, and
+            upstream's GlobalRegistration and ICP refinements after weighted Procrustes).
         device: where the wrapper lives.
         directory: read the files from here instead of the package (for exported, not yet shipped models).
         **overrides: test-time settings to change on the returned wrapper: :class:`~pcr_tta.InnerLoopConfig`
             fields (e.g. ``steps=0`` for plain inference, ``lr=1e-4``), ``norm`` / ``accept`` /
             ``divergence_ratio`` / ``early_exit`` (see :class:`~pcr_tta.TTAWrapper`) and the model's
-            ``max_correspondences`` (the cap on matches kept, best feature distance first). The defaults are the
+            :data:`MODEL_SETTINGS` (``max_correspondences``: the cap on matches kept, best feature distance first;
+            DHVR's ``max_bins``; DGR's ``global_refine`` and ``icp_refine``). The defaults are the
             card's ``test_time`` settings where it has them (chosen on the validation split after training), else
             the recipe's.
 
@@ -136,8 +140,12 @@ WRAPPER_SETTINGS = ("norm", "accept", "divergence_ratio", "early_exit")
 #: Settings of the wrapped registration model that :func:`with_settings` may change, inference-time trade-offs of
 #: time against recall: ``max_correspondences``, the cap on correspondences kept by matching (best feature distance
 #: first), and ``max_bins``, how many of the most-voted Hough bins DHVR's refiner runs its network on (the others
-#: keep their vote-count score; its k-NN graph costs O(max_bins²)).
-MODEL_SETTINGS = ("max_correspondences", "max_bins")
+#: keep their vote-count score; its k-NN graph costs O(max_bins²)), and DGR's two refinements of its
+#: weighted-Procrustes pose, ``global_refine`` (DGR's robust GlobalRegistration) and ``icp_refine`` (point-to-point
+#: ICP), both on in upstream's ``register`` and off in training.
+MODEL_SETTINGS = ("max_correspondences", "max_bins", "global_refine", "icp_refine")
+#: The switches among them: settings of a DGR model's :class:`~pcr_tta.backbones.dgr.DGRConfig`.
+_DGR_SWITCHES = ("global_refine", "icp_refine")
 
 
 def _check_max_correspondences(wrapper, value: Any) -> None:
@@ -154,10 +162,18 @@ def _check_max_bins(wrapper, value: Any) -> None:
         raise ValueError(f"max_bins must be an integer >= 2, got {value!r}")
 
 
+def _check_dgr_switch(wrapper, name: str, value: Any) -> None:
+    if not hasattr(getattr(wrapper.model, "config", None), name):
+        raise ValueError(f"{type(wrapper.model).__name__} has no {name} setting (DGR models have)")
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+
+
 def with_settings(wrapper, overrides: dict[str, Any], what: str):
     """Replace test-time settings of ``wrapper`` (validated): :class:`~pcr_tta.InnerLoopConfig` fields (``steps``,
     ``lr``, ``optimizer``, ``grad_clip``, ...), the wrapper's ``norm`` / ``accept`` / ``divergence_ratio`` /
-    ``early_exit`` and the model's ``max_correspondences`` / ``max_bins`` (:data:`MODEL_SETTINGS`).
+    ``early_exit`` and the model's :data:`MODEL_SETTINGS` (``max_correspondences``, ``max_bins``, ``global_refine``,
+    ``icp_refine``).
     ``ValueError`` naming ``what`` for a setting that does not exist or an invalid value."""
     if overrides:
         config_keys = {f.name for f in dataclasses.fields(wrapper.config)}
@@ -170,7 +186,8 @@ def with_settings(wrapper, overrides: dict[str, Any], what: str):
         checks = {"norm": _check_norm_policy, "accept": _check_accept_rule,
                   "divergence_ratio": _check_divergence_ratio, "early_exit": _check_early_exit,
                   "max_correspondences": lambda value: _check_max_correspondences(wrapper, value),
-                  "max_bins": lambda value: _check_max_bins(wrapper, value)}
+                  "max_bins": lambda value: _check_max_bins(wrapper, value),
+                  **{name: functools.partial(_check_dgr_switch, wrapper, name) for name in _DGR_SWITCHES}}
         for key in (*WRAPPER_SETTINGS, *MODEL_SETTINGS):
             if key in overrides:
                 try:
@@ -187,6 +204,9 @@ def with_settings(wrapper, overrides: dict[str, Any], what: str):
             wrapper.model.max_correspondences = overrides["max_correspondences"]
         if "max_bins" in overrides:
             wrapper.model.refiner.max_bins = overrides["max_bins"]
+        switches = {k: overrides[k] for k in _DGR_SWITCHES if k in overrides}
+        if switches:
+            wrapper.model.config = dataclasses.replace(wrapper.model.config, **switches)
     return wrapper
 
 
