@@ -35,6 +35,7 @@ import platform
 import statistics
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -132,6 +133,9 @@ OUTDOOR_AUX = "pointdsc-outdoor-aux"
 #: The DHVR head trained on pointdsc-indoor's encoder (recipe ``dhvr-indoor``): TTA on, its conditions re-test the
 #: indoor conditions' pairs.
 DHVR = "dhvr-indoor"
+#: The DGR head trained on pointdsc-outdoor-aux's encoder (recipe ``dgr-outdoor``): TTA on, its conditions re-test
+#: the auxiliary-trained outdoor model's pairs.
+DGR_OUTDOOR = "dgr-outdoor"
 _CLASSICAL = ("fpfh-ransac", "fgr")
 #: Where experiments/train_seeds.py exports the retrained stages (not committed: rerun it to make them).
 SEED_WEIGHTS = "runs/seeds/weights"
@@ -155,8 +159,8 @@ _STAGE_QUESTION = {
     "meta": "After meta-auxiliary training, as the shipped model (seed 0): does TTA's effect hold across seeds?",
 }
 
-#: The conditions, in the order of the page. The indoor model, ``dhvr-indoor`` and ``pointdsc-outdoor-aux`` carry TTA;
-#: ``pointdsc-outdoor`` (primary training only, no trained auxiliary heads) has no TTA rows.
+#: The conditions, in the order of the page. The indoor model, the DGR and DHVR models and ``pointdsc-outdoor-aux``
+#: carry TTA; ``pointdsc-outdoor`` (primary training only, no trained auxiliary heads) has no TTA rows.
 CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("indoor", "In-domain, indoor (RGB-D rooms, 30-90 % overlap)", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta", "plain[norm=frozen]", *_CLASSICAL),
@@ -208,6 +212,20 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               "indoor-lomatch", "indoor", ("plain", "tta"), versus="indoor-lomatch",
               question="`indoor-lomatch`'s pairs with the DHVR model: the paper's largest TTA gain was at low overlap "
                        "with DGR, a backbone other than PointDSC."),
+    Condition("dgr-outdoor", "In-domain, outdoor, third backbone: a DGR head on the outdoor encoder", DGR_OUTDOOR,
+              "outdoor-varied", "outdoor", ("plain", "tta"), versus="outdoor-aux",
+              question="`outdoor`'s pairs with the shipped DGR model (pointdsc-outdoor-aux's FCGF and auxiliary heads, "
+                       "a trained DGR inlier network, upstream's GlobalRegistration + ICP refinements): the paper's "
+                       "DGR rows, on the backbone that leaves TTA the most room in-domain; how does DGR compare with "
+                       "PointDSC pair by pair?"),
+    Condition("dgr-outdoor-to-indoor", "Cross-domain, third backbone: the outdoor DGR model on RGB-D rooms (scaled "
+              "x6)", DGR_OUTDOOR, "indoor-varied", "indoor", ("plain", "tta"), scale=6.0,
+              versus="outdoor-aux-to-indoor",
+              question="`outdoor-to-indoor`'s pairs with DGR: the paper's generalisation setting with its main "
+                       "backbone, where plain recall leaves room."),
+    Condition("dgr-outdoor-lomatch", "Low overlap, outdoor, third backbone: DGR at 10-35 % overlap", DGR_OUTDOOR,
+              "outdoor-lomatch", "outdoor", ("plain", "tta"), versus="outdoor-aux-lomatch",
+              question="`outdoor-lomatch`'s pairs with DGR (the paper's largest gain: DGR at low overlap)."),
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4).", ablation=True),
@@ -268,6 +286,9 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               ("plain", *_CLASSICAL), question="Reality check."),
     Condition("real-kitti-aux", "Real scans, TTA: KITTI (sequence 00), the auxiliary-trained outdoor model",
               OUTDOOR_AUX, "real:kitti_seq00", "outdoor", ("plain", "tta"), versus="real-kitti",
+              question="Reality check."),
+    Condition("real-kitti-dgr", "Real scans, third backbone: KITTI (sequence 00), the outdoor DGR model",
+              DGR_OUTDOOR, "real:kitti_seq00", "outdoor", ("plain", "tta"), versus="real-kitti-aux",
               question="Reality check."),
 ]}
 
@@ -411,9 +432,11 @@ def _pairs(condition: Condition, n: int):
 
 def _score(fn, pair: RegistrationPair, thr) -> dict[str, Any]:
     tick = time.perf_counter()
-    fallback = ""
+    fallback = solver = ""
     try:
         result = fn(pair.without_ground_truth())
+        # Which solver gave the transform, for models that say (DGR: its safeguard RANSAC or not; DHVR: "hough").
+        solver = result.extras.get("solver", "")
         T = result.transform.detach().double().cpu()
         re = float(rotation_error(T, pair.T_target_source.double()))
         te = float(translation_error(T, pair.T_target_source.double()))
@@ -424,8 +447,11 @@ def _score(fn, pair: RegistrationPair, thr) -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 - a failed registration is a failed pair, recorded with its reason
         re = te = math.nan
         error = f"{type(exc).__name__}: {exc}"[:200]
-    return {"re": re, "te": te, "success": bool(re < thr.rotation_deg and te < thr.translation_m),
-            "seconds": time.perf_counter() - tick, "fallback": fallback, "error": error}
+    record = {"re": re, "te": te, "success": bool(re < thr.rotation_deg and te < thr.translation_m),
+              "seconds": time.perf_counter() - tick, "fallback": fallback, "error": error}
+    if isinstance(solver, str) and solver:
+        record["solver"] = solver
+    return record
 
 
 def _identity(condition: Condition, pairs: int) -> dict[str, Any]:
@@ -949,6 +975,10 @@ def _condition_section(name: str, cond: Condition, state: dict, methods: list[st
         sec.append(f"| {m} | {s['pairs']} | {_pct(s['rr'])} | [{_pct(s['ci'][0])}, {_pct(s['ci'][1])}] | "
                    f"{diff[0]} | {diff[1]} | {s['re']:.2f} | {100 * s['te']:.1f} | {s['seconds']:.2f} | "
                    f"{s['fallback'] if m.startswith('tta') else '—'} | {s['errors']} |")
+    solvers = {m: Counter(r["solver"] for r in recs[m] if r.get("solver")) for m in methods}
+    if any(solvers.values()):
+        sec += ["", "Solver per pair (the model's `extras['solver']`): " + "; ".join(
+            f"{m}: " + ", ".join(f"`{k}` {v}" for k, v in sorted(c.items())) for m, c in solvers.items() if c) + "."]
     if versus:
         sec += ["", versus]
     if cond.real:

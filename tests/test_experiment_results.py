@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 
@@ -300,3 +301,35 @@ def test_train_seeds_refuses_a_continuation_whose_first_run_has_not_finished(mon
         train_seeds.main(["--recipe", "pointdsc-outdoor", "--seeds", "0"])
     assert train_seeds.run_dir(3) == tmp_path / "seed3"  # the indoor runs keep their folder name
     assert train_seeds.run_dir(3, "pointdsc-outdoor") == tmp_path / "pointdsc-outdoor-seed3"
+
+
+def test_records_keep_the_solver_a_model_names_and_the_page_counts_them(results, monkeypatch):
+    """A model that says which solver gave its transform (DGR: weighted Procrustes or its safeguard RANSAC) has it
+    recorded per pair, and the condition's section counts them per method; a model that says nothing adds no key."""
+    from pcr_tta.data.synthetic import valid_pairs
+    from pcr_tta.metrics import PRESETS
+    from pcr_tta.types import RegistrationResult
+
+    pair = valid_pairs("object", 1, seed=0)[0][0]
+    empty = torch.zeros(0, 2, dtype=torch.long)
+
+    def model(solver):
+        def fn(p):
+            extras = {"solver": solver} if solver is not None else {}
+            return RegistrationResult(torch.eye(4), empty, torch.zeros(0), extras=extras)
+        return fn
+
+    thr = PRESETS["indoor"]
+    assert results._score(model("safeguard_ransac"), pair, thr)["solver"] == "safeguard_ransac"
+    assert "solver" not in results._score(model(None), pair, thr)
+    assert "solver" not in results._score(model(torch.tensor(1.0)), pair, thr)  # only names are kept
+
+    cond = _tiny(results)
+    monkeypatch.setitem(results.CONDITIONS, "tiny", cond)
+    path = results.run_condition(cond, 2, progress=False)
+    state = json.loads(path.read_text())
+    state["records"]["plain"][0]["solver"] = "safeguard_ransac"
+    state["records"]["plain"][1]["solver"] = "procrustes"
+    path.write_text(json.dumps(state))
+    page = results.render()
+    assert "Solver per pair (the model's `extras['solver']`): plain: `procrustes` 1, `safeguard_ransac` 1." in page
