@@ -208,3 +208,5 @@ def test_demo_quick_registers_with_the_shipped_model(load, capsys, tmp_path):
     assert "pointdsc-outdoor-aux+tta" in out  # both domains adapt
     if "dhvr-indoor" in available():  # the second indoor head, on the same pairs
         assert "dhvr-indoor+tta" in out
+    if "dgr-outdoor" in available():  # the DGR head on the outdoor encoder
+        assert "dgr-outdoor+tta" in out
