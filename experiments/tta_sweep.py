@@ -37,11 +37,12 @@ import pcr_tta
 from pcr_tta.data.synthetic import valid_pairs
 from pcr_tta.evaluation import bootstrap_interval
 from pcr_tta.metrics import PRESETS, rotation_error, translation_error
+from pcr_tta.zoo import _DGR_SWITCHES, MODEL_SETTINGS
 
 _CONFIG_KEYS = {"steps": int, "lr": float, "optimizer": str, "grad_clip": float}
-#: Settings of the wrapped model (pcr_tta.zoo.MODEL_SETTINGS): integers, and switches.
-_MODEL_KEYS = ("max_correspondences", "max_bins")
-_MODEL_SWITCHES = ("global_refine", "icp_refine")
+#: Settings of the wrapped model (pcr_tta.zoo.MODEL_SETTINGS): DGR's switches, and integers for the others.
+_MODEL_SWITCHES = _DGR_SWITCHES
+_MODEL_KEYS = tuple(k for k in MODEL_SETTINGS if k not in _MODEL_SWITCHES)
 
 
 def parse_setting(text: str) -> tuple[str, dict[str, object], dict[str, object]]:
