@@ -4,6 +4,7 @@
     python experiments/train_seeds.py --seeds 1 --threads 1 --max-seconds 3600   # one sitting; rerun to resume
     python experiments/train_seeds.py --recipe pointdsc-outdoor --seeds 1 --threads 1
     python experiments/train_seeds.py --recipe pointdsc-outdoor-aux --seeds 1 --threads 1   # after the line above
+    python experiments/train_seeds.py --recipe dgr-outdoor --seeds 1 --threads 1
 
 The recipe (``pointdsc-indoor`` unless ``--recipe`` says otherwise) is run with only ``seed`` changed. The seed
 drives the weight initialisation, the per-step augmentation and the trainers' per-item draws; the training data
@@ -21,9 +22,15 @@ shipped models are stored), where the ``indoor-seed<S>*`` / ``outdoor-seed<S>*``
 model), so it exports ``-primary`` alone; ``pointdsc-outdoor-aux`` then adds the joint and meta stages to that
 seed's finished ``pointdsc-outdoor`` run (its ``init``, as the shipped ``pointdsc-outdoor-aux`` starts from the
 shipped ``pointdsc-outdoor``; here from the run's float32 ``final.pt``, there from the float16 export) and exports
-``-joint`` and ``-meta``. The shipped ``pointdsc-outdoor`` run (seed 0) differs in one way a retrained seed cannot
-copy: it was trained 500 steps and then extended to 1000 with a fresh Adam (``tools/extend_run.py``), while the
-recipe now runs the 1000 steps with one optimizer.
+``-joint`` and ``-meta``. ``dgr-outdoor`` trains its primary stage only (the shipped model is that stage, its
+joint stage cut validation recall; docs/training.md), a DGR inlier network with this seed on the shipped
+``pointdsc-outdoor-aux``'s encoder and auxiliary heads (its ``init``, kept frozen: so only the head's training varies
+across its seeds), and its ``-primary`` export gets the shipped card's test-time settings (GlobalRegistration + ICP,
+chosen on seed 0's validation run) unchanged. ``dgr-outdoor-aux`` then adds the joint and meta stages (FCGF's
+descriptor loss back on) to that seed's finished ``dgr-outdoor`` run, as ``pointdsc-outdoor-aux`` does, and exports
+``-joint`` and ``-meta`` with the same settings. The shipped ``pointdsc-outdoor`` run (seed 0) differs in one way a
+retrained seed cannot copy: it was trained 500 steps and then extended to 1000 with a fresh Adam
+(``tools/extend_run.py``), while the recipe now runs the 1000 steps with one optimizer.
 
 The weights are not committed (``runs/`` is ignored): rerunning this script makes them again. The shipped models
 are seed 0; the indoor one's intermediate stages were not kept, so its components are not in the ablation.
@@ -32,21 +39,29 @@ are seed 0; the indoor one's intermediate stages were not kept, so its component
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import sys
 from pathlib import Path
 
 import torch
 
-from pcr_tta.recipes import STAGES, get_recipe
+from pcr_tta._atomic import atomic_write
+from pcr_tta.recipes import STAGES, TrainingRecipe, get_recipe
 from pcr_tta.training import FINAL, run_recipe
-from pcr_tta.zoo import export_pretrained
+from pcr_tta.zoo import export_pretrained, weights_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = ROOT / "runs" / "seeds"
 WEIGHTS = RUNS / "weights"
-RECIPES = ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux")
+RECIPES = ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dgr-outdoor", "dgr-outdoor-aux")
 #: A recipe that continues another's run of the same seed (its ``init``).
-CONTINUES = {"pointdsc-outdoor-aux": "pointdsc-outdoor"}
+CONTINUES = {"pointdsc-outdoor-aux": "pointdsc-outdoor", "dgr-outdoor-aux": "dgr-outdoor"}
+#: A recipe whose shipped model is one of its stages: its seeds train up to that stage only.
+SHIPPED_STAGE = {"dgr-outdoor": "primary"}
+#: Recipes whose exports take the shipped model's card ``test_time`` settings (chosen on seed 0's validation runs,
+#: not chosen again per seed): DGR's refinements, which training never runs.
+SHIPPED_TEST_TIME = ("dgr-outdoor", "dgr-outdoor-aux")
 
 
 def model_name(seed: int, stage: str, recipe: str = RECIPES[0]) -> str:
@@ -56,6 +71,23 @@ def model_name(seed: int, stage: str, recipe: str = RECIPES[0]) -> str:
 def run_dir(seed: int, recipe: str = RECIPES[0]) -> Path:
     # The indoor runs predate --recipe; their folder name is kept so earlier runs resume.
     return RUNS / (f"seed{seed}" if recipe == RECIPES[0] else f"{recipe}-seed{seed}")
+
+
+def up_to(recipe: TrainingRecipe, stage: str) -> TrainingRecipe:
+    """The recipe with the stages after ``stage`` given 0 steps."""
+    later = STAGES[STAGES.index(stage) + 1:]
+    return recipe.replace(**{s: dataclasses.replace(getattr(recipe, s), steps=0) for s in later})
+
+
+def shipped_test_time(card_path: Path, recipe: str) -> None:
+    """Give a retrained export the shipped model's test-time settings (see :data:`SHIPPED_TEST_TIME`)."""
+    shipped = json.loads((weights_dir() / f"{recipe}.json").read_text())["test_time"]
+    card = json.loads(card_path.read_text())
+    card["test_time"] = {"settings": shipped["settings"], "split": shipped["split"],
+                         "chosen_by": f"the shipped {recipe} (training seed 0): {shipped['chosen_by']}",
+                         "why": "the shipped model's settings, applied unchanged to a retrained seed"}
+    with atomic_write(card_path, "w") as fh:
+        fh.write(json.dumps(card, indent=2, sort_keys=True) + "\n")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
                 raise SystemExit(f"seed {seed}: {args.recipe} continues {CONTINUES[args.recipe]}'s run, which has "
                                  f"not finished ({init} is missing): train --recipe {CONTINUES[args.recipe]} first")
             recipe = recipe.replace(init=str(init))
+        if args.recipe in SHIPPED_STAGE:
+            recipe = up_to(recipe, SHIPPED_STAGE[args.recipe])
         if not (out / FINAL).is_file():
             result = run_recipe(recipe, out, resume=(out / "checkpoint.pt").is_file(), max_seconds=args.max_seconds,
                                 progress=not args.no_progress)
@@ -89,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         for stage in (s for s in STAGES if getattr(recipe, s).steps > 0):
             path = export_pretrained(out, model_name(seed, stage, args.recipe), WEIGHTS, threads=args.threads,
                                      stage=stage)
+            if args.recipe in SHIPPED_TEST_TIME:
+                shipped_test_time(path.with_suffix(".json"), args.recipe)
             print(f"seed {seed}: {stage} -> {path}")
     return 3 if unfinished else 0
 

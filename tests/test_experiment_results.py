@@ -303,6 +303,27 @@ def test_train_seeds_refuses_a_continuation_whose_first_run_has_not_finished(mon
     assert train_seeds.run_dir(3, "pointdsc-outdoor") == tmp_path / "pointdsc-outdoor-seed3"
 
 
+def test_train_seeds_trains_a_shipped_stage_only_and_gives_it_the_shipped_test_time_settings(monkeypatch, tmp_path):
+    """dgr-outdoor ships its primary stage: its seeds train that stage alone, and their exports take the shipped
+    card's test-time settings (GlobalRegistration + ICP), marked as chosen on seed 0."""
+    monkeypatch.syspath_prepend(str(EXPERIMENTS))
+    train_seeds = importlib.import_module("train_seeds")
+    from pcr_tta.recipes import get_recipe
+    from pcr_tta.zoo import weights_dir
+
+    assert train_seeds.SHIPPED_STAGE["dgr-outdoor"] == "primary"
+    recipe = train_seeds.up_to(get_recipe("dgr-outdoor").replace(seed=1), "primary")
+    assert recipe.primary == get_recipe("dgr-outdoor").primary and recipe.joint.steps == recipe.meta.steps == 0
+    card = tmp_path / "dgr-outdoor-s1-primary.json"
+    card.write_text(json.dumps({"name": "dgr-outdoor-s1-primary", "test_time": None}))
+    train_seeds.shipped_test_time(card, "dgr-outdoor")
+    shipped = json.loads((weights_dir() / "dgr-outdoor.json").read_text())["test_time"]
+    written = json.loads(card.read_text())
+    assert written["name"] == "dgr-outdoor-s1-primary"
+    assert written["test_time"]["settings"] == shipped["settings"] == {"global_refine": True, "icp_refine": True}
+    assert "training seed 0" in written["test_time"]["chosen_by"]
+
+
 def test_records_keep_the_solver_a_model_names_and_the_page_counts_them(results, monkeypatch):
     """A model that says which solver gave its transform (DGR: weighted Procrustes or its safeguard RANSAC) has it
     recorded per pair, and the condition's section counts them per method; a model that says nothing adds no key."""

@@ -1,6 +1,7 @@
 """Specification of training recipes: validation, JSON round trip, built-ins, model building."""
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -197,3 +198,28 @@ def test_init_modules_are_validated_and_kept_out_of_json_when_unset():
     for bad in ("model.encoder", ("model.",), ("",), (3,)):
         with pytest.raises(TypeError, match="init_modules must be"):
             smoke.replace(init="x.pt", init_modules=bad)
+
+
+def test_a_stage_descriptor_weight_is_validated_and_kept_out_of_json_when_unset():
+    """``StageSpec.descriptor_weight`` overrides the model's for one stage; unset (None), the recipe's JSON and
+    fingerprint stay as they were before the setting existed (shipped cards and checkpoints still match)."""
+    smoke = RECIPES["smoke"]
+    assert all("descriptor_weight" not in smoke.to_dict()[s] for s in STAGES)
+    joint = smoke.replace(joint=StageSpec(**{**smoke.joint.__dict__, "descriptor_weight": 0.5}))
+    assert joint.to_dict()["joint"]["descriptor_weight"] == 0.5 and joint.fingerprint() != smoke.fingerprint()
+    assert TrainingRecipe.from_json(joint.to_json()) == joint
+    for bad, err in ((-1.0, ValueError), (float("nan"), ValueError), (True, TypeError), ("1", TypeError)):
+        with pytest.raises(err, match="descriptor_weight"):
+            StageSpec(descriptor_weight=bad)
+    shipped = json.loads((Path(__file__).resolve().parents[1] / "src/pcr_tta/weights/dgr-outdoor.json").read_text())
+    assert RECIPES["dgr-outdoor"].fingerprint() == shipped["recipe_fingerprint"]
+
+
+def test_dgr_outdoor_aux_continues_the_shipped_dgr_model_with_the_descriptor_loss_back():
+    """Joint and meta stages on the whole shipped ``dgr-outdoor`` (its model section unchanged), FCGF's descriptor
+    loss weighted 1 in both (the primary stage, head only, had it at 0)."""
+    aux, dgr = RECIPES["dgr-outdoor-aux"], RECIPES["dgr-outdoor"]
+    assert aux.init == "dgr-outdoor" and not aux.init_modules and aux.model == dgr.model
+    assert aux.primary.steps == 0 and aux.joint.steps == dgr.joint.steps and aux.meta.steps == dgr.meta.steps
+    assert dgr.joint.descriptor_weight is None and dgr.model.descriptor_weight == 0.0
+    assert aux.joint.descriptor_weight == aux.meta.descriptor_weight == 1.0

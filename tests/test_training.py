@@ -2,6 +2,7 @@
 
 import argparse
 import csv
+import dataclasses
 import math
 
 import pytest
@@ -245,6 +246,23 @@ class TestRun:
             run_recipe(dgr, tmp_path / "c", progress=False)
 
     @pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA present")
+    def test_a_stage_descriptor_weight_replaces_the_models_in_that_stage_only(self, tmp_path, monkeypatch):
+        import pcr_tta.training as training
+
+        seen = []
+
+        class Recording(MetaAuxTrainer):
+            def __init__(self, wrapper, **kwargs):
+                seen.append(wrapper.model.descriptor_weight)
+                super().__init__(wrapper, **kwargs)
+
+        monkeypatch.setattr(training, "MetaAuxTrainer", Recording)
+        recipe = SMOKE.replace(joint=dataclasses.replace(SMOKE.joint, descriptor_weight=0.0),
+                               meta=dataclasses.replace(SMOKE.meta, descriptor_weight=0.5))
+        assert training.stage_descriptor_weight(recipe, "primary") == SMOKE.model.descriptor_weight == 1.0
+        run_recipe(recipe, tmp_path, progress=False)
+        assert seen == [1.0, 0.0, 0.5]
+
     def test_cuda_request_without_cuda_is_a_clear_error(self, tmp_path):
         with pytest.raises(ValueError, match="CUDA is not available"):
             run_recipe(SMOKE, tmp_path, device="cuda", progress=False)

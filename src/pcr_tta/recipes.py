@@ -232,6 +232,10 @@ class StageSpec:
         first_order: drop the second-order terms of the meta-gradient (``meta`` only).
         aux_weight: weight of ``L_aux`` (``joint``) or of the auxiliary-branch update (``meta``).
         grad_clip: max global gradient norm (``None``: off).
+        descriptor_weight: this stage's weight of the descriptor loss inside ``L_pri``, in place of
+            :attr:`ModelSpec.descriptor_weight` (``None``: the model section's). A head trained on a frozen encoder
+            (``descriptor_weight = 0`` in its primary stage) needs it back in the stages where ``L_aux`` moves the
+            encoder, or nothing but the auxiliary tasks shapes the descriptor the matching uses.
     """
 
     steps: int = 1000
@@ -245,6 +249,7 @@ class StageSpec:
     first_order: bool = False
     aux_weight: float = 1.0
     grad_clip: float | None = 10.0
+    descriptor_weight: float | None = None
 
     def __post_init__(self) -> None:
         _put(self, "steps", _int(self.steps, "steps", 0))
@@ -260,6 +265,8 @@ class StageSpec:
         _put(self, "aux_weight", _float(self.aux_weight, "aux_weight"))
         if self.grad_clip is not None:
             _put(self, "grad_clip", _float(self.grad_clip, "grad_clip", positive=True))
+        if self.descriptor_weight is not None:
+            _put(self, "descriptor_weight", _float(self.descriptor_weight, "descriptor_weight"))
 
 
 @dataclass(frozen=True)
@@ -398,12 +405,15 @@ class TrainingRecipe:
 
     # -------------------------------------------------------------------------------------- serialisation
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON types only (tuples as lists), with a ``format`` tag. ``init`` and ``init_modules`` only when
-        set, so recipes without them keep their JSON and fingerprint."""
+        """Plain JSON types only (tuples as lists), with a ``format`` tag. ``init``, ``init_modules`` and a stage's
+        ``descriptor_weight`` only when set, so recipes without them keep their JSON and fingerprint."""
         data = _jsonable(asdict(self), "recipe")
         for optional in ("init", "init_modules"):
             if not data[optional]:
                 del data[optional]
+        for stage in STAGES:
+            if data[stage]["descriptor_weight"] is None:
+                del data[stage]["descriptor_weight"]
         return {"format": _RECIPE_FORMAT, **data}
 
     @classmethod
@@ -602,6 +612,29 @@ def _shared_encoder(name: str, backbone: str, description: str, indoor: bool = T
     )
 
 
+def _dgr_outdoor_aux() -> TrainingRecipe:
+    """``dgr-outdoor``'s joint and meta stages again, on the shipped ``dgr-outdoor`` (its primary stage), with FCGF's
+    descriptor loss back in ``L_pri``.
+
+    In ``dgr-outdoor``'s own run (``descriptor_weight = 0`` throughout) the joint stage cut validation RR with both
+    refinements from 100 % to 71.9 % (32 pairs), and both parts moved: the joint head on the primary encoder gave
+    71.9 %, the primary head on the joint encoder 65.6 %. With the descriptor loss at 0 only ``L_aux`` trains the
+    encoder there, so the descriptor the matching needs drifts (``pointdsc-outdoor-aux``'s joint and meta stages keep
+    the loss). Same stage settings as ``dgr-outdoor``'s. With the loss back, 200 validation pairs with both
+    refinements: 91.5 % (dgr-outdoor) -> 92.5 % (end of joint) -> 93.0 % (end of meta; docs/training.md).
+    """
+    base = _shared_encoder("dgr-outdoor-aux", "dgr",
+                           "dgr-outdoor + joint and meta-auxiliary training with FCGF's descriptor loss kept",
+                           indoor=False)
+    return base.replace(
+        init="dgr-outdoor",
+        init_modules=(),
+        primary=dataclasses.replace(base.primary, steps=0, val_every=0, cpu_budget_hours=0.0),
+        joint=dataclasses.replace(base.joint, descriptor_weight=1.0),
+        meta=dataclasses.replace(base.meta, descriptor_weight=1.0),
+    )
+
+
 def _smoke() -> TrainingRecipe:
     return TrainingRecipe(
         name="smoke",
@@ -646,6 +679,7 @@ RECIPES: dict[str, TrainingRecipe] = {
                         indoor=False),
         _shared_encoder("dhvr-outdoor", "dhvr", "pointdsc-outdoor-aux's FCGF + a DHVR head on synthetic LiDAR streets",
                         indoor=False),
+        _dgr_outdoor_aux(),
         _smoke(),
     ]
 }

@@ -401,6 +401,12 @@ def _trainer_config(recipe: TrainingRecipe, stage: str) -> TrainerConfig:
                          grad_clip=s.grad_clip, seed=recipe.seed * len(STAGES) + STAGES.index(stage))
 
 
+def stage_descriptor_weight(recipe: TrainingRecipe, stage: str) -> float:
+    """The descriptor loss weight of ``stage``: its own :attr:`StageSpec.descriptor_weight`, else the model's."""
+    own = recipe.stage(stage).descriptor_weight
+    return recipe.model.descriptor_weight if own is None else own
+
+
 def _offset(recipe: TrainingRecipe, stage: str) -> int:
     return sum(recipe.stage(s).steps for s in STAGES[: STAGES.index(stage)])
 
@@ -566,6 +572,7 @@ def run_recipe(
     trainer: MetaAuxTrainer | None = None
     for stage in STAGES[STAGES.index(cursor_stage):]:
         spec = recipe.stage(stage)
+        wrapper.model.descriptor_weight = stage_descriptor_weight(recipe, stage)
         trainer = MetaAuxTrainer(wrapper, config=_trainer_config(recipe, stage))
         if state is not None and stage == cursor_stage:
             trainer.load_checkpoint(ckpt_path)  # settings checked against this stage's; weights restored
