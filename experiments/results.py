@@ -136,6 +136,9 @@ DHVR = "dhvr-indoor"
 #: The DGR head trained on pointdsc-outdoor-aux's encoder (recipe ``dgr-outdoor``): TTA on, its conditions re-test
 #: the auxiliary-trained outdoor model's pairs.
 DGR_OUTDOOR = "dgr-outdoor"
+#: dgr-outdoor after joint and meta-auxiliary training with FCGF's descriptor loss kept (recipe ``dgr-outdoor-aux``):
+#: the paper's full method on DGR. Its conditions re-test dgr-outdoor's pairs.
+DGR_OUTDOOR_AUX = "dgr-outdoor-aux"
 _CLASSICAL = ("fpfh-ransac", "fgr")
 #: Where experiments/train_seeds.py exports the retrained stages (not committed: rerun it to make them).
 SEED_WEIGHTS = "runs/seeds/weights"
@@ -152,6 +155,15 @@ SEED_FAMILIES: dict[str, dict[str, Any]] = {
                 "what": "The shipped outdoor recipes (`pointdsc-outdoor` for the primary stage, "
                         "`pointdsc-outdoor-aux` for joint and meta; seed 0's primary run was 500 steps extended to "
                         "1000 with a fresh Adam, the retrained seeds run the 1000 steps with one)"},
+    "dgr": {"shipped": {"primary": "dgr-outdoor", "meta": "dgr-outdoor-aux"}, "recipes": "the DGR recipes were",
+            "title": "DGR (outdoor)",
+            "train": ("python experiments/train_seeds.py --recipe dgr-outdoor --seeds 1 2",
+                      "python experiments/train_seeds.py --recipe dgr-outdoor-aux --seeds 1 2"),
+            "what": "The shipped DGR recipes (`dgr-outdoor`, whose shipped model is its primary stage: a DGR inlier "
+                    "network trained on the shipped `pointdsc-outdoor-aux`'s frozen encoder, so only the head's "
+                    "training varies between the primary stages' seeds; `dgr-outdoor-aux` for joint and meta, with "
+                    "FCGF's descriptor loss back on; GlobalRegistration + ICP as the shipped cards set; seed 0's "
+                    "joint stage is not shipped)"},
 }
 _STAGE_QUESTION = {
     "primary": "Encoder + head after primary training only (no auxiliary training): the components' baseline.",
@@ -226,6 +238,17 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("dgr-outdoor-lomatch", "Low overlap, outdoor, third backbone: DGR at 10-35 % overlap", DGR_OUTDOOR,
               "outdoor-lomatch", "outdoor", ("plain", "tta"), versus="outdoor-aux-lomatch",
               question="`outdoor-lomatch`'s pairs with DGR (the paper's largest gain: DGR at low overlap)."),
+    Condition("dgr-outdoor-aux", "In-domain, outdoor, third backbone after meta-auxiliary training: dgr-outdoor + "
+              "joint and meta stages", DGR_OUTDOOR_AUX, "outdoor-varied", "outdoor", ("plain", "tta"),
+              versus="dgr-outdoor",
+              question="`dgr-outdoor`'s pairs with the meta-trained DGR model (its joint and meta stages keep FCGF's "
+                       "descriptor loss): the paper's full method on its main backbone; what did auxiliary and "
+                       "meta-auxiliary training do, pair by pair?"),
+    Condition("dgr-outdoor-aux-to-indoor", "Cross-domain, third backbone after meta-auxiliary training: on RGB-D "
+              "rooms (scaled x6)", DGR_OUTDOOR_AUX, "indoor-varied", "indoor", ("plain", "tta"), scale=6.0,
+              versus="dgr-outdoor-to-indoor",
+              question="`outdoor-to-indoor`'s pairs with the meta-trained DGR model: does meta-auxiliary training "
+                       "make TTA pay where the primary-stage DGR model leaves room?"),
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4).", ablation=True),
@@ -278,6 +301,16 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                                                         "as the shipped pointdsc-outdoor-aux (seed 0)"),
                 ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage=stage, family="outdoor")
       for seed in (1, 2) for stage in ("meta", "joint", "primary")],
+    *[Condition(f"dgr-outdoor-seed{seed}" + ("" if stage == "primary" else f"-{stage}"),
+                f"Training seed {seed}, {stage} stage: the DGR recipes retrained",
+                f"{DGR_OUTDOOR if stage == 'primary' else DGR_OUTDOOR_AUX}-s{seed}-{stage}", "outdoor-varied",
+                "outdoor", ("plain", "tta"),
+                question=("`dgr-outdoor`'s pairs with the DGR head trained again with another seed (the shipped "
+                          "model's stage, its test-time settings): do DGR's rows and TTA's effect hold across seeds?"
+                          if stage == "primary" else _STAGE_QUESTION[stage].replace(
+                              "as the shipped model (seed 0)", "as the shipped dgr-outdoor-aux (seed 0)")),
+                ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage=stage, family="dgr")
+      for seed in (1, 2) for stage in ("primary", "joint", "meta")],
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-3dmatch-dhvr", "Real scans, second backbone: 3DMatch (redkitchen), the DHVR model", DHVR,
@@ -801,7 +834,7 @@ def _seed_family(records: dict[str, dict[str, list[dict]]], family: str) -> list
 
     seeds = sorted({k[0] for k in outcome})
     examples = " ".join(sorted(c.name for c in retrained if c.training_seed == retrained[0].training_seed))
-    lines = [f"### {family.capitalize()}", "",
+    lines = [f"### {spec.get('title', family.capitalize())}", "",
              f"{spec['what']}, retrained by {', then '.join(f'`{c}`' for c in spec['train'])} and tested on "
              f"`{next(iter(spec['shipped'].values()))}`'s pairs "
              f"(`python experiments/results.py run {examples} ...`).", "",

@@ -279,7 +279,8 @@ def _pretrained_builder(model_name: str) -> _Builder:
 
 # The shipped models (pcr_tta.pretrained); registered by name so that they are listed even where weights are
 # missing, in which case building them says so.
-for _name in ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dhvr-indoor", "dgr-outdoor"):
+for _name in ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dhvr-indoor", "dgr-outdoor",
+              "dgr-outdoor-aux"):
     register_method(_name)(_pretrained_builder(_name))
 
 
