@@ -49,7 +49,7 @@ import torch
 from pcr_tta._atomic import atomic_write
 from pcr_tta.recipes import STAGES, TrainingRecipe, get_recipe
 from pcr_tta.training import FINAL, run_recipe
-from pcr_tta.zoo import export_pretrained, weights_dir
+from pcr_tta.zoo import export_pretrained, model_card
 
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = ROOT / "runs" / "seeds"
@@ -81,7 +81,7 @@ def up_to(recipe: TrainingRecipe, stage: str) -> TrainingRecipe:
 
 def shipped_test_time(card_path: Path, recipe: str) -> None:
     """Give a retrained export the shipped model's test-time settings (see :data:`SHIPPED_TEST_TIME`)."""
-    shipped = json.loads((weights_dir() / f"{recipe}.json").read_text())["test_time"]
+    shipped = model_card(recipe)["test_time"]
     card = json.loads(card_path.read_text())
     card["test_time"] = {"settings": shipped["settings"], "split": shipped["split"],
                          "chosen_by": f"the shipped {recipe} (training seed 0): {shipped['chosen_by']}",

@@ -309,7 +309,7 @@ def test_train_seeds_trains_a_shipped_stage_only_and_gives_it_the_shipped_test_t
     monkeypatch.syspath_prepend(str(EXPERIMENTS))
     train_seeds = importlib.import_module("train_seeds")
     from pcr_tta.recipes import get_recipe
-    from pcr_tta.zoo import weights_dir
+    from pcr_tta.zoo import model_card
 
     assert train_seeds.SHIPPED_STAGE["dgr-outdoor"] == "primary"
     recipe = train_seeds.up_to(get_recipe("dgr-outdoor").replace(seed=1), "primary")
@@ -317,7 +317,7 @@ def test_train_seeds_trains_a_shipped_stage_only_and_gives_it_the_shipped_test_t
     card = tmp_path / "dgr-outdoor-s1-primary.json"
     card.write_text(json.dumps({"name": "dgr-outdoor-s1-primary", "test_time": None}))
     train_seeds.shipped_test_time(card, "dgr-outdoor")
-    shipped = json.loads((weights_dir() / "dgr-outdoor.json").read_text())["test_time"]
+    shipped = model_card("dgr-outdoor")["test_time"]
     written = json.loads(card.read_text())
     assert written["name"] == "dgr-outdoor-s1-primary"
     assert written["test_time"]["settings"] == shipped["settings"] == {"global_refine": True, "icp_refine": True}

@@ -1,13 +1,14 @@
 """Specification of training recipes: validation, JSON round trip, built-ins, model building."""
 
+import dataclasses
 import json
-from pathlib import Path
 
 import pytest
 import torch
 
 from pcr_tta.recipes import RECIPES, STAGES, DomainSpec, ModelSpec, StageSpec, TrainingRecipe, get_recipe
 from pcr_tta.training import build_wrapper
+from pcr_tta.zoo import model_card
 
 
 @pytest.mark.parametrize("name", sorted(RECIPES))
@@ -205,14 +206,13 @@ def test_a_stage_descriptor_weight_is_validated_and_kept_out_of_json_when_unset(
     fingerprint stay as they were before the setting existed (shipped cards and checkpoints still match)."""
     smoke = RECIPES["smoke"]
     assert all("descriptor_weight" not in smoke.to_dict()[s] for s in STAGES)
-    joint = smoke.replace(joint=StageSpec(**{**smoke.joint.__dict__, "descriptor_weight": 0.5}))
+    joint = smoke.replace(joint=dataclasses.replace(smoke.joint, descriptor_weight=0.5))
     assert joint.to_dict()["joint"]["descriptor_weight"] == 0.5 and joint.fingerprint() != smoke.fingerprint()
     assert TrainingRecipe.from_json(joint.to_json()) == joint
     for bad, err in ((-1.0, ValueError), (float("nan"), ValueError), (True, TypeError), ("1", TypeError)):
         with pytest.raises(err, match="descriptor_weight"):
             StageSpec(descriptor_weight=bad)
-    shipped = json.loads((Path(__file__).resolve().parents[1] / "src/pcr_tta/weights/dgr-outdoor.json").read_text())
-    assert RECIPES["dgr-outdoor"].fingerprint() == shipped["recipe_fingerprint"]
+    assert RECIPES["dgr-outdoor"].fingerprint() == model_card("dgr-outdoor")["recipe_fingerprint"]
 
 
 def test_dgr_outdoor_aux_continues_the_shipped_dgr_model_with_the_descriptor_loss_back():
