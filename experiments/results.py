@@ -45,7 +45,7 @@ import torch
 from tqdm.auto import tqdm
 
 from _provenance import commit
-from train_seeds import CONTINUES
+from train_seeds import ABLATIONS, CONTINUES
 
 from pcr_tta._atomic import atomic_write
 from pcr_tta.data.folder import FolderPairs
@@ -158,12 +158,29 @@ SEED_FAMILIES: dict[str, dict[str, Any]] = {
     "dgr": {"shipped": {"primary": "dgr-outdoor", "meta": "dgr-outdoor-aux"}, "recipes": "the DGR recipes were",
             "title": "DGR (outdoor)",
             "train": ("python experiments/train_seeds.py --recipe dgr-outdoor --seeds 1 2",
-                      "python experiments/train_seeds.py --recipe dgr-outdoor-aux --seeds 1 2"),
+                      "python experiments/train_seeds.py --recipe dgr-outdoor-aux --seeds 0 1 2"),
             "what": "The shipped DGR recipes (`dgr-outdoor`, whose shipped model is its primary stage: a DGR inlier "
                     "network trained on the shipped `pointdsc-outdoor-aux`'s frozen encoder, so only the head's "
                     "training varies between the primary stages' seeds; `dgr-outdoor-aux` for joint and meta, with "
                     "FCGF's descriptor loss back on; GlobalRegistration + ICP as the shipped cards set; seed 0's "
-                    "joint stage is not shipped)"},
+                    "joint stage, which the shipped model does not keep, comes from running the shipped run again "
+                    "from the shipped `dgr-outdoor` with seed 0)"},
+}
+#: The training-time task ablation (issue 11's "tasks" row, retrained rather than switched off at test time):
+#: ``dgr-outdoor-aux``'s joint and meta stages run again from ``dgr-outdoor`` with fewer auxiliary tasks, and a
+#: control with none (experiments/train_seeds.py :data:`~train_seeds.ABLATIONS`). Key -> label and, per training
+#: seed, the condition that tests it; ``primary`` (no auxiliary training) and ``all`` (the three tasks, the shipped
+#: recipe) are the seeds section's DGR conditions, on the same pairs.
+TASK_SEEDS = (0, 1, 2)
+TASK_ROWS: dict[str, tuple[str, dict[int, str]]] = {
+    "primary": ("none, and no further training (`dgr-outdoor`: the start of every row below)",
+                {0: "dgr-outdoor", **{s: f"dgr-outdoor-seed{s}" for s in TASK_SEEDS[1:]}}),
+    "none": ("none: `L_pri` alone on the same schedule (the control)",
+             {s: f"dgr-tasks-none-seed{s}" for s in TASK_SEEDS}),
+    "rec": ("reconstruction", {s: f"dgr-tasks-rec-seed{s}" for s in TASK_SEEDS}),
+    "rec-cc": ("reconstruction + correspondence", {s: f"dgr-tasks-rec-cc-seed{s}" for s in TASK_SEEDS}),
+    "all": ("reconstruction + correspondence + BYOL (the shipped recipe, `dgr-outdoor-aux`)",
+            {0: DGR_OUTDOOR_AUX, **{s: f"dgr-outdoor-seed{s}-meta" for s in TASK_SEEDS[1:]}}),
 }
 _STAGE_QUESTION = {
     "primary": "Encoder + head after primary training only (no auxiliary training): the components' baseline.",
@@ -311,6 +328,22 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                               "as the shipped model (seed 0)", "as the shipped dgr-outdoor-aux (seed 0)")),
                 ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage=stage, family="dgr")
       for seed in (1, 2) for stage in ("primary", "joint", "meta")],
+    # Seed 0's joint stage, which the shipped dgr-outdoor-aux (its meta stage) does not keep: the shipped run again.
+    Condition("dgr-outdoor-seed0-joint", "Training seed 0, joint stage: the shipped dgr-outdoor-aux's run again",
+              f"{DGR_OUTDOOR_AUX}-s0-joint", "outdoor-varied", "outdoor", ("plain", "tta"),
+              question=_STAGE_QUESTION["joint"], ablation=True, weights=SEED_WEIGHTS, training_seed=0, stage="joint",
+              family="dgr"),
+    *[Condition(f"dgr-tasks-{key}-seed{seed}",
+                f"Training-time tasks, seed {seed}: dgr-outdoor-aux trained with {TASK_ROWS[key][0].split(':')[0]}",
+                f"dgr-outdoor-aux-{key}-s{seed}-meta", "outdoor-varied", "outdoor",
+                ("plain",) if key == "none" else ("plain", "tta"),
+                question=("Which auxiliary tasks make joint and meta-auxiliary training pay, and does training "
+                          "without any (the same `L_pri` steps) pay as much? TTA with the tasks the model was "
+                          "trained with." if key != "none" else
+                          "The control: the same joint and meta schedule with `L_aux` at weight 0 and no inner "
+                          "steps. Its plain recall against the auxiliary-trained rows says what the tasks add."),
+                ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage="meta", family="dgr-tasks")
+      for seed in TASK_SEEDS for key in ("none", "rec", "rec-cc")],
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-3dmatch-dhvr", "Real scans, second backbone: 3DMatch (redkitchen), the DHVR model", DHVR,
@@ -498,6 +531,20 @@ def _identity(condition: Condition, pairs: int) -> dict[str, Any]:
             "seed": condition.seed, "methods": list(condition.methods), "pairs_requested": pairs}
 
 
+def _reproduces(condition: Condition) -> list[dict[str, Any]]:
+    """For seed 0 of a shipped recipe trained again: what experiments/train_seeds.py found comparing the run's
+    exports with the shipped weights (``reproduces`` in the cards of its other stages), kept with the records."""
+    if condition.training_seed != 0 or condition.directory is None:
+        return []
+    found = []
+    for stage in STAGES:
+        card = condition.directory / f"{condition.recipe}-s0-{stage}.json"
+        same = json.loads(card.read_text()).get("reproduces") if card.is_file() else None
+        if same:
+            found.append({**same, "stage": stage})
+    return found
+
+
 #: What a classical method's records depend on: the pairs and the thresholds, not the model.
 _PAIR_KEYS = ("domain", "knobs", "thresholds", "seed")
 
@@ -533,6 +580,8 @@ def run_condition(condition: Condition, pairs: int, *, fresh: bool = False, prog
         state = {**old, "pairs_requested": max(pairs, old.get("pairs_requested", 0))}
     if fresh and path.exists():
         state = _carry_classical(json.loads(path.read_text()), state)
+    if _reproduces(condition):
+        state["reproduces"] = _reproduces(condition)
     done = {m: {r["index"] for r in state["records"][m]} for m in condition.methods}
     methods = {m: build(condition, m) for m in condition.methods}
     thr = PRESETS[condition.thresholds]
@@ -776,7 +825,7 @@ def _train_command(condition: Condition) -> str:
     """The train_seeds.py commands that make a retrained condition's weights: the runs its recipe continues
     (``train_seeds.CONTINUES``) first."""
     chain = [condition.recipe]
-    while chain[0] in CONTINUES:
+    while chain[0] in CONTINUES and condition.training_seed != 0:  # seed 0 continues the shipped model
         chain.insert(0, CONTINUES[chain[0]])
     return " && ".join(f"python experiments/train_seeds.py{'' if r == INDOOR else f' --recipe {r}'} "
                        f"--seeds {condition.training_seed}" for r in chain)
@@ -786,14 +835,14 @@ def _by_index(records: list[dict]) -> dict[int, bool]:
     return {r["index"]: bool(r["success"]) for r in records}
 
 
-def seeds_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
+def seeds_section(records: dict[str, dict[str, list[dict]]], states: dict[str, dict] | None = None) -> list[str]:
     """Training seeds and components: per family (:data:`SEED_FAMILIES`), the shipped models (seed 0) and the
     retrained seeds' stages, on the pairs of the family's shipped condition.
 
     Each row of a table compares TTA with plain on the pairs that row's condition finished. The across-seeds
     line and the components table use the pairs all their rows finished; there, outcomes are first averaged per
     pair over seeds (each pair is scored once per seed), so the paired interval still resamples pairs."""
-    parts = [_seed_family(records, family) for family in SEED_FAMILIES]
+    parts = [_seed_family(records, family, states) for family in SEED_FAMILIES]
     parts = [p for p in parts if p]
     if not parts:
         return []
@@ -808,7 +857,8 @@ def seeds_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
     return lines
 
 
-def _seed_family(records: dict[str, dict[str, list[dict]]], family: str) -> list[str]:
+def _seed_family(records: dict[str, dict[str, list[dict]]], family: str,
+                 states: dict[str, dict] | None = None) -> list[str]:
     spec = SEED_FAMILIES[family]
     retrained = [c for c in CONDITIONS.values() if c.family == family and c.name in records]
     if not retrained or not any(name in records for name in spec["shipped"].values()):
@@ -853,9 +903,16 @@ def _seed_family(records: dict[str, dict[str, list[dict]]], family: str) -> list
             cells = [_pct(t.mean()),
                      f"{100 * (t.mean() - p.mean()):+.1f} {_interval(bootstrap_interval(t, p, seed=1))}",
                      f"{int(((t == 1) & (p == 0)).sum())} / {int(((t == 0) & (p == 1)).sum())}"]
-        lines.append(f"| {seed}{' (shipped)' if seed == 0 else ''} | {stage} | {len(pairs)} | "
+        shipped = seed == 0 and name in spec["shipped"].values()
+        lines.append(f"| {seed}{' (shipped)' if shipped else ''} | {stage} | {len(pairs)} | "
                      f"{_pct(p.mean())} [{_pct(lo)}, {_pct(hi)}] | "
                      + " | ".join(cells) + f" | [{name}](#{name}) |")
+    for c in (c for c in retrained if c.training_seed == 0):  # the shipped run again: does it reproduce?
+        for same in (states or {}).get(c.name, {}).get("reproduces", []):
+            lines += ["", f"- **Seed 0 trained again** (`{_train_command(c)}`, for its {c.stage} stage): its "
+                      f"{same['stage']} export equals the shipped `{same['model']}` in {same['equal']} of "
+                      f"{same['tensors']} tensors, bit for bit" + (", so that run is the shipped one" if
+                                                                 same["equal"] == same["tensors"] else "") + "."]
     for stage in spec["shipped"]:  # across seeds, at each stage a shipped model is
         ran = [s for s in seeds if (s, stage, "plain") in outcome]
         paired = all((s, stage, "tta") in outcome for s in ran)
@@ -900,6 +957,69 @@ def _seed_family(records: dict[str, dict[str, list[dict]]], family: str) -> list
             ci = bootstrap_interval(v, base, seed=1)
             lines.append(f"| {label} | {_pct(v.mean())} | {100 * (v.mean() - base.mean()):+.1f} {_interval(ci)} | "
                          f"{_verdict(ci)} |")
+    return lines + [""]
+
+
+def tasks_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
+    """The training-time task ablation (:data:`TASK_ROWS`): per task set, plain recall over the training seeds it has,
+    its paired differences to no auxiliary training and to all three tasks (the same seeds, outcomes averaged per
+    pair over them, as the seeds section does), and TTA against plain."""
+    def runs(key: str) -> dict[int, dict[str, dict[int, bool]]]:
+        return {s: {m: _by_index(records[n][m]) for m in ("plain", "tta") if m in records[n]}
+                for s, n in TASK_ROWS[key][1].items() if n in records}
+
+    done = {key: runs(key) for key in TASK_ROWS}
+    if not any(done[k] for k in ("none", "rec", "rec-cc")):
+        return []
+    commands = [f"python experiments/train_seeds.py --recipe {r} --seeds {' '.join(map(str, TASK_SEEDS))}"
+                for r in ABLATIONS]
+    lines = ["## Training-time task ablation", "",
+             "`dgr-outdoor-aux`'s joint and meta-auxiliary stages (60 × 4 joint steps at lr 1e-4, 24 × 2 meta steps, "
+             "FCGF's descriptor loss on) run again from `dgr-outdoor` with fewer auxiliary tasks, and once with none: "
+             "the control keeps every `L_pri` step of the schedule, with `L_aux` at weight 0 and no inner steps. "
+             "Seed 0 starts from the shipped `dgr-outdoor`, seeds 1 and 2 from that seed's retrained `dgr-outdoor` "
+             "run (as the seeds section's DGR rows); a reduced task set starts its loss balancer afresh "
+             "(c = 1: equal λ over the kept tasks; the shipped one's λ are 0.330-0.335). Trained by "
+             + ", ".join(f"`{c}`" for c in commands) + "; the meta stage is tested on `dgr-outdoor`'s 300 pairs "
+             "(`python experiments/results.py run dgr-tasks-rec-seed0 ...`), TTA with the tasks it was trained with. "
+             "Each row averages its seeds' outcomes per pair; its differences compare the same seeds and pairs.", "",
+             "| auxiliary tasks in training | seeds | pairs | plain RR % (per seed) | − no aux. training "
+             "[paired 95 %] | − all three tasks [paired 95 %] | TTA − plain [paired 95 %] |",
+             "|---|---|---|---|---|---|---|"]
+    for key, (label, _) in TASK_ROWS.items():
+        mine = done[key]
+        seeds = sorted(mine)
+        if not seeds:
+            lines.append(f"| {label} | — | — | not run yet | — | — | — |")
+            continue
+        others = [k for k in ("primary", "all") if k != key and all(s in done[k] for s in seeds)]
+        keys = [(key, s, m) for s in seeds for m in mine[s]] + [(k, s, "plain") for k in others for s in seeds]
+        pairs = sorted(set.intersection(*(set(done[k][s][m]) for k, s, m in keys)))
+        if not pairs:
+            continue
+
+        def avg(k: str, m: str = "plain") -> np.ndarray:
+            return np.mean([[done[k][s][m][i] for i in pairs] for s in seeds], axis=0).astype(float)
+
+        plain = avg(key)
+        cells = []
+        for k in ("primary", "all"):
+            if k == key:
+                cells.append("—")
+            elif k in others:
+                ci = bootstrap_interval(plain, avg(k), seed=1)
+                cells.append(f"{100 * (plain.mean() - avg(k).mean()):+.1f} {_interval(ci)} ({_verdict(ci)})")
+            else:
+                cells.append("seeds missing")
+        if all("tta" in mine[s] for s in seeds) and key != "primary":
+            t = avg(key, "tta")
+            ci = bootstrap_interval(t, plain, seed=1)
+            cells.append(f"{100 * (t.mean() - plain.mean()):+.1f} {_interval(ci)}")
+        else:
+            cells.append("—")
+        per_seed = ", ".join(_pct(np.mean([mine[s]["plain"][i] for i in pairs])) for s in seeds)
+        lines.append(f"| {label} | {', '.join(map(str, seeds))} | {len(pairs)} | {_pct(plain.mean())} ({per_seed}) | "
+                     + " | ".join(cells) + " |")
     return lines + [""]
 
 
@@ -1078,8 +1198,11 @@ def render() -> str:
            "joint and meta-auxiliary training, TTA as indoor); see [training.md](training.md) and "
            "[pretrained.md](pretrained.md). The investigation that fixed the norm policy and the earlier, toy-model "
            "results are in [results-earlier.md](results-earlier.md).", "",
-           "Limits, stated once: " + _seed_limit(states) + " The task and parameter-group ablations are *test-time* ablations of the model "
-           "trained with all three tasks, not retrainings. Cross-domain conditions rescale the clouds to the "
+           "Limits, stated once: " + _seed_limit(states) + " The task and parameter-group ablations of the indoor "
+           "tables are *test-time* ablations of the model trained with all three tasks, not retrainings"
+           + ("; the [training-time task ablation](#training-time-task-ablation) retrains DGR's joint and meta "
+              "stages with fewer tasks" if any(n.startswith("dgr-tasks-") for n in states) else "")
+           + ". Cross-domain conditions rescale the clouds to the "
            "model's scale (see the script's docstring). Seconds are comparable within a table only.", ""]
     # Headline.
     head = ["## Headline", "",
@@ -1127,7 +1250,8 @@ def render() -> str:
         FIGURES.mkdir(parents=True, exist_ok=True)
         _plot_bars([b for b in bars if not CONDITIONS[b[0]].real], FIGURES / "recall.png")
         out += ["![registration recall per condition, 95 % intervals](results/recall.png)", ""]
-    out += seeds_section(all_recs)
+    out += seeds_section(all_recs, states)
+    out += tasks_section(all_recs)
     out += sections
     for name, mcond in MULTIWAY.items():
         path = RECORDS / f"{name}.json"

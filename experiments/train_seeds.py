@@ -32,6 +32,17 @@ descriptor loss back on) to that seed's finished ``dgr-outdoor`` run, as ``point
 retrained seed cannot copy: it was trained 500 steps and then extended to 1000 with a fresh Adam
 (``tools/extend_run.py``), while the recipe now runs the 1000 steps with one optimizer.
 
+Seed 0 is the shipped model, so it is not trained again, with two exceptions (:data:`SEED_ZERO`):
+``--recipe dgr-outdoor-aux --seeds 0`` runs the shipped run again from the shipped ``dgr-outdoor`` (to export its
+joint stage, which the shipped model does not keep; its meta export can be compared with the shipped weights), and
+the training-time task ablation (:data:`ABLATIONS`, not shipped at all)::
+
+    python experiments/train_seeds.py --recipe dgr-outdoor-aux-rec --seeds 0 1 2      # reconstruction only
+    python experiments/train_seeds.py --recipe dgr-outdoor-aux-rec-cc --seeds 0 1 2   # + correspondence
+    python experiments/train_seeds.py --recipe dgr-outdoor-aux-none --seeds 0 1 2     # L_pri alone (control)
+
+Seed 0 of those starts from the shipped ``dgr-outdoor``, seeds 1 and 2 from that seed's ``dgr-outdoor`` run.
+
 The weights are not committed (``runs/`` is ignored): rerunning this script makes them again. The shipped models
 are seed 0; the indoor one's intermediate stages were not kept, so its components are not in the ablation.
 """
@@ -43,25 +54,74 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from pcr_tta._atomic import atomic_write
-from pcr_tta.recipes import STAGES, TrainingRecipe, get_recipe
+from pcr_tta.recipes import STAGES, TrainingRecipe, get_recipe, with_aux_tasks
 from pcr_tta.training import FINAL, run_recipe
-from pcr_tta.zoo import export_pretrained, model_card
+from pcr_tta.zoo import available, export_pretrained, model_card, pretrained
 
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = ROOT / "runs" / "seeds"
 WEIGHTS = RUNS / "weights"
-RECIPES = ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dgr-outdoor", "dgr-outdoor-aux")
-#: A recipe that continues another's run of the same seed (its ``init``).
-CONTINUES = {"pointdsc-outdoor-aux": "pointdsc-outdoor", "dgr-outdoor-aux": "dgr-outdoor"}
+#: The training-time task ablation (issue 11): ``dgr-outdoor-aux`` trained with fewer auxiliary tasks
+#: (:func:`pcr_tta.recipes.with_aux_tasks`), and a control with none (``()``: ``L_aux`` at weight 0 in both stages
+#: and no inner steps, so the same schedule of ``L_pri`` steps without any auxiliary task). Not shipped: seed 0 is
+#: trained here too, from the shipped ``dgr-outdoor``.
+ABLATIONS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "dgr-outdoor-aux-none": ("dgr-outdoor-aux", ()),
+    "dgr-outdoor-aux-rec": ("dgr-outdoor-aux", ("reconstruction",)),
+    "dgr-outdoor-aux-rec-cc": ("dgr-outdoor-aux", ("reconstruction", "correspondence")),
+}
+RECIPES = ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dgr-outdoor", "dgr-outdoor-aux",
+           *ABLATIONS)
+#: A recipe that continues another's run of the same seed (its ``init``); for seed 0, the shipped model.
+CONTINUES = {"pointdsc-outdoor-aux": "pointdsc-outdoor", "dgr-outdoor-aux": "dgr-outdoor",
+             **{name: "dgr-outdoor" for name in ABLATIONS}}
 #: A recipe whose shipped model is one of its stages: its seeds train up to that stage only.
 SHIPPED_STAGE = {"dgr-outdoor": "primary"}
 #: Recipes whose exports take the shipped model's card ``test_time`` settings (chosen on seed 0's validation runs,
 #: not chosen again per seed): DGR's refinements, which training never runs.
-SHIPPED_TEST_TIME = ("dgr-outdoor", "dgr-outdoor-aux")
+SHIPPED_TEST_TIME = ("dgr-outdoor", "dgr-outdoor-aux", *ABLATIONS)
+#: Recipes whose seed 0 may be trained here too: from the shipped model it continues, so seed 0 is the shipped run
+#: again (its stages the shipped model does not keep, e.g. ``dgr-outdoor-aux``'s joint stage), or not shipped at all.
+SEED_ZERO = ("dgr-outdoor-aux", *ABLATIONS)
+
+
+def base_recipe(name: str) -> str:
+    """The shipped recipe ``name`` is (itself, or the recipe an ablation varies)."""
+    return ABLATIONS[name][0] if name in ABLATIONS else name
+
+
+def get_training_recipe(name: str) -> TrainingRecipe:
+    """A recipe of :data:`RECIPES`: a built-in one, or an ablation of :data:`ABLATIONS` built from its base."""
+    if name not in ABLATIONS:
+        return get_recipe(name)
+    base, tasks = ABLATIONS[name]
+    recipe = get_recipe(base)
+    if tasks:
+        return with_aux_tasks(recipe, tasks, name=name)
+    return recipe.replace(
+        name=name, description=f"{recipe.name} without auxiliary tasks: L_pri alone on the same schedule (control)",
+        joint=dataclasses.replace(recipe.joint, aux_weight=0.0),
+        meta=dataclasses.replace(recipe.meta, aux_weight=0.0, inner_steps=0),
+        tta=dataclasses.replace(recipe.tta, steps=0))
+
+
+def compare_with_shipped(card_path: Path, name: str) -> dict[str, Any]:
+    """Seed 0 of a shipped recipe trained again: how many of its exported tensors equal the shipped model's, bit for
+    bit (a reproducibility check of the shipped run). Recorded in the export's card as ``reproduces``."""
+    ours = pretrained(card_path.stem, directory=card_path.parent).state_dict()
+    theirs = pretrained(name).state_dict()
+    same = {"model": name, "tensors": len(theirs),
+            "equal": sum(k in ours and ours[k].dtype == v.dtype and torch.equal(ours[k], v) for k, v in theirs.items())}
+    card = json.loads(card_path.read_text())
+    card["reproduces"] = same
+    with atomic_write(card_path, "w") as fh:
+        fh.write(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    return same
 
 
 def model_name(seed: int, stage: str, recipe: str = RECIPES[0]) -> str:
@@ -81,6 +141,7 @@ def up_to(recipe: TrainingRecipe, stage: str) -> TrainingRecipe:
 
 def shipped_test_time(card_path: Path, recipe: str) -> None:
     """Give a retrained export the shipped model's test-time settings (see :data:`SHIPPED_TEST_TIME`)."""
+    recipe = base_recipe(recipe)
     shipped = model_card(recipe)["test_time"]
     card = json.loads(card_path.read_text())
     card["test_time"] = {"settings": shipped["settings"], "split": shipped["split"],
@@ -98,14 +159,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-seconds", type=float, default=None, help="budget of this sitting per seed")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
-    if 0 in args.seeds:
+    if 0 in args.seeds and args.recipe not in SEED_ZERO:
         raise SystemExit("seed 0 is the shipped model; train other seeds")
     torch.set_num_threads(args.threads)
     unfinished = 0
     for seed in args.seeds:
         out = run_dir(seed, args.recipe)
-        recipe = get_recipe(args.recipe).replace(seed=seed)
-        if args.recipe in CONTINUES:
+        recipe = get_training_recipe(args.recipe).replace(seed=seed)
+        if args.recipe in CONTINUES and seed != 0:  # seed 0 continues the shipped model, the recipe's own init
             init = run_dir(seed, CONTINUES[args.recipe]) / FINAL
             if not init.is_file():
                 raise SystemExit(f"seed {seed}: {args.recipe} continues {CONTINUES[args.recipe]}'s run, which has "
@@ -126,6 +187,10 @@ def main(argv: list[str] | None = None) -> int:
             if args.recipe in SHIPPED_TEST_TIME:
                 shipped_test_time(path.with_suffix(".json"), args.recipe)
             print(f"seed {seed}: {stage} -> {path}")
+            if seed == 0 and args.recipe in available() and model_card(args.recipe).get("stage") == stage:
+                same = compare_with_shipped(path.with_suffix(".json"), args.recipe)
+                print(f"seed {seed}: {stage} export equals the shipped {args.recipe} in {same['equal']} of "
+                      f"{same['tensors']} tensors")
     return 3 if unfinished else 0
 
 

@@ -41,12 +41,20 @@ def test_every_condition_is_well_formed(results):
         if c.directory is None:
             assert c.model in available()
         else:  # a retrained stage: the name experiments/train_seeds.py exports it under, in the folder it uses
-            assert c.stage in STAGES and c.training_seed not in (None, 0) and c.family in results.SEED_FAMILIES
-            assert c.recipe in train_seeds.RECIPES
+            assert c.stage in STAGES and c.recipe in train_seeds.RECIPES
             assert c.model == train_seeds.model_name(c.training_seed, c.stage, c.recipe)
             assert c.directory == train_seeds.WEIGHTS
+            if c.family == "dgr-tasks":  # the task ablation retrains seed 0 too; its rows' other conditions
+                assert c.recipe in train_seeds.ABLATIONS and c.training_seed in results.TASK_SEEDS
+                assert name in results.TASK_ROWS[c.recipe.removeprefix("dgr-outdoor-aux-")][1].values()
+                others = [n for _, row in results.TASK_ROWS.values() for n in row.values()]
+            else:  # seed 0 is the shipped model; only a stage it does not keep is retrained
+                assert c.family in results.SEED_FAMILIES and c.training_seed is not None
+                if c.training_seed == 0:
+                    assert c.recipe in train_seeds.SEED_ZERO and c.stage not in results.SEED_FAMILIES[c.family]["shipped"]
+                others = results.SEED_FAMILIES[c.family]["shipped"].values()
             # the family's seed-0 conditions test the same pairs with the shipped models
-            for shipped in results.SEED_FAMILIES[c.family]["shipped"].values():
+            for shipped in others:
                 o = results.CONDITIONS[shipped]
                 assert (o.domain, o.knobs, o.scale, o.thresholds, o.seed) == \
                     (c.domain, c.knobs, c.scale, c.thresholds, c.seed), name
@@ -291,6 +299,53 @@ def test_train_command_of_a_retrained_condition_trains_what_it_continues_first(r
         "python experiments/train_seeds.py --recipe pointdsc-outdoor-aux --seeds 2")
 
 
+def test_tasks_section_compares_each_task_set_with_no_auxiliary_training_and_with_all_three(results):
+    """Each row averages its seeds per pair and compares the same seeds and pairs; rows not run say so."""
+    recs = {"dgr-outdoor": {"plain": _records([0, 0, 1, 1])},
+            "dgr-outdoor-seed1": {"plain": _records([0, 1, 1, 1])},
+            "dgr-outdoor-aux": {"plain": _records([1, 1, 1, 1]), "tta": _records([1, 1, 1, 1])},
+            "dgr-outdoor-seed1-meta": {"plain": _records([1, 1, 1, 1]), "tta": _records([1, 1, 1, 0])},
+            "dgr-tasks-rec-seed0": {"plain": _records([1, 0, 1, 1]), "tta": _records([1, 1, 1, 1])},
+            "dgr-tasks-rec-seed1": {"plain": _records([1, 1, 1, 1, 1]), "tta": _records([1, 1, 1, 1, 1])},
+            "dgr-tasks-none-seed0": {"plain": _records([0, 0, 1, 1])}}
+    text = "\n".join(results.tasks_section(recs))
+    assert "python experiments/train_seeds.py --recipe dgr-outdoor-aux-rec --seeds 0 1 2" in text
+    # rec: seeds 0 and 1 on the 4 pairs all of them (and both seeds of the other rows) scored
+    assert "| reconstruction | 0, 1 | 4 | 87.5 (75.0, 100.0) | +25.0 [" in text
+    rec = next(line for line in text.splitlines() if line.startswith("| reconstruction |"))
+    assert "| -12.5 [" in rec and rec.endswith("| +12.5 [+0.0, +37.5] |")
+    # the control: seed 0 only, plain only; equal to primary on every pair
+    none = next(line for line in text.splitlines() if line.startswith("| none: "))
+    assert "| 0 | 4 | 50.0 (50.0) | +0.0 [+0.0, +0.0] (no measurable effect) | -50.0 [" in none and none.endswith("| — |")
+    assert "| reconstruction + correspondence | — | — | not run yet | — | — | — |" in text
+    # the reference rows compare with each other
+    assert "| 0, 1 | 4 | 62.5 (50.0, 75.0) | — | -37.5 [" in text  # primary: its "- no aux." cell is itself
+    assert results.tasks_section({k: v for k, v in recs.items() if not k.startswith("dgr-tasks")}) == []
+
+
+def test_ablation_recipes_vary_the_shipped_dgr_recipe_and_train_seed_zero_too(results):
+    train_seeds = importlib.import_module("train_seeds")
+    from pcr_tta.recipes import get_recipe
+
+    full = get_recipe("dgr-outdoor-aux")
+    rec = train_seeds.get_training_recipe("dgr-outdoor-aux-rec")
+    assert rec.name == "dgr-outdoor-aux-rec" and rec.model.aux_tasks == ("reconstruction",)
+    assert (rec.joint, rec.meta) == (full.joint, full.meta) and rec.init == "dgr-outdoor"
+    none = train_seeds.get_training_recipe("dgr-outdoor-aux-none")
+    assert none.model == full.model and none.joint.aux_weight == none.meta.aux_weight == 0.0
+    assert none.meta.inner_steps == none.tta.steps == 0 and none.joint.steps == full.joint.steps
+    assert dataclasses.replace(none.meta, aux_weight=1.0, inner_steps=5) == full.meta
+    assert all(train_seeds.CONTINUES[r] == "dgr-outdoor" and r in train_seeds.SHIPPED_TEST_TIME
+               for r in train_seeds.ABLATIONS)
+    assert train_seeds.base_recipe("dgr-outdoor-aux-rec-cc") == "dgr-outdoor-aux"
+    # seed 0 continues the shipped dgr-outdoor, other seeds their own dgr-outdoor run
+    assert results._train_command(results.CONDITIONS["dgr-tasks-rec-seed0"]) == \
+        "python experiments/train_seeds.py --recipe dgr-outdoor-aux-rec --seeds 0"
+    assert results._train_command(results.CONDITIONS["dgr-tasks-none-seed1"]) == (
+        "python experiments/train_seeds.py --recipe dgr-outdoor --seeds 1 && "
+        "python experiments/train_seeds.py --recipe dgr-outdoor-aux-none --seeds 1")
+
+
 def test_train_seeds_refuses_a_continuation_whose_first_run_has_not_finished(monkeypatch, tmp_path):
     monkeypatch.syspath_prepend(str(EXPERIMENTS))
     train_seeds = importlib.import_module("train_seeds")
@@ -354,3 +409,35 @@ def test_records_keep_the_solver_a_model_names_and_the_page_counts_them(results,
     path.write_text(json.dumps(state))
     page = results.render()
     assert "Solver per pair (the model's `extras['solver']`): plain: `procrustes` 1, `safeguard_ransac` 1." in page
+
+
+def test_seed_zero_trained_again_is_compared_with_the_shipped_weights_and_the_page_says_so(results, tmp_path):
+    """``train_seeds.py --recipe dgr-outdoor-aux --seeds 0`` runs the shipped run again (for its joint stage); it
+    counts the exported tensors equal to the shipped model's, the condition keeps that with its records, and the
+    seeds section reports it."""
+    import shutil
+
+    import train_seeds
+
+    from pcr_tta.zoo import weights_dir
+
+    for name in ("dgr-outdoor", "dgr-outdoor-aux"):
+        for ext in (".pt", ".json"):
+            shutil.copy(weights_dir() / f"{name}{ext}", tmp_path / f"{name}{ext}")
+    same = train_seeds.compare_with_shipped(tmp_path / "dgr-outdoor-aux.json", "dgr-outdoor-aux")
+    assert same == {"model": "dgr-outdoor-aux", "tensors": 188, "equal": 188}
+    other = train_seeds.compare_with_shipped(tmp_path / "dgr-outdoor.json", "dgr-outdoor-aux")
+    assert other["tensors"] == 188 and other["equal"] < 188
+    assert json.loads((tmp_path / "dgr-outdoor.json").read_text())["reproduces"] == other
+
+    (tmp_path / "dgr-outdoor-aux-s0-meta.json").write_text(json.dumps({"reproduces": same}))
+    cond = dataclasses.replace(results.CONDITIONS["dgr-outdoor-seed0-joint"], weights=str(tmp_path))
+    assert results._reproduces(cond) == [{**same, "stage": "meta"}]
+    assert results._reproduces(results.CONDITIONS["dgr-outdoor-seed1-joint"]) == []
+    recs = {"dgr-outdoor": {"plain": _records([1, 0]), "tta": _records([1, 0])},
+            "dgr-outdoor-seed0-joint": {"plain": _records([1, 1]), "tta": _records([1, 1])}}
+    text = "\n".join(results.seeds_section(recs, {"dgr-outdoor-seed0-joint": {"reproduces": results._reproduces(cond)}}))
+    assert ("**Seed 0 trained again** (`python experiments/train_seeds.py --recipe dgr-outdoor-aux --seeds 0`, for its "
+            "joint stage): its meta export equals the shipped `dgr-outdoor-aux` in 188 of 188 tensors, bit for bit, so "
+            "that run is the shipped one.") in text
+    assert "| 0 | joint | 2 |" in text and "| 0 (shipped) | primary | 2 |" in text  # the joint row is not shipped

@@ -6,7 +6,8 @@ import json
 import pytest
 import torch
 
-from pcr_tta.recipes import RECIPES, STAGES, DomainSpec, ModelSpec, StageSpec, TrainingRecipe, get_recipe
+from pcr_tta.recipes import (RECIPES, STAGES, DomainSpec, ModelSpec, StageSpec, TrainingRecipe, get_recipe,
+                              with_aux_tasks)
 from pcr_tta.training import build_wrapper
 from pcr_tta.zoo import model_card
 
@@ -223,3 +224,23 @@ def test_dgr_outdoor_aux_continues_the_shipped_dgr_model_with_the_descriptor_los
     assert aux.primary.steps == 0 and aux.joint.steps == dgr.joint.steps and aux.meta.steps == dgr.meta.steps
     assert dgr.joint.descriptor_weight is None and dgr.model.descriptor_weight == 0.0
     assert aux.joint.descriptor_weight == aux.meta.descriptor_weight == 1.0
+
+
+def test_with_aux_tasks_keeps_a_subset_in_the_recipes_order_and_loads_only_what_both_models_hold():
+    """The training-time task ablation: the model section trains fewer tasks; from a trained ``init`` the model and
+    the kept tasks' modules are loaded, not the balancer (one weight per task, so it starts afresh)."""
+    full = RECIPES["dgr-outdoor-aux"]  # init: the whole shipped dgr-outdoor
+    rec_cc = with_aux_tasks(full, ["correspondence", "reconstruction"])
+    assert rec_cc.model.aux_tasks == ("reconstruction", "correspondence")
+    assert rec_cc.name == "dgr-outdoor-aux-reconstruction-correspondence"
+    assert rec_cc.init == full.init and rec_cc.init_modules == ("model", "aux_tasks.reconstruction",
+                                                                "aux_tasks.correspondence")
+    assert dataclasses.replace(rec_cc.model, aux_tasks=full.model.aux_tasks) == full.model  # nothing else changed
+    assert (rec_cc.joint, rec_cc.meta, rec_cc.tta) == (full.joint, full.meta, full.tta)
+    # Named parts are narrowed to the kept tasks.
+    parts = RECIPES["dgr-outdoor"]  # init_modules ("model.encoder", "aux_tasks")
+    assert with_aux_tasks(parts, "byol", name="b").init_modules == ("model.encoder", "aux_tasks.byol")
+    assert with_aux_tasks(RECIPES["smoke"], ["correspondence"]).init_modules == ()  # no init: nothing to load
+    for bad in ((), ("reconstruction", "reconstruction"), ("entropy",)):
+        with pytest.raises(ValueError, match="non-empty subset"):
+            with_aux_tasks(full, bad)

@@ -1,5 +1,6 @@
 """Specification of MetaAuxTrainer: joint and meta-auxiliary steps, checkpoints, distributed equivalence."""
 
+import copy
 import math
 import os
 import subprocess
@@ -44,7 +45,45 @@ class TestJoint:
             tr.joint_step(no_gt)
 
 
+    def test_aux_weight_zero_is_a_primary_step_that_never_computes_the_auxiliary_loss(self, monkeypatch):
+        """The control of the training-time task ablation: joint steps at ``aux_weight = 0`` are ``L_pri`` steps."""
+        w = tiny_wrapper(120)
+        settings = {"inner_steps": 1, "inner_lr": 1e-3, "outer_optimizer": "sgd", "joint_lr": 1e-2}
+        primary = MetaAuxTrainer(copy.deepcopy(w), **settings)
+        control = MetaAuxTrainer(w, aux_weight=0.0, **settings)
+
+        def refuse(*args, **kwargs):
+            raise AssertionError("L_aux computed at weight 0")
+
+        monkeypatch.setattr(control.wrapper, "aux_objective", refuse)
+        rec = control.joint_step(BATCH)
+        assert rec["phase"] == "joint" and math.isnan(rec["aux_loss"]) and math.isfinite(rec["primary_loss"])
+        primary.primary_step(BATCH)
+        for (n, a), b in zip(control.wrapper.named_parameters(), primary.wrapper.parameters()):
+            assert torch.allclose(a, b, atol=1e-7), n
+
+    def test_requires_ground_truth_at_any_weight(self):
+        with pytest.raises(ValueError, match="ground truth"):
+            no_gt = [surface_pair(0, n=120)]
+            no_gt[0].T_target_source = None
+            make_trainer(aux_weight=0.0).joint_step(no_gt)
+
+
 class TestMeta:
+    def test_aux_weight_zero_without_inner_steps_updates_only_through_the_primary_loss(self, monkeypatch):
+        tr = make_trainer(inner_steps=0, aux_weight=0.0)
+
+        def refuse(*args, **kwargs):
+            raise AssertionError("L_aux computed at weight 0")
+
+        monkeypatch.setattr(tr.wrapper, "aux_objective", refuse)
+        before = _params(tr)
+        rec = tr.meta_step(BATCH)
+        assert math.isnan(rec["aux_loss"]) and math.isfinite(rec["primary_loss"]) and rec["grad_norm"] > 0
+        changed = {n for n, p in tr.wrapper.named_parameters() if not torch.equal(p, before[n])}
+        assert any(n.startswith("model.encoder.") for n in changed)
+        assert not any(n.startswith(("aux_tasks.", "balancer.")) for n in changed)  # no auxiliary-branch update
+
     def test_step_updates_parameters(self):
         tr = make_trainer()
         before = {n: p.detach().clone() for n, p in tr.wrapper.named_parameters()}

@@ -245,6 +245,25 @@ class TestRun:
         with pytest.raises(ValueError, match="init_modules part 'model.pointdsc'"):
             run_recipe(dgr, tmp_path / "c", progress=False)
 
+    def test_a_task_subset_takes_the_model_and_its_tasks_from_init_and_a_fresh_balancer(self, full_run, tmp_path):
+        """``with_aux_tasks``: the correspondence task has no weights of its own (it scores with the head), so its
+        part loads nothing; the reconstruction decoder is not in the model at all."""
+        from pcr_tta.recipes import with_aux_tasks
+
+        trained, _ = load_trained(full_run.out_dir / "final.pt")
+        nothing = {"steps": 0, "val_every": 0}
+        recipe = with_aux_tasks(SMOKE.replace(init=str(full_run.out_dir / "final.pt"), primary=nothing,
+                                              joint=nothing, meta=nothing), ["correspondence"])
+        assert recipe.init_modules == ("model", "aux_tasks.correspondence")
+        loaded, saved = load_trained(run_recipe(recipe, tmp_path / "a", progress=False).out_dir / "final.pt")
+        assert saved.model.aux_tasks == ("correspondence",) and list(loaded.aux_tasks) == ["correspondence"]
+        state, before = loaded.state_dict(), trained.state_dict()
+        assert not any(k.startswith("aux_tasks.reconstruction") for k in state)
+        for k, v in state.items():
+            if k.startswith("model."):
+                assert torch.equal(v, before[k]), k
+        assert torch.equal(state["balancer.c"], torch.ones(1)) and before["balancer.c"].shape == (2,)
+
     @pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA present")
     def test_a_stage_descriptor_weight_replaces_the_models_in_that_stage_only(self, tmp_path, monkeypatch):
         import pcr_tta.training as training

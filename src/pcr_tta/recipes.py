@@ -29,7 +29,7 @@ import numbers
 import os
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from ._atomic import atomic_write
 
@@ -44,6 +44,7 @@ __all__ = [
     "BACKBONES",
     "ENCODER_SETTINGS",
     "get_recipe",
+    "with_aux_tasks",
 ]
 
 #: Stage names in training order.
@@ -475,6 +476,45 @@ class TrainingRecipe:
 
 
 # ------------------------------------------------------------------------------------------------ built-ins
+def with_aux_tasks(recipe: TrainingRecipe, tasks: Sequence[str], name: str | None = None) -> TrainingRecipe:
+    """The same recipe trained with only some of its auxiliary tasks (the paper's task ablation, at training time).
+
+    Args:
+        recipe: the recipe to vary.
+        tasks: a non-empty subset of ``recipe.model.aux_tasks``; they keep the recipe's order.
+        name: the variant's name (default ``"<recipe>-<task>-<task>..."``).
+
+    Returns:
+        The recipe with ``model.aux_tasks`` cut to ``tasks``. If it starts from trained weights (``init``), only the
+        parts both models hold are loaded: the model (encoder and head, or the parts ``init_modules`` named) and
+        the kept tasks' modules. The loss balancer has one weight per task, so it starts afresh (``c = 1``,
+        equal λ over the kept tasks).
+
+    Raises:
+        ValueError: ``tasks`` is empty, repeats a task or names one the recipe does not train.
+    """
+    tasks = (tasks,) if isinstance(tasks, str) else tuple(tasks)
+    have = recipe.model.aux_tasks
+    if not tasks or len(set(tasks)) != len(tasks) or not set(tasks) <= set(have):
+        raise ValueError(f"recipe {recipe.name!r}: tasks must be a non-empty subset of its auxiliary tasks {have}, "
+                         f"without repeats, got {tasks}")
+    kept = tuple(t for t in have if t in tasks)
+    changes: dict[str, Any] = {"name": name or "-".join((recipe.name, *kept)),
+                               "model": dataclasses.replace(recipe.model, aux_tasks=kept)}
+    if recipe.init:
+        modules: list[str] = []
+        for part in recipe.init_modules or ("model", "aux_tasks"):
+            if part == "aux_tasks":
+                modules += [f"aux_tasks.{t}" for t in kept]
+            elif part.startswith("aux_tasks."):
+                if part.split(".")[1] in kept:
+                    modules.append(part)
+            elif part != "balancer" and not part.startswith("balancer."):
+                modules.append(part)
+        changes["init_modules"] = tuple(modules)
+    return recipe.replace(**changes)
+
+
 def _pointdsc_head(indoor: bool, **kw: Any) -> dict[str, Any]:
     # Official 3DMatch / KITTI test settings (PointDSC config.json); fewer layers than the released 12 to fit CPU
     # training (see docs/training.md for the cost model).

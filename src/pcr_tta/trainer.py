@@ -92,7 +92,8 @@ class TrainerConfig:
         first_order: drop second-order terms of the meta-gradient.
         outer_optimizer: ``"adam"`` or ``"sgd"`` (SGD with momentum 0.9; for both phases).
         aux_weight: weight (finite, ``>= 0``) of the auxiliary loss in joint training and of the
-            auxiliary-branch update.
+            auxiliary-branch update. At 0 ``L_aux`` is not computed (its logged mean is ``nan``): joint steps are
+            ``L_pri`` steps and meta steps have no auxiliary-branch update, a control without auxiliary training.
         grad_clip: max global norm (finite, ``> 0``) of the averaged gradient of outer/joint steps (``None``: off).
         seed: base seed (an int ``>= 0``); item ``i`` of step ``s`` uses a generator seeded from ``(seed, s, i)``.
 
@@ -398,10 +399,14 @@ class MetaAuxTrainer:
             except InsufficientPointsError:
                 self.skipped += 1  # too few points or matches to fit a transform: no primary signal from this pair
                 continue
-            aux, _ = w.aux_objective(*w.aux_inputs(src_p, tgt_p, ctx.generator), ctx)
-            (pri + self.config.aux_weight * aux).backward()
+            if self.config.aux_weight:
+                aux, _ = w.aux_objective(*w.aux_inputs(src_p, tgt_p, ctx.generator), ctx)
+                (pri + self.config.aux_weight * aux).backward()
+                aux_sum += float(aux.detach())
+            else:  # L_pri alone (a control without auxiliary tasks): L_aux at weight 0 is not computed
+                pri.backward()
+                aux_sum = math.nan
             pri_sum += float(pri.detach())
-            aux_sum += float(aux.detach())
             contributed += 1
         norm = self._reduce_and_step(optimizer, contributed)
         stepped = not math.isnan(norm)
@@ -460,6 +465,12 @@ class MetaAuxTrainer:
                 except InsufficientPointsError:
                     self.skipped += 1
                     continue
+                pri_sum += float(pri.detach())
+                contributed += 1
+                if not self.config.aux_weight:  # no auxiliary-branch update: L_aux at weight 0 is not computed
+                    pri.backward()
+                    aux_sum = math.nan
+                    continue
                 # Auxiliary-branch update: heads and balancer follow ∇L_aux(θ) (a fresh draw of the same tasks).
                 aux, _ = w.aux_objective(src_p, tgt_p, ctx)
                 branch_loss = self.config.aux_weight * aux
@@ -470,9 +481,7 @@ class MetaAuxTrainer:
                     for p, g in zip(branch_params, grads):
                         if g is not None:
                             p.grad = g if p.grad is None else p.grad + g
-                pri_sum += float(pri.detach())
                 aux_sum += float(aux.detach())
-                contributed += 1
         norm = self._reduce_and_step(optimizer, contributed)
         return self._log("meta", contributed, pri_sum, aux_sum, norm, t0)
 

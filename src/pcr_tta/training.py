@@ -475,6 +475,8 @@ def _load_init(wrapper: TTAWrapper, recipe: TrainingRecipe) -> None:
     chosen: dict[str, torch.Tensor] = {}
     for prefix in recipe.init_modules:
         keys, here = part(theirs, prefix), part(ours, prefix)
+        if not keys and not here and _is_module(wrapper, prefix):
+            continue  # a part without weights (e.g. the correspondence task, which scores with the head)
         if not keys or sorted(keys) != sorted(here):
             raise ValueError(f"recipe {recipe.name!r}: init_modules part {prefix!r} is not the same set of weights "
                              f"in init {recipe.init!r} ({len(keys)} tensors) and in this model ({len(here)})")
@@ -485,6 +487,14 @@ def _load_init(wrapper: TTAWrapper, recipe: TrainingRecipe) -> None:
             chosen[k] = theirs[k]
     _, unexpected = wrapper.load_state_dict(chosen, strict=False)
     assert not unexpected, unexpected  # every key was checked against this wrapper's above
+
+
+def _is_module(module: torch.nn.Module, path: str) -> bool:
+    try:
+        module.get_submodule(path)
+    except AttributeError:
+        return False
+    return True
 
 
 def run_recipe(
