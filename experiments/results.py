@@ -979,7 +979,8 @@ def tasks_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
              "the control keeps every `L_pri` step of the schedule, with `L_aux` at weight 0 and no inner steps. "
              "Seed 0 starts from the shipped `dgr-outdoor`, seeds 1 and 2 from that seed's retrained `dgr-outdoor` "
              "run (as the seeds section's DGR rows); a reduced task set starts its loss balancer afresh "
-             "(c = 1: equal λ over the kept tasks; the shipped one's λ are 0.330-0.335). Trained by "
+             "(c = 1: equal λ over the kept tasks), as the three tasks do in effect (`dgr-outdoor`'s primary stage "
+             "trains the head alone, so its c is still the initial 1). Trained by "
              + ", ".join(f"`{c}`" for c in commands) + "; the meta stage is tested on `dgr-outdoor`'s 300 pairs "
              "(`python experiments/results.py run dgr-tasks-rec-seed0 ...`), TTA with the tasks it was trained with. "
              "Each row averages its seeds' outcomes per pair; its differences compare the same seeds and pairs.", "",
