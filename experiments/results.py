@@ -580,8 +580,9 @@ def run_condition(condition: Condition, pairs: int, *, fresh: bool = False, prog
         state = {**old, "pairs_requested": max(pairs, old.get("pairs_requested", 0))}
     if fresh and path.exists():
         state = _carry_classical(json.loads(path.read_text()), state)
-    if _reproduces(condition):
-        state["reproduces"] = _reproduces(condition)
+    reproduces = _reproduces(condition)
+    if reproduces:
+        state["reproduces"] = reproduces
     done = {m: {r["index"] for r in state["records"][m]} for m in condition.methods}
     methods = {m: build(condition, m) for m in condition.methods}
     thr = PRESETS[condition.thresholds]
