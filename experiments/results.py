@@ -1009,8 +1009,9 @@ def tasks_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
             if k == key:
                 cells.append("—")
             elif k in others:
-                ci = bootstrap_interval(plain, avg(k), seed=1)
-                cells.append(f"{100 * (plain.mean() - avg(k).mean()):+.1f} {_interval(ci)} ({_verdict(ci)})")
+                ref = avg(k)
+                ci = bootstrap_interval(plain, ref, seed=1)
+                cells.append(f"{100 * (plain.mean() - ref.mean()):+.1f} {_interval(ci)} ({_verdict(ci)})")
             else:
                 cells.append("seeds missing")
         if all("tta" in mine[s] for s in seeds) and key != "primary":

@@ -117,11 +117,16 @@ def compare_with_shipped(card_path: Path, name: str) -> dict[str, Any]:
     theirs = pretrained(name).state_dict()
     same = {"model": name, "tensors": len(theirs),
             "equal": sum(k in ours and ours[k].dtype == v.dtype and torch.equal(ours[k], v) for k, v in theirs.items())}
+    _set_card_field(card_path, "reproduces", same)
+    return same
+
+
+def _set_card_field(card_path: Path, key: str, value: Any) -> None:
+    """Rewrite an exported model card with one top-level field set (atomically, in the exporter's JSON layout)."""
     card = json.loads(card_path.read_text())
-    card["reproduces"] = same
+    card[key] = value
     with atomic_write(card_path, "w") as fh:
         fh.write(json.dumps(card, indent=2, sort_keys=True) + "\n")
-    return same
 
 
 def model_name(seed: int, stage: str, recipe: str = RECIPES[0]) -> str:
@@ -143,12 +148,10 @@ def shipped_test_time(card_path: Path, recipe: str) -> None:
     """Give a retrained export the shipped model's test-time settings (see :data:`SHIPPED_TEST_TIME`)."""
     recipe = base_recipe(recipe)
     shipped = model_card(recipe)["test_time"]
-    card = json.loads(card_path.read_text())
-    card["test_time"] = {"settings": shipped["settings"], "split": shipped["split"],
-                         "chosen_by": f"the shipped {recipe} (training seed 0): {shipped['chosen_by']}",
-                         "why": "the shipped model's settings, applied unchanged to a retrained seed"}
-    with atomic_write(card_path, "w") as fh:
-        fh.write(json.dumps(card, indent=2, sort_keys=True) + "\n")
+    _set_card_field(card_path, "test_time", {
+        "settings": shipped["settings"], "split": shipped["split"],
+        "chosen_by": f"the shipped {recipe} (training seed 0): {shipped['chosen_by']}",
+        "why": "the shipped model's settings, applied unchanged to a retrained seed"})
 
 
 def main(argv: list[str] | None = None) -> int:
