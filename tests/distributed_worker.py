@@ -5,6 +5,11 @@ averaged across ranks (rank 0's are broadcast, as DDP does); parameters and grad
 
 Under torchrun the gloo process group is initialised from the environment; alone it runs single-process.
 Rank 0 writes the final parameters to argv[1].
+
+The worker leaves through ``os._exit(0)`` once the group is destroyed: about one torchrun launch in 40 on two cores
+(torch 2.13, gloo) aborted in the interpreter's exit-time destructors ("terminate called without an active exception",
+SIGABRT) *after* both ranks had finished, saved and destroyed the group, which failed the test for a teardown race
+that is not the trainer's.
 """
 
 import os
@@ -33,8 +38,12 @@ def main(out: str) -> None:
     if tr.rank == 0:
         torch.save(result, out)
     if dist.is_initialized():
+        dist.barrier()
         dist.destroy_process_group()
 
 
 if __name__ == "__main__":
     main(sys.argv[1])
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
