@@ -230,6 +230,15 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("outdoor-aux-lomatch", "Low overlap, outdoor, TTA: the auxiliary-trained model at 10-35 % overlap",
               OUTDOOR_AUX, "outdoor-lomatch", "outdoor", ("plain", "tta"), versus="outdoor-lomatch",
               question="`outdoor-lomatch`'s pairs: the low-overlap condition, outdoors, with TTA."),
+    Condition("outdoor-aux-range", "Sensor shift, outdoor, TTA: a 15 m range limit (training: 80 m)", OUTDOOR_AUX,
+              "outdoor-varied", "outdoor", ("plain", "tta"), knobs={"max_range": 15.0},
+              question="A short-range sensor: only the street near the scanner is left, so less of each cloud "
+                       "overlaps and far structure is gone (severity chosen on validation pairs, "
+                       "experiments/shift_severity.py)."),
+    Condition("outdoor-aux-outliers", "Sensor shift, outdoor, TTA: 25 % outliers", OUTDOOR_AUX, "outdoor-varied",
+              "outdoor", ("plain", "tta"), knobs={"outlier_ratio": 0.25},
+              question="A quarter of each cloud replaced by uniform outliers in its bounding box (training: none; "
+                       "severity chosen on validation pairs, experiments/shift_severity.py)."),
     Condition("dhvr-indoor", "In-domain, indoor, second backbone: a DHVR head on the indoor encoder", DHVR,
               "indoor-varied", "indoor", ("plain", "tta", "plain[norm=batch]"), versus="indoor",
               question="`indoor`'s pairs with the shipped DHVR model (pointdsc-indoor's FCGF, a trained Hough-voting "
@@ -266,6 +275,15 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               versus="dgr-outdoor-to-indoor",
               question="`outdoor-to-indoor`'s pairs with the meta-trained DGR model: does meta-auxiliary training "
                        "make TTA pay where the primary-stage DGR model leaves room?"),
+    Condition("dgr-outdoor-aux-range", "Sensor shift, third backbone after meta-auxiliary training: a 15 m range "
+              "limit", DGR_OUTDOOR_AUX, "outdoor-varied", "outdoor", ("plain", "tta"), knobs={"max_range": 15.0},
+              versus="outdoor-aux-range",
+              question="`outdoor-aux-range`'s pairs with the meta-trained DGR model, which loses the most to this "
+                       "shift on validation pairs: does TTA win some of it back?"),
+    Condition("dgr-outdoor-aux-outliers", "Sensor shift, third backbone after meta-auxiliary training: 25 % "
+              "outliers", DGR_OUTDOOR_AUX, "outdoor-varied", "outdoor", ("plain", "tta"),
+              knobs={"outlier_ratio": 0.25}, versus="outdoor-aux-outliers",
+              question="`outdoor-aux-outliers`'s pairs with the meta-trained DGR model."),
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4).", ablation=True),
