@@ -1,0 +1,62 @@
+"""``experiments/shift_severity.py``: how the severity of a sensor-shift condition is chosen (validation pairs only)."""
+
+from __future__ import annotations
+
+import importlib
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+
+
+@pytest.fixture
+def severity(monkeypatch):
+    monkeypatch.syspath_prepend(str(EXPERIMENTS))
+    return importlib.import_module("shift_severity")
+
+
+def test_a_severity_is_comma_separated_knobs(severity):
+    assert severity.parse_severity("max_range=15") == {"max_range": 15.0}
+    assert severity.parse_severity("noise_std=0.05,outlier_ratio=0.2") == {"noise_std": 0.05, "outlier_ratio": 0.2}
+    with pytest.raises(SystemExit, match="knob=value"):
+        severity.parse_severity("max_range")
+
+
+def _rot_z(deg: float) -> torch.Tensor:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    T = torch.eye(4, dtype=torch.float64)
+    T[:2, :2] = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+    return T
+
+
+def test_plain_recall_counts_successes_on_shifted_validation_pairs(severity, monkeypatch):
+    # Pair i has ground truth rot_z(1.5 i deg); the fake model always answers identity, so under the outdoor preset
+    # (RE < 5 deg) pairs 0, 1 and 3 succeed (4.5 deg) and pair 4 (6 deg) fails. Pair 2 fails to generate and is skipped, not counted.
+    seen = {}
+
+    class FakePairs:
+        def __init__(self, domain, length, seed):
+            seen.update(domain=domain, seed=seed)
+            self.length = length
+
+        def __len__(self):
+            return self.length
+
+        def __getitem__(self, i):
+            if i == 2:
+                raise severity.PairGenerationError("no overlap")
+            return SimpleNamespace(T_target_source=_rot_z(1.5 * i), without_ground_truth=lambda: "pair")
+
+    model = SimpleNamespace(recipe=SimpleNamespace(domain=SimpleNamespace(thresholds="outdoor")),
+                            register=lambda pair: SimpleNamespace(transform=torch.eye(4)))
+    monkeypatch.setattr(severity, "pretrained", lambda name: model)
+    monkeypatch.setattr(severity, "SyntheticPairs", FakePairs)
+    ok, n, seconds = severity.plain_recall("m", "outdoor-varied", {"max_range": 15.0}, pairs=8)
+    assert (ok, n) == (3, 8)  # pairs 0, 1, 3 of the eight tried (0, 1, 3..8)
+    assert seen["seed"] == severity.VALIDATION_SEED == 1
+    assert seen["domain"].max_range == 15.0 and seen["domain"].name == "outdoor-varied+max_range=15"
+    assert seconds >= 0
