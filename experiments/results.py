@@ -301,6 +301,20 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                        "minimised over the norm affine parameters (TENT) or the default groups, at the paper's α "
                        "and at TENT's Adam 1e-3; and Point-TTA with an acceptance rule (keep the adapted weights "
                        "only if the inlier ratio rose / the auxiliary loss fell).", ablation=True),
+    Condition("dgr-outdoor-aux-outliers-steps", "Ablation, outdoor shift: larger adaptation steps on DGR at 25 % "
+              "outliers", DGR_OUTDOOR_AUX, "outdoor-varied", "outdoor",
+              ("plain", "tta", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"), knobs={"outlier_ratio": 0.25},
+              question="`dgr-outdoor-aux-outliers`'s pairs, the synthetic shift that leaves the meta-trained DGR "
+                       "model the most room in domain: the paper's five SGD steps at 2.5e-5 barely move the weights; "
+                       "do ten times the step, or Adam at 1e-4 (the indoor candidate that failed confirmation), "
+                       "pay here?", ablation=True),
+    Condition("dgr-outdoor-aux-outliers-tent", "Ablation, outdoor shift: a TENT-style objective on DGR at 25 % "
+              "outliers", DGR_OUTDOOR_AUX, "outdoor-varied", "outdoor",
+              ("plain", "tta", "tta[tasks=entropy,adapt=norm,optimizer=adam,lr=1e-3]"),
+              knobs={"outlier_ratio": 0.25},
+              question="`dgr-outdoor-aux-outliers`'s pairs with TENT's recipe (entropy of the inlier network's "
+                       "confidences, norm affine parameters, Adam 1e-3) instead of the auxiliary tasks.",
+              ablation=True),
     Condition("indoor-adam-confirm", "Confirmation, indoor: Adam at lr 1e-4 on fresh pairs", INDOOR,
               "indoor-varied", "indoor", ("plain", "tta", "tta[optimizer=adam,lr=1e-4]"), seed=CONFIRM_SEED,
               question="Of the ~20 test-time variants tried on `indoor`'s pairs, 5 Adam steps at lr 1e-4 looked best "
