@@ -8,7 +8,8 @@ A shift condition of ``experiments/results.py`` is only informative about TTA if
 shift at which the model still registers everything cannot show a gain). This script picks that severity on the
 validation seed (1) of the model's training domain, so the test pairs (seed 2) are never looked at before the
 condition runs. Each severity is one or more ``knob=value`` settings of :class:`~pcr_tta.data.synthetic.DomainConfig`
-joined by commas; the first ``--pairs`` pairs that generate are registered without TTA, one torch thread.
+joined by commas; the first ``--pairs`` pairs that generate (:func:`~pcr_tta.data.synthetic.valid_pairs`) are
+registered without TTA, one torch thread.
 
 Prints one line per severity: the knobs, successes / pairs under the domain's recall thresholds, seconds per pair.
 """
@@ -21,7 +22,7 @@ import time
 import torch
 
 from pcr_tta import pretrained
-from pcr_tta.data.synthetic import PairGenerationError, SyntheticPairs, shift
+from pcr_tta.data.synthetic import shift, valid_pairs
 from pcr_tta.metrics import PRESETS, registration_success
 
 VALIDATION_SEED = 1
@@ -39,23 +40,14 @@ def parse_severity(text: str) -> dict[str, float]:
 
 
 def plain_recall(model: str, domain: str, knobs: dict[str, float], pairs: int) -> tuple[int, int, float]:
-    """(successes, pairs tried, seconds per pair) of ``model`` without TTA on shifted validation pairs."""
+    """(successes, pairs, seconds per pair) of ``model`` without TTA on shifted validation pairs."""
     wrapper = pretrained(model)
     thresholds = PRESETS[wrapper.recipe.domain.thresholds]
-    pool = SyntheticPairs(shift(domain, **knobs), 2 * pairs + 16, seed=VALIDATION_SEED)
-    ok = n = 0
+    batch, _ = valid_pairs(shift(domain, **knobs), pairs, seed=VALIDATION_SEED)
     tick = time.perf_counter()
-    for i in range(len(pool)):
-        if n == pairs:
-            break
-        try:
-            pair = pool[i]
-        except PairGenerationError:
-            continue
-        T = wrapper.register(pair.without_ground_truth()).transform
-        ok += int(registration_success(T.double(), pair.T_target_source.double(), thresholds))
-        n += 1
-    return ok, n, (time.perf_counter() - tick) / max(n, 1)
+    ok = sum(int(registration_success(wrapper.register(pair.without_ground_truth()).transform.double(),
+                                      pair.T_target_source.double(), thresholds)) for pair in batch)
+    return ok, len(batch), (time.perf_counter() - tick) / max(len(batch), 1)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -35,28 +35,20 @@ def _rot_z(deg: float) -> torch.Tensor:
 
 def test_plain_recall_counts_successes_on_shifted_validation_pairs(severity, monkeypatch):
     # Pair i has ground truth rot_z(1.5 i deg); the fake model always answers identity, so under the outdoor preset
-    # (RE < 5 deg) pairs 0, 1 and 3 succeed (4.5 deg) and pair 4 (6 deg) fails. Pair 2 fails to generate and is skipped, not counted.
+    # (RE < 5 deg) pairs 0..3 succeed (up to 4.5 deg) and pairs 4..7 (6 deg and more) fail.
     seen = {}
 
-    class FakePairs:
-        def __init__(self, domain, length, seed):
-            seen.update(domain=domain, seed=seed)
-            self.length = length
-
-        def __len__(self):
-            return self.length
-
-        def __getitem__(self, i):
-            if i == 2:
-                raise severity.PairGenerationError("no overlap")
-            return SimpleNamespace(T_target_source=_rot_z(1.5 * i), without_ground_truth=lambda: "pair")
+    def fake_valid_pairs(domain, n, seed):
+        seen.update(domain=domain, n=n, seed=seed)
+        return [SimpleNamespace(T_target_source=_rot_z(1.5 * i), without_ground_truth=lambda: "pair")
+                for i in range(n)], 0
 
     model = SimpleNamespace(recipe=SimpleNamespace(domain=SimpleNamespace(thresholds="outdoor")),
                             register=lambda pair: SimpleNamespace(transform=torch.eye(4)))
     monkeypatch.setattr(severity, "pretrained", lambda name: model)
-    monkeypatch.setattr(severity, "SyntheticPairs", FakePairs)
+    monkeypatch.setattr(severity, "valid_pairs", fake_valid_pairs)
     ok, n, seconds = severity.plain_recall("m", "outdoor-varied", {"max_range": 15.0}, pairs=8)
-    assert (ok, n) == (3, 8)  # pairs 0, 1, 3 of the eight tried (0, 1, 3..8)
-    assert seen["seed"] == severity.VALIDATION_SEED == 1
+    assert (ok, n) == (4, 8)
+    assert seen["seed"] == severity.VALIDATION_SEED == 1 and seen["n"] == 8
     assert seen["domain"].max_range == 15.0 and seen["domain"].name == "outdoor-varied+max_range=15"
     assert seconds >= 0
