@@ -53,7 +53,7 @@ from pcr_tta.data.synthetic import PairGenerationError, SyntheticPairs, get_doma
 from pcr_tta.evaluation import bootstrap_interval
 from pcr_tta.methods import build_method
 from pcr_tta.metrics import PRESETS, rotation_error, translation_error
-from pcr_tta.recipes import STAGES
+from pcr_tta.recipes import STAGES, get_recipe
 from pcr_tta.types import RegistrationPair, RegistrationResult
 from pcr_tta.zoo import model_card, pretrained
 
@@ -1006,8 +1006,11 @@ def tasks_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
         return []
     commands = [f"python experiments/train_seeds.py --recipe {r} --seeds {' '.join(map(str, TASK_SEEDS))}"
                 for r in ABLATIONS]
+    base = get_recipe(DGR_OUTDOOR_AUX)  # the schedule every ablation recipe keeps (train_seeds.ABLATIONS)
+    mantissa, exponent = f"{base.joint.lr:.0e}".split("e")
     lines = ["## Training-time task ablation", "",
-             "`dgr-outdoor-aux`'s joint and meta-auxiliary stages (60 × 4 joint steps at lr 1e-4, 24 × 2 meta steps, "
+             f"`{base.name}`'s joint and meta-auxiliary stages ({base.joint.steps} × {base.joint.batch_size} joint "
+             f"steps at lr {mantissa}e{int(exponent)}, {base.meta.steps} × {base.meta.batch_size} meta steps, "
              "FCGF's descriptor loss on) run again from `dgr-outdoor` with fewer auxiliary tasks, and once with none: "
              "the control keeps every `L_pri` step of the schedule, with `L_aux` at weight 0 and no inner steps. "
              "Seed 0 starts from the shipped `dgr-outdoor`, seeds 1 and 2 from that seed's retrained `dgr-outdoor` "

@@ -21,7 +21,7 @@ import time
 
 import torch
 
-from pcr_tta import pretrained
+from pcr_tta import TTAWrapper, pretrained
 from pcr_tta.data.synthetic import shift, valid_pairs
 from pcr_tta.metrics import PRESETS, registration_success
 
@@ -39,9 +39,8 @@ def parse_severity(text: str) -> dict[str, float]:
     return knobs
 
 
-def plain_recall(model: str, domain: str, knobs: dict[str, float], pairs: int) -> tuple[int, int, float]:
-    """(successes, pairs, seconds per pair) of ``model`` without TTA on shifted validation pairs."""
-    wrapper = pretrained(model)
+def plain_recall(wrapper: TTAWrapper, domain: str, knobs: dict[str, float], pairs: int) -> tuple[int, int, float]:
+    """(successes, pairs, seconds per pair) of a pretrained ``wrapper`` without TTA on shifted validation pairs."""
     thresholds = PRESETS[wrapper.recipe.domain.thresholds]
     batch, _ = valid_pairs(shift(domain, **knobs), pairs, seed=VALIDATION_SEED)
     tick = time.perf_counter()
@@ -59,9 +58,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    domain = args.domain or pretrained(args.model).recipe.domain.name
+    wrapper = pretrained(args.model)
+    domain = args.domain or wrapper.recipe.domain.name
     for text in args.severities:
-        ok, n, seconds = plain_recall(args.model, domain, parse_severity(text), args.pairs)
+        ok, n, seconds = plain_recall(wrapper, domain, parse_severity(text), args.pairs)
         print(f"{args.model} on {domain} + {text}: plain {ok}/{n} ({100 * ok / max(n, 1):.0f} %), "
               f"{seconds:.2f} s/pair", flush=True)
 

@@ -45,9 +45,8 @@ def test_plain_recall_counts_successes_on_shifted_validation_pairs(severity, mon
 
     model = SimpleNamespace(recipe=SimpleNamespace(domain=SimpleNamespace(thresholds="outdoor")),
                             register=lambda pair: SimpleNamespace(transform=torch.eye(4)))
-    monkeypatch.setattr(severity, "pretrained", lambda name: model)
     monkeypatch.setattr(severity, "valid_pairs", fake_valid_pairs)
-    ok, n, seconds = severity.plain_recall("m", "outdoor-varied", {"max_range": 15.0}, pairs=8)
+    ok, n, seconds = severity.plain_recall(model, "outdoor-varied", {"max_range": 15.0}, pairs=8)
     assert (ok, n) == (4, 8)
     assert seen["seed"] == severity.VALIDATION_SEED == 1 and seen["n"] == 8
     assert seen["domain"].max_range == 15.0 and seen["domain"].name == "outdoor-varied+max_range=15"
