@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from pcr_tta.matching import match_features, nearest_neighbors
+from pcr_tta.matching import bidirectional_nearest_neighbors, match_features, nearest_neighbors
 
 
 def feats():
@@ -49,6 +49,46 @@ class TestNearestNeighbors:
     def test_descriptor_form_empty_query(self):
         i, d = nearest_neighbors(torch.zeros(0, 4), torch.randn(3, 4), exact=False)
         assert i.shape == (0,) and d.shape == (0,)
+
+
+class TestBidirectionalNearestNeighbors:
+    # 255 / 257 columns: either side of the grouped row argmax; 40000: blocks of 32 rows, several per side
+    @pytest.mark.parametrize("n,m", [(150, 5), (5, 150), (700, 255), (300, 257), (3000, 2900), (40, 40000)])
+    def test_equals_two_one_way_searches(self, n, m):
+        """One pass gives both directions of ``nearest_neighbors(exact=False)``, with exact distances."""
+        g = torch.Generator().manual_seed(11)
+        a = torch.nn.functional.normalize(torch.randn(n, 32, generator=g), dim=1)
+        b = torch.nn.functional.normalize(torch.randn(m, 32, generator=g), dim=1)
+        i, di, j, dj = bidirectional_nearest_neighbors(a, b)
+        ref = torch.cdist(a.double(), b.double())
+        assert i.shape == di.shape == (n,) and j.shape == dj.shape == (m,) and i.dtype == j.dtype == torch.int64
+        assert torch.equal(i, nearest_neighbors(a, b, exact=False)[0]) and torch.equal(i, ref.argmin(dim=1))
+        assert torch.equal(j, nearest_neighbors(b, a, exact=False)[0]) and torch.equal(j, ref.argmin(dim=0))
+        assert torch.allclose(di.double(), ref.min(dim=1).values, atol=1e-5)
+        assert torch.allclose(dj.double(), ref.min(dim=0).values, atol=1e-5)
+
+    def test_ties_keep_the_first_row_in_both_directions(self):
+        """Duplicated rows, in different blocks of ``a`` and different column groups of ``b``, resolve to the
+        smaller index, as ``argmin`` does (40000 columns make blocks of 32 rows of ``a``)."""
+        g = torch.Generator().manual_seed(12)
+        a = torch.nn.functional.normalize(torch.randn(100, 16, generator=g), dim=1)
+        b = torch.nn.functional.normalize(torch.randn(40000, 16, generator=g), dim=1)
+        a[90] = a[2]  # blocks 0 and 2
+        b[39999] = b[7]
+        b[:5] = a[2] + 1e-3  # the five nearest to a[2] and a[90], all tied
+        i, _, j, _ = bidirectional_nearest_neighbors(a, b)
+        assert i[2] == i[90] == 0
+        assert j[0] == 2 and j[39999] == j[7]
+
+    def test_chunk_does_not_change_results(self):
+        a, b, _ = feats()
+        full = bidirectional_nearest_neighbors(a, b)
+        for x, y in zip(bidirectional_nearest_neighbors(a, b, chunk=32), full):
+            assert torch.equal(x, y)
+
+    def test_empty_side(self):
+        i, di, j, dj = bidirectional_nearest_neighbors(torch.zeros(0, 4), torch.randn(3, 4))
+        assert i.shape == di.shape == (0,) and j.shape == (3,) and bool(torch.isinf(dj).all())
 
 
 class TestMatchFeatures:

@@ -10,7 +10,8 @@ from torch import Tensor
 from ._checks import check_shape
 from .geometry import pairwise_distances
 
-__all__ = ["nearest_neighbors", "mutual_nearest_neighbors", "match_features", "MatchMode"]
+__all__ = ["nearest_neighbors", "mutual_nearest_neighbors", "bidirectional_nearest_neighbors", "match_features",
+           "MatchMode"]
 
 MatchMode = Literal["mutual", "nn", "bidirectional"]
 
@@ -134,6 +135,55 @@ def mutual_nearest_neighbors(a: Tensor, b: Tensor, *, chunk: int = 2048) -> tupl
 
 
 @torch.no_grad()
+def bidirectional_nearest_neighbors(
+    a: Tensor, b: Tensor, *, chunk: int = 4096
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Both nearest-neighbour directions between descriptors ``a`` ``(N, C)`` and ``b`` ``(M, C)`` from one pass.
+
+    The neighbours of ``nearest_neighbors(a, b, exact=False)`` and ``nearest_neighbors(b, a, exact=False)`` (up to
+    the rounding of near ties) at about the cost of one search: the matrix product is most of a search's cost, so
+    it is computed once. Each block of ``a`` rows is ``−d²/2 = a·b − |a|²/2 − |b|²/2``, one product of
+    ``[a, −|a|²/2, 1]`` with ``[b, 1, −|b|²/2]``; its row maxima (with indices, :func:`_row_argmax`) give
+    ``a → b``; only its column maxima *values* are kept per block, since an index reduction across rows costs
+    more than the product. The block holding each column's maximum then gives the ``b → a`` index, from a small
+    product of that block's rows with the columns it won. Ties keep the smallest index, as
+    :func:`nearest_neighbors` does. Precision is the matrix-product form's: for descriptors (unit norm), not for
+    coordinates far from the origin.
+
+    Returns:
+        ``(a_to_b (N,) int64, a_to_b_distance (N,), b_to_a (M,) int64, b_to_a_distance (M,))``; distances are
+        Euclidean, computed exactly for the chosen pairs (``inf`` when the other side is empty).
+    """
+    n, m = a.shape[0], b.shape[0]
+    if n == 0 or m == 0:
+        return (a.new_zeros(n, dtype=torch.long), a.new_full((n,), float("inf")),
+                b.new_zeros(m, dtype=torch.long), b.new_full((m,), float("inf")))
+    rows = max(32, min(chunk, (1 << 20) // m))  # as nearest_neighbors: the block stays near cache size
+    a_aug = torch.cat([a, -0.5 * (a * a).sum(1, keepdim=True), a.new_ones(n, 1)], dim=1)  # (N, C + 2)
+    b_aug = torch.cat([b, b.new_ones(m, 1), -0.5 * (b * b).sum(1, keepdim=True)], dim=1)  # (M, C + 2)
+    # Padding columns (whole groups for _row_argmax) get -inf through the offset; real columns get + 0, exactly.
+    offset, b_aug_t = _padded_to_groups(b.new_zeros(m), b_aug)  # (1, M'), (C + 2, M')
+    # One buffer for every block: a fresh ~4 MB block per step costs page faults that took as long as the product.
+    buffer = a.new_empty(min(rows, n), b_aug_t.shape[1])
+    starts = range(0, n, rows)
+    col_max = a.new_empty(len(starts), m)  # (blocks, M): each block's column maxima
+    a_to_b = []
+    for k, start in enumerate(starts):
+        query = a_aug[start : start + rows]
+        block = torch.addmm(offset, query, b_aug_t, out=buffer[: query.shape[0]])  # (r, M'): −d²/2
+        a_to_b.append(_row_argmax(block))
+        torch.amax(block[:, :m], dim=0, out=col_max[k])
+    i = torch.cat(a_to_b)
+    col_block = col_max.argmax(dim=0)  # (M,): the first block holding the column's maximum
+    b_to_a = torch.empty(m, dtype=torch.long, device=a.device)
+    for k in col_block.unique().tolist():
+        cols = (col_block == k).nonzero().squeeze(1)
+        start = starts[k]
+        b_to_a[cols] = start + (a_aug[start : start + rows] @ b_aug[cols].T).argmax(dim=0)  # over (r, |cols|)
+    return i, (a - b[i]).norm(dim=1), b_to_a, (b - a[b_to_a]).norm(dim=1)
+
+
+@torch.no_grad()
 def match_features(
     src_feats: Tensor,
     tgt_feats: Tensor,
@@ -171,13 +221,16 @@ def match_features(
         i, j, dist = mutual_nearest_neighbors(src_feats, tgt_feats, chunk=min(chunk, 2048))
         corr = torch.stack([i, j], dim=1)
     else:
-        s2t, d_s2t = nearest_neighbors(src_feats, tgt_feats, chunk=chunk, exact=False)
-        t2s, d_t2s = nearest_neighbors(tgt_feats, src_feats, chunk=chunk, exact=False)
-        tgt_idx = torch.arange(tgt_feats.shape[0], device=device)
-        corr = torch.cat([torch.stack([src_idx, s2t], 1), torch.stack([t2s, tgt_idx], 1)])
+        s2t, d_s2t, t2s, d_t2s = bidirectional_nearest_neighbors(src_feats, tgt_feats, chunk=chunk)
+        m = tgt_feats.shape[0]
+        tgt_idx = torch.arange(m, device=device)
+        # One int64 key per pair, i * M + j: a 1-D unique sorts as the lexicographic unique(dim=0) did, several
+        # times faster.
+        key = torch.cat([src_idx * m + s2t, t2s * m + tgt_idx])
         dist = torch.cat([d_s2t, d_t2s])
-        corr, inverse = torch.unique(corr, dim=0, return_inverse=True)
-        dist = torch.full((corr.shape[0],), float("inf"), device=device, dtype=dist.dtype).scatter_reduce(
+        key, inverse = torch.unique(key, return_inverse=True)
+        corr = torch.stack([key // m, key % m], dim=1)
+        dist = torch.full((key.shape[0],), float("inf"), device=device, dtype=dist.dtype).scatter_reduce(
             0, inverse, dist, reduce="amin"
         )
     if ratio is not None:

@@ -71,6 +71,17 @@ class TestSampleTriplets:
         ok = triplet_edge_mask(src[corr[tri, 0]], tgt[corr[tri, 1]], min_edge=0.075, max_edge_diff=0.15)
         assert bool(ok.all())
 
+    def test_survivors_are_the_draws_passing_the_edge_mask_in_order(self):
+        """Reference: draw, gather all nine coordinates of every triplet, keep ``triplet_edge_mask``'s rows. The
+        sampler checks one edge at a time instead; the survivors must be the same rows in the same order."""
+        src, tgt, corr, _, _ = outlier_correspondences()
+        n = 4000
+        draws = torch.randint(corr.shape[0], (n * 5, 3), generator=torch.Generator().manual_seed(2))
+        keep = triplet_edge_mask(src[corr[draws, 0]], tgt[corr[draws, 1]], min_edge=0.075, max_edge_diff=0.15)
+        tri = sample_triplets(src, tgt, corr, n, voxel_size=0.05, generator=torch.Generator().manual_seed(2))
+        assert keep.sum() <= n  # no subsampling here, so the order is the draws'
+        assert torch.equal(tri, draws[keep])
+
     def test_outlier_triplets_are_filtered(self):
         # Edge checks enrich all-inlier triplets far above the 0.4^3 = 6.4% of uniform draws.
         src, tgt, corr, _, n_out = outlier_correspondences()

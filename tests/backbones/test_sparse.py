@@ -231,6 +231,21 @@ class TestSparseConvMethods:
         assert a.shape == (kmap.n_out, 2)
         torch.testing.assert_close(a, b)
 
+    @pytest.mark.parametrize("which", ["sub", "down", "up"])
+    def test_pairs_without_autograd_gives_the_same_floats(self, which):
+        """Inference writes the messages into one buffer and sums in place; training concatenates them (so the
+        graph exists). Both are the same products and the same sum: bit-identical outputs."""
+        cache = CoordinateCache(random_coords(300, 9, seed=5))
+        kmap = {"sub": cache.kernel_map(1, 3), "down": cache.down_map(1, 3), "up": cache.up_map(1, 3)}[which]
+        g = torch.Generator().manual_seed(6)
+        feats = torch.randn(kmap.n_in, 16, generator=g)
+        kernel = torch.randn(27, 16, 8, generator=g)
+        with torch.no_grad():
+            fast = sparse_conv(feats, kernel, kmap, method="pairs")
+        traced = sparse_conv(feats.requires_grad_(), kernel, kmap, method="pairs")
+        assert traced.requires_grad and not fast.requires_grad
+        assert torch.equal(fast, traced.detach())
+
     def test_unknown_method(self):
         cache = CoordinateCache(random_coords(5, 3, 0))
         with pytest.raises(ValueError, match="method"):

@@ -153,11 +153,17 @@ def sample_triplets(
     if subsample not in ("random", "linspace"):
         raise ValueError(f"subsample must be 'random' or 'linspace', got {subsample!r}")
     draws = torch.randint(corr.shape[0], (int(num_trial * sample_factor), 3), generator=generator).to(corr.device)
-    # src_pts[corr[draws, 0]], with a contiguous index column (a gather from a strided column is slower too).
-    s = _gather_rows(src_pts, corr[:, 0].contiguous().index_select(0, draws.view(-1)).view_as(draws))  # (T, 3, 3)
-    t = _gather_rows(tgt_pts, corr[:, 1].contiguous().index_select(0, draws.view(-1)).view_as(draws))
-    keep = triplet_edge_mask(s, t, min_edge=min_edge * voxel_size, max_edge_diff=max_edge_diff * voxel_size)
-    survivors = draws[keep]
+    # triplet_edge_mask's checks, one edge at a time on the draws still alive: outdoors about 2 % of the draws pass
+    # all three, so most are dropped after two of their points are gathered (half the time of gathering all
+    # nine coordinates of every draw first). Same survivors, in the same order.
+    src_c, tgt_c = src_pts.index_select(0, corr[:, 0]), tgt_pts.index_select(0, corr[:, 1])  # (K, 3) each
+    min_len, max_diff = min_edge * voxel_size, max_edge_diff * voxel_size
+    survivors = draws
+    for a, b in _EDGES:
+        ia, ib = survivors[:, a].contiguous(), survivors[:, b].contiguous()
+        ls = (src_c.index_select(0, ia) - src_c.index_select(0, ib)).norm(dim=1)
+        lt = (tgt_c.index_select(0, ia) - tgt_c.index_select(0, ib)).norm(dim=1)
+        survivors = survivors[((ls - lt).abs() < max_diff) & (ls > min_len) & (lt > min_len)]
     if survivors.shape[0] > num_trial:
         if subsample == "linspace":
             pick = torch.linspace(0, survivors.shape[0] - 1, num_trial, dtype=torch.float64).round().long()

@@ -490,8 +490,18 @@ def sparse_conv(feats: Tensor, kernel: Tensor, kmap: KernelMap, method: str = "a
         out = feats.new_zeros(kmap.n_out, c_out)
     if offsets:
         gathered = feats.index_select(0, in_all).split(sizes)
-        msgs = torch.cat([chunk @ weights[k] for k, chunk in zip(offsets, gathered)])
-        out = out.index_add(0, out_all, msgs)
+        if torch.is_grad_enabled():
+            msgs = torch.cat([chunk @ weights[k] for k, chunk in zip(offsets, gathered)])
+            return out.index_add(0, out_all, msgs)
+        # Without autograd (inference, and the final registration after TTA) the products go straight into one
+        # buffer and the sum is in place: concatenating the messages copied all of them, ~20 % of an encode.
+        # The same products and sum, so the same floats.
+        msgs = feats.new_empty(in_all.shape[0], c_out)
+        start = 0
+        for k, chunk in zip(offsets, gathered):
+            torch.mm(chunk, weights[k], out=msgs[start : start + chunk.shape[0]])
+            start += chunk.shape[0]
+        out.index_add_(0, out_all, msgs)
     return out
 
 
