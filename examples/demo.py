@@ -1,10 +1,10 @@
 """pcr-tta demo (`make demo`): the shipped pretrained models on real and shifted scans, with and without TTA.
 
-1. loads four shipped models, ``pcr_tta.pretrained("pointdsc-indoor")`` and ``pcr_tta.pretrained("dhvr-indoor")``
+1. loads five shipped models, ``pcr_tta.pretrained("pointdsc-indoor")`` and ``pcr_tta.pretrained("dhvr-indoor")``
    (synthetic RGB-D rooms, 5 cm; the same encoder under a PointDSC and a DHVR head),
    ``pcr_tta.pretrained("pointdsc-outdoor-aux")`` (synthetic LiDAR streets, 30 cm; the outdoor model with trained
-   auxiliary heads, so it adapts too) and ``pcr_tta.pretrained("dgr-outdoor")`` (its encoder under a DGR head):
-   no training happens here;
+   auxiliary heads, so it adapts too), ``pcr_tta.pretrained("dgr-outdoor")`` and
+   ``pcr_tta.pretrained("dhvr-outdoor")`` (its encoder under a DGR and a DHVR head): no training happens here;
 2. registers the real pairs of ``../shared/data`` when that folder is present (3DMatch with the indoor model,
    KITTI with the outdoor one) and generated pairs from *shifted* domains the models were not trained on
    (``indoor-noisy``: 3x depth noise and 5 % outliers; ``outdoor-lidar32``: a 32-ring LiDAR), each without and
@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data" / "pairs"
 # models of one domain (tested on the same pairs), real datasets of that domain, a shifted synthetic domain
 GROUPS = [(["pointdsc-indoor", "dhvr-indoor"], ["3dmatch_redkitchen"], "indoor-noisy"),
-          (["pointdsc-outdoor-aux", "dgr-outdoor"], ["kitti_seq00"], "outdoor-lidar32")]
+          (["pointdsc-outdoor-aux", "dgr-outdoor", "dhvr-outdoor"], ["kitti_seq00"], "outdoor-lidar32")]
 
 
 def _pairs(real: list[str], shifted: str, n_shifted: int, use_real: bool) -> list:

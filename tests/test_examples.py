@@ -210,3 +210,5 @@ def test_demo_quick_registers_with_the_shipped_model(load, capsys, tmp_path):
         assert "dhvr-indoor+tta" in out
     if "dgr-outdoor" in available():  # the DGR head on the outdoor encoder
         assert "dgr-outdoor+tta" in out
+    if "dhvr-outdoor" in available():  # and the DHVR head
+        assert "dhvr-outdoor+tta" in out

@@ -233,7 +233,7 @@ def test_the_indoor_model_ships():
 
 
 def test_shipped_models_are_methods():
-    assert {"pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dhvr-indoor",
+    assert {"pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dhvr-indoor", "dhvr-outdoor",
             "trained"} <= set(available_methods())
 
 

@@ -280,7 +280,7 @@ def _pretrained_builder(model_name: str) -> _Builder:
 # The shipped models (pcr_tta.pretrained); registered by name so that they are listed even where weights are
 # missing, in which case building them says so.
 for _name in ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dhvr-indoor", "dgr-outdoor",
-              "dgr-outdoor-aux"):
+              "dgr-outdoor-aux", "dhvr-outdoor"):
     register_method(_name)(_pretrained_builder(_name))
 
 

@@ -89,7 +89,8 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
             ``"dhvr-indoor"``: ``pointdsc-indoor``'s encoder with a trained DHVR Hough-voting head, TTA on;
             ``"dgr-outdoor"``: ``pointdsc-outdoor-aux``'s encoder with a trained DGR inlier network, TTA on, and
             upstream's GlobalRegistration and ICP refinements after weighted Procrustes; ``"dgr-outdoor-aux"``:
-            ``dgr-outdoor`` after joint and meta-auxiliary training, FCGF's descriptor loss kept, same refinements).
+            ``dgr-outdoor`` after joint and meta-auxiliary training, FCGF's descriptor loss kept, same refinements);
+            ``"dhvr-outdoor"``: ``pointdsc-outdoor-aux``'s encoder with a trained DHVR head, TTA on).
         device: where the wrapper lives.
         directory: read the files from here instead of the package (for exported, not yet shipped models).
         **overrides: test-time settings to change on the returned wrapper: :class:`~pcr_tta.InnerLoopConfig`
