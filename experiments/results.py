@@ -139,6 +139,9 @@ DGR_OUTDOOR = "dgr-outdoor"
 #: dgr-outdoor after joint and meta-auxiliary training with FCGF's descriptor loss kept (recipe ``dgr-outdoor-aux``):
 #: the paper's full method on DGR. Its conditions re-test dgr-outdoor's pairs.
 DGR_OUTDOOR_AUX = "dgr-outdoor-aux"
+#: The DHVR head trained on pointdsc-outdoor-aux's encoder (recipe ``dhvr-outdoor``, shipped 2026-12-24): TTA on,
+#: its conditions re-test the auxiliary-trained outdoor model's pairs.
+DHVR_OUTDOOR = "dhvr-outdoor"
 _CLASSICAL = ("fpfh-ransac", "fgr")
 #: Where experiments/train_seeds.py exports the retrained stages (not committed: rerun it to make them).
 SEED_WEIGHTS = "runs/seeds/weights"
@@ -284,6 +287,17 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               "outliers", DGR_OUTDOOR_AUX, "outdoor-varied", "outdoor", ("plain", "tta"),
               knobs={"outlier_ratio": 0.25}, versus="outdoor-aux-outliers",
               question="`outdoor-aux-outliers`'s pairs with the meta-trained DGR model."),
+    Condition("dhvr-outdoor", "In-domain, outdoor, second backbone: a DHVR head on the outdoor encoder", DHVR_OUTDOOR,
+              "outdoor-varied", "outdoor", ("plain", "tta"), versus="outdoor-aux",
+              question="`outdoor`'s pairs with the shipped outdoor DHVR model (pointdsc-outdoor-aux's FCGF and "
+                       "auxiliary heads, a trained Hough-voting refiner, max_bins=4096 chosen on the validation "
+                       "split): DHVR against PointDSC pair by pair, and TTA on a backbone whose correspondence task "
+                       "carries no gradient."),
+    Condition("dhvr-outdoor-to-indoor", "Cross-domain, second backbone: the outdoor DHVR model on RGB-D rooms "
+              "(scaled x6)", DHVR_OUTDOOR, "indoor-varied", "indoor", ("plain", "tta"), scale=6.0,
+              versus="outdoor-aux-to-indoor",
+              question="`outdoor-to-indoor`'s pairs with the outdoor DHVR model: where the outdoor PointDSC and DGR "
+                       "models leave the most room, does DHVR, and does TTA move it?"),
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4).", ablation=True),
@@ -387,6 +401,9 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               question="Reality check."),
     Condition("real-kitti-dgr", "Real scans, third backbone: KITTI (sequence 00), the outdoor DGR model",
               DGR_OUTDOOR, "real:kitti_seq00", "outdoor", ("plain", "tta"), versus="real-kitti-aux",
+              question="Reality check."),
+    Condition("real-kitti-dhvr", "Real scans, second backbone: KITTI (sequence 00), the outdoor DHVR model",
+              DHVR_OUTDOOR, "real:kitti_seq00", "outdoor", ("plain", "tta"), versus="real-kitti-aux",
               question="Reality check."),
 ]}
 
