@@ -298,6 +298,16 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               versus="outdoor-aux-to-indoor",
               question="`outdoor-to-indoor`'s pairs with the outdoor DHVR model: where the outdoor PointDSC and DGR "
                        "models leave the most room, does DHVR, and does TTA move it?"),
+    Condition("dhvr-outdoor-range", "Sensor shift, second backbone outdoors: a 15 m range limit", DHVR_OUTDOOR,
+              "outdoor-varied", "outdoor", ("plain", "tta"), knobs={"max_range": 15.0}, versus="outdoor-aux-range",
+              question="`outdoor-aux-range`'s pairs with the outdoor DHVR model (the severity was chosen on "
+                       "validation pairs for the PointDSC and DGR models, not for this one)."),
+    Condition("dhvr-outdoor-outliers", "Sensor shift, second backbone outdoors: 25 % outliers", DHVR_OUTDOOR,
+              "outdoor-varied", "outdoor", ("plain", "tta"), knobs={"outlier_ratio": 0.25},
+              versus="outdoor-aux-outliers",
+              question="`outdoor-aux-outliers`' pairs with the outdoor DHVR model: Hough voting over triplets that "
+                       "pass rigidity checks is built to tolerate outliers (severity chosen on validation pairs for "
+                       "the PointDSC and DGR models, not for this one)."),
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4).", ablation=True),
