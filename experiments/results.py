@@ -308,6 +308,16 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               question="`outdoor-aux-outliers`' pairs with the outdoor DHVR model: Hough voting over triplets that "
                        "pass rigidity checks is built to tolerate outliers (severity chosen on validation pairs for "
                        "the PointDSC and DGR models, not for this one)."),
+    Condition("dhvr-outdoor-range12", "Sensor shift, second backbone outdoors: a 12 m range limit", DHVR_OUTDOOR,
+              "outdoor-varied", "outdoor", ("plain", "tta"), knobs={"max_range": 12.0},
+              question="The 15 m limit leaves DHVR little room, so a harder one, chosen on validation pairs for this "
+                       "model (`experiments/shift_severity.py dhvr-outdoor max_range=12 max_range=10 max_range=8`: "
+                       "19, 14 and 17 of 30; the mildest of the three that leaves room)."),
+    Condition("dhvr-outdoor-outliers60", "Sensor shift, second backbone outdoors: 60 % outliers", DHVR_OUTDOOR,
+              "outdoor-varied", "outdoor", ("plain", "tta"), knobs={"outlier_ratio": 0.6},
+              question="25 % outliers leave DHVR no room, so a harder shift, chosen on validation pairs for this "
+                       "model (`experiments/shift_severity.py dhvr-outdoor outlier_ratio=0.4 outlier_ratio=0.5 "
+                       "outlier_ratio=0.6`: 29, 28 and 15 of 30)."),
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4).", ablation=True),
