@@ -318,6 +318,19 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               question="25 % outliers leave DHVR no room, so a harder shift, chosen on validation pairs for this "
                        "model (`experiments/shift_severity.py dhvr-outdoor outlier_ratio=0.4 outlier_ratio=0.5 "
                        "outlier_ratio=0.6`: 29, 28 and 15 of 30)."),
+    Condition("dhvr-outdoor-range12-confirm", "Confirmation, second backbone outdoors: a 12 m range limit on fresh "
+              "pairs", DHVR_OUTDOOR, "outdoor-varied", "outdoor", ("plain", "tta"), knobs={"max_range": 12.0},
+              seed=CONFIRM_SEED,
+              question="`dhvr-outdoor-range12` gave TTA +1.0 points [+0.0, +2.3] (3 pairs gained, 0 lost), the "
+                       "closest of 28 conditions to an effect, which the best of 28 can reach by chance. Tested here "
+                       "on 600 pairs of another seed, decided before the run: TTA counts as helping under this shift "
+                       "only if its paired interval against plain excludes 0 here too."),
+    Condition("dhvr-outdoor-outliers60-confirm", "Confirmation, second backbone outdoors: 60 % outliers on fresh "
+              "pairs", DHVR_OUTDOOR, "outdoor-varied", "outdoor", ("plain", "tta"), knobs={"outlier_ratio": 0.6},
+              seed=CONFIRM_SEED,
+              question="`dhvr-outdoor-outliers60` gave TTA the largest difference of 28 conditions, +2.0 points "
+                       "[-1.7, +5.7] (19 gained, 13 lost). Tested here on 600 pairs of another seed, with the same "
+                       "rule as `dhvr-outdoor-range12-confirm`."),
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4).", ablation=True),
