@@ -244,7 +244,12 @@ def match_features(
             top2 = torch.cat(d2)  # (N, 2)
             keep = top2[corr[:, 0], 0] < ratio * top2[corr[:, 0], 1]
             corr, dist = corr[keep], dist[keep]
+    return _keep_best(corr, dist, max_correspondences)
+
+
+def _keep_best(corr: Tensor, dist: Tensor, max_correspondences: int | None) -> Tensor:
+    """At most ``max_correspondences`` rows of ``corr`` ``(K, 2)``, smallest feature distance ``dist`` ``(K,)``
+    first; all of them, in their order, when there are no more than that (or no cap)."""
     if max_correspondences is not None and corr.shape[0] > max_correspondences:
-        order = dist.argsort()[:max_correspondences]
-        corr = corr[order]
+        corr = corr[dist.argsort()[:max_correspondences]]
     return corr

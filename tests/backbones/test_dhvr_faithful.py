@@ -147,6 +147,23 @@ def test_pipeline_with_the_sparse_refiner_returns_the_peak_bin_centre():
     assert model.refiner.conv1.kernel.grad is not None
 
 
+def test_concatenated_matches_cap_each_direction_like_two_one_way_matches():
+    """With a cap, each direction keeps its ``max_correspondences`` best (smallest feature distance) matches, as two
+    one-way ``match_features`` calls would; the one-pass search must give exactly those rows."""
+    from pcr_tta.matching import match_features
+
+    g = torch.Generator().manual_seed(6)
+    f_src = torch.nn.functional.normalize(torch.randn(300, 16, generator=g), dim=1)
+    f_tgt = torch.nn.functional.normalize(torch.randn(280, 16, generator=g), dim=1)
+    model = DHVRModel(CoordEncoder(), tiny_refiner(), config=DHVRConfig(concatenate_matches=True))
+    model.max_correspondences = 40
+    corr = model.match(f_src, f_tgt)
+    ref = torch.cat([match_features(f_src, f_tgt, mode="nn", max_correspondences=40),
+                     match_features(f_tgt, f_src, mode="nn", max_correspondences=40).flip(1)])
+    assert corr.shape == (80, 2) and torch.equal(corr, ref)
+    assert model.match(torch.zeros(0, 16), f_tgt).shape == (0, 2)
+
+
 def test_concatenated_matches_keep_mutual_pairs_twice_like_dhvr():
     g = torch.Generator().manual_seed(5)
     f_src, f_tgt = torch.randn(30, 8, generator=g), torch.randn(20, 8, generator=g)

@@ -43,7 +43,7 @@ from torch import Tensor, nn
 
 from .._checks import check_shape, check_transform, check_voxel_range
 from ..geometry import InsufficientPointsError, apply_transform, axis_angle_to_matrix, make_transform, weighted_procrustes
-from ..matching import match_features
+from ..matching import bidirectional_nearest_neighbors, _keep_best
 from ..types import RegistrationResult
 from ._common import VoxelEncoderModel
 from .dgr import _context_norm, knn_graph
@@ -602,9 +602,16 @@ class DHVRModel(VoxelEncoderModel):
         ``config.concatenate_matches`` DHVR's concatenation ``[src -> tgt ; tgt -> src]`` (``K = N + M``)."""
         if not self.config.concatenate_matches:
             return super().match(src_feats, tgt_feats)
+        check_shape(src_feats, ["N", "C"], "src_feats")
+        check_shape(tgt_feats, ["M", src_feats.shape[1]], "tgt_feats")
+        if src_feats.shape[0] == 0 or tgt_feats.shape[0] == 0:
+            return torch.zeros(0, 2, dtype=torch.long, device=src_feats.device)
+        s2t, d_s2t, t2s, d_t2s = bidirectional_nearest_neighbors(src_feats, tgt_feats)  # both ways, one pass
+        src_idx = torch.arange(src_feats.shape[0], device=src_feats.device)
+        tgt_idx = torch.arange(tgt_feats.shape[0], device=tgt_feats.device)
         cap = self.max_correspondences
-        forward = match_features(src_feats, tgt_feats, mode="nn", max_correspondences=cap)
-        backward = match_features(tgt_feats, src_feats, mode="nn", max_correspondences=cap).flip(1)
+        forward = _keep_best(torch.stack([src_idx, s2t], 1), d_s2t, cap)
+        backward = _keep_best(torch.stack([t2s, tgt_idx], 1), d_t2s, cap)
         return torch.cat([forward, backward])
 
     def hough(
