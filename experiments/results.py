@@ -77,7 +77,8 @@ class Condition:
     sees them (cross-domain conditions); ``thresholds`` is the test domain's recall preset. Methods: ``plain``,
     ``tta``, ``tta[key=value,...]`` (test-time settings of :func:`pcr_tta.pretrained`, e.g. ``steps=10``; ``adapt=GROUP``;
     ``tasks=a+b``: only these auxiliary tasks, see :func:`keep_tasks`; ``lambda=uniform``: fixed equal task weights),
-    ``plain[norm=frozen]``, and the classical ``fpfh-ransac`` / ``fgr`` (run on the unscaled clouds with the test
+    ``plain[norm=frozen]``, ``random`` (a control: TTA's update with its direction randomised, see
+    :func:`randomised_update`), and the classical ``fpfh-ransac`` / ``fgr`` (run on the unscaled clouds with the test
     domain's preset).
     """
 
@@ -331,6 +332,22 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               question="`dhvr-outdoor-outliers60` gave TTA the largest difference of 28 conditions, +2.0 points "
                        "[-1.7, +5.7] (19 gained, 13 lost). Tested here on 600 pairs of another seed, with the same "
                        "rule as `dhvr-outdoor-range12-confirm`."),
+    Condition("dhvr-outdoor-outliers60-control", "Control, second backbone outdoors: TTA against a random update "
+              "of the same size, 60 % outliers", DHVR_OUTDOOR, "outdoor-varied", "outdoor", ("plain", "tta", "random"),
+              knobs={"outlier_ratio": 0.6}, ablation=True,
+              question="Under 60 % outliers TTA moved many pairs both ways and netted nothing on fresh pairs (19 / 13 "
+                       "on `dhvr-outdoor-outliers60`'s pairs, 29 / 34 on 600 fresh ones). Is that adaptation, or "
+                       "does any change of the encoder's weights re-roll DHVR's vote near its edge? `random` takes "
+                       "TTA's own update for the pair and replaces each tensor's direction by a random one of the "
+                       "same norm. The pairs are `dhvr-outdoor-outliers60`'s (so plain and TTA must reproduce its "
+                       "records). Reading decided before the run: TTA's update carries signal beyond its size only if "
+                       "its paired interval against `random` lies above 0; `random` moving about as many pairs as "
+                       "TTA (gained + lost within a factor of 1.5) and netting about 0 supports the re-roll reading."),
+    Condition("dhvr-outdoor-outliers60-control-fresh", "Control on fresh pairs, second backbone outdoors: TTA against "
+              "a random update of the same size, 60 % outliers", DHVR_OUTDOOR, "outdoor-varied", "outdoor",
+              ("plain", "tta", "random"), knobs={"outlier_ratio": 0.6}, ablation=True, seed=CONFIRM_SEED,
+              question="`dhvr-outdoor-outliers60-control` on the first 300 pairs of the confirmation seed (those of "
+                       "`dhvr-outdoor-outliers60-confirm`), with the same reading."),
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4).", ablation=True),
@@ -516,17 +533,34 @@ def keep_tasks(wrapper, names: list[str]) -> None:
     wrapper.balancer = LossBalancer(list(wrapper.aux_tasks), {n: lam.get(n, 1.0) for n in wrapper.aux_tasks})
 
 
+def randomised_update(live: dict[str, torch.Tensor], adapted: dict[str, torch.Tensor],
+                      generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """``live + r`` per tensor, where ``r`` is Gaussian noise rescaled to the norm of that tensor's update
+    ``adapted - live``: an update of TTA's size, per tensor, in a random direction (the ``random`` control).
+
+    A tensor TTA did not move stays as it is. Fresh tensors; ``live`` and ``adapted`` are read, not modified.
+    """
+    out = {}
+    for name, phi in adapted.items():
+        theta = live[name].detach()
+        size = (phi - theta).norm()
+        noise = torch.randn(theta.shape, generator=generator, dtype=theta.dtype, device=theta.device)
+        scale = size / noise.norm() if float(size) > 0 and float(noise.norm()) > 0 else torch.zeros(())
+        out[name] = theta + noise * scale
+    return out
+
+
 def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], RegistrationResult]:
     """A callable ``pair (no ground truth) -> result`` whose transform is in the pair's own units."""
     kind, options = parse_method(spec)
     if kind in _CLASSICAL:
         return build_method(kind, preset=condition.thresholds, seed=0, **options)
-    if kind not in ("plain", "tta"):
+    if kind not in ("plain", "tta", "random"):
         raise SystemExit(f"unknown method {spec!r} in condition {condition.name!r}")
     options = dict(options)
     adapt, tasks, lam = options.pop("adapt", None), options.pop("tasks", None), options.pop("lambda", None)
     wrapper = pretrained(condition.model, directory=condition.directory, **options)
-    if kind == "tta" and wrapper.config.steps == 0:
+    if kind in ("tta", "random") and wrapper.config.steps == 0:
         raise SystemExit(f"{spec!r}: {condition.model} has TTA off")
     if tasks is not None:
         keep_tasks(wrapper, tasks.split("+"))
@@ -543,7 +577,10 @@ def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], Regis
 
     def run(pair: RegistrationPair) -> RegistrationResult:
         p = _scaled(pair, scale) if scale != 1.0 else pair
-        result = wrapper(p) if kind == "tta" else wrapper.register(p)
+        if kind == "random":
+            result = _random_control(wrapper, p)
+        else:
+            result = wrapper(p) if kind == "tta" else wrapper.register(p)
         if scale != 1.0:
             T = result.transform.clone()
             T[:3, 3] /= scale
@@ -552,6 +589,25 @@ def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], Regis
 
     run.wrapper = wrapper  # type: ignore[attr-defined]
     return run
+
+
+def _random_control(wrapper, pair: RegistrationPair) -> RegistrationResult:
+    """Adapt as TTA does, then register with :func:`randomised_update` of that adaptation instead. The noise is
+    seeded by the pair's name, so a resumed run draws what a fresh one would. Where TTA's guard would veto the
+    adaptation before registering (non-finite or diverging loss) the plain result is returned, as TTA does."""
+    import zlib
+
+    adaptation = wrapper.adapt(pair)
+    diag = adaptation.diagnostics
+    if wrapper._pre_registration_veto(diag) is not None:
+        diag.accepted = False
+        result = wrapper.register(pair)
+    else:
+        g = torch.Generator().manual_seed(zlib.crc32(str(pair.meta.get("name", "")).encode()))
+        params = randomised_update(dict(wrapper.named_parameters()), adaptation.params, g)
+        result = wrapper.register(pair, params=params)
+    result.extras["tta"] = diag
+    return result
 
 
 # ------------------------------------------------------------------------------------------------ running
@@ -1191,6 +1247,22 @@ def _versus_line(cond: Condition, recs: dict[str, list[dict]], all_recs: dict[st
             f"{100 * d['diff']:+.1f} {_interval(d['diff_ci'])} (paired), {d['wins']} gained / {d['losses']} lost.")
 
 
+def _control_line(recs: dict[str, list[dict]]) -> str:
+    """For a condition with the ``random`` control: TTA against it (paired), and how many pairs each moves."""
+    if not all(m in recs for m in ("plain", "tta", "random")):
+        return ""
+    n = min(len(recs[m]) for m in ("plain", "tta", "random"))
+    plain, tta, rnd = ([r["success"] for r in recs[m][:n]] for m in ("plain", "tta", "random"))
+    d = _summary(recs["tta"][:n], recs["random"][:n])
+    moved = {m: {i for i in range(n) if v[i] != plain[i]} for m, v in (("tta", tta), ("random", rnd))}
+    both = moved["tta"] & moved["random"]
+    return (f"TTA against `random` on the same {n} pairs: {100 * d['diff']:+.1f} {_interval(d['diff_ci'])} "
+            f"(paired; {_reading(d)}), {d['wins']} pairs TTA registers and `random` does not, {d['losses']} the other "
+            f"way. Pairs whose outcome differs from plain: TTA {len(moved['tta'])}, `random` {len(moved['random'])}, "
+            f"both {len(both)} (of these, the same outcome under both: "
+            f"{sum(tta[i] == rnd[i] for i in both)}).")
+
+
 def _condition_section(name: str, cond: Condition, state: dict, methods: list[str], summ: dict[str, dict],
                        recs: dict[str, list[dict]], versus: str = "") -> list[str]:
     """One condition's section: its command, per-method table, per-pair table (real) or curves (synthetic)."""
@@ -1215,7 +1287,7 @@ def _condition_section(name: str, cond: Condition, state: dict, methods: list[st
             if "diff" in s else ("—", "—")
         sec.append(f"| {m} | {s['pairs']} | {_pct(s['rr'])} | [{_pct(s['ci'][0])}, {_pct(s['ci'][1])}] | "
                    f"{diff[0]} | {diff[1]} | {s['re']:.2f} | {100 * s['te']:.1f} | {s['seconds']:.2f} | "
-                   f"{s['fallback'] if m.startswith('tta') else '—'} | {s['errors']} |")
+                   f"{s['fallback'] if m.startswith(('tta', 'random')) else '—'} | {s['errors']} |")
     solvers = {m: Counter(r["solver"] for r in recs[m] if r.get("solver")) for m in methods}
     if any(solvers.values()):
         sec += ["", "Solver per pair (the model's `extras['solver']`): " + "; ".join(
@@ -1326,7 +1398,7 @@ def render() -> str:
         head.append(f"| [{name}](#{name}) | {cond.model} | {p['pairs']} | {_pct(p['rr'])} [{_pct(p['ci'][0])}, "
                     f"{_pct(p['ci'][1])}] | {tta_rr} | {tta_diff} | {_reading(t) if t else 'TTA off'} | "
                     f"{_pct(r['rr']) if r else '—'} | {p['seconds']:.2f} / {tta_s} |")
-        versus = _versus_line(cond, recs, all_recs)
+        versus = " ".join(filter(None, [_versus_line(cond, recs, all_recs), _control_line(recs)]))
         sections += _condition_section(name, cond, state, methods, summ, recs, versus)
     short = [f"{n} ({all_summ[n][CONDITIONS[n].methods[0]]['pairs']})" for n in all_summ
              if not CONDITIONS[n].real and all_summ[n][CONDITIONS[n].methods[0]]["pairs"] < 300]

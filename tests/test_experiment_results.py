@@ -66,7 +66,7 @@ def test_every_condition_is_well_formed(results):
             assert o.model != c.model, name
         for spec in c.methods:
             kind, options = results.parse_method(spec)
-            assert kind in ("plain", "tta", "fpfh-ransac", "fgr"), spec
+            assert kind in ("plain", "tta", "random", "fpfh-ransac", "fgr"), spec
 
 
 def test_parse_method(results):
@@ -441,3 +441,57 @@ def test_seed_zero_trained_again_is_compared_with_the_shipped_weights_and_the_pa
             "joint stage): its meta export equals the shipped `dgr-outdoor-aux` in 188 of 188 tensors, bit for bit, so "
             "that run is the shipped one.") in text
     assert "| 0 | joint | 2 |" in text and "| 0 (shipped) | primary | 2 |" in text  # the joint row is not shipped
+
+
+def test_randomised_update_keeps_each_tensors_update_size_and_draws_a_new_direction(results):
+    g = torch.Generator().manual_seed(0)
+    live = {"a": torch.randn(4, 5, generator=g), "b": torch.randn(3, generator=g), "c": torch.randn(2, generator=g)}
+    adapted = {"a": live["a"] + 0.01 * torch.randn(4, 5, generator=g), "b": live["b"] + 0.5, "c": live["c"].clone()}
+    before = {k: v.clone() for k, v in {**live, **{f"x{k}": v for k, v in adapted.items()}}.items()}
+    out = results.randomised_update(live, adapted, torch.Generator().manual_seed(1))
+    again = results.randomised_update(live, adapted, torch.Generator().manual_seed(1))
+    other = results.randomised_update(live, adapted, torch.Generator().manual_seed(2))
+    for k in ("a", "b"):
+        step, rnd = adapted[k] - live[k], out[k] - live[k]
+        assert float(rnd.norm()) == pytest.approx(float(step.norm()), rel=1e-5)
+        assert float(torch.nn.functional.cosine_similarity(rnd.flatten(), step.flatten(), dim=0)) < 0.9
+        assert torch.equal(out[k], again[k]) and not torch.equal(out[k], other[k])
+        assert out[k].data_ptr() not in (live[k].data_ptr(), adapted[k].data_ptr())
+    assert torch.equal(out["c"], live["c"])  # not moved by TTA, not moved here
+    for k, v in {**live, **{f"x{k}": v for k, v in adapted.items()}}.items():
+        assert torch.equal(v, before[k])
+
+
+def test_random_control_adapts_then_registers_with_a_random_update_and_the_page_compares_it_with_tta(
+        results, monkeypatch):
+    from pcr_tta.data.synthetic import valid_pairs
+
+    cond = _tiny(results, methods=("plain", "tta", "random"))
+    run = results.build(cond, "random")
+    pair = valid_pairs("object", 1, seed=0)[0][0].without_ground_truth()
+    wrapper = run.wrapper
+    seen = {}
+    register = wrapper.register
+
+    def spy(p, target=None, params=None):
+        seen["params"] = params
+        return register(p, target, params)
+
+    monkeypatch.setattr(wrapper, "register", spy)
+    result = run(pair)
+    adapted = wrapper.adapt(pair).params
+    live = dict(wrapper.named_parameters())
+    assert seen["params"] is not None and set(seen["params"]) == set(adapted)
+    # Exactly randomised_update of TTA's own adaptation, with noise seeded by the pair's name.
+    import zlib
+
+    g = torch.Generator().manual_seed(zlib.crc32(pair.meta["name"].encode()))
+    expected = results.randomised_update(live, adapted, g)
+    assert all(torch.equal(seen["params"][n], expected[n]) for n in expected)
+    assert any(not torch.equal(seen["params"][n], adapted[n]) for n in expected)
+    assert result.extras["tta"].accepted and torch.isfinite(result.transform).all()
+
+    monkeypatch.setitem(results.CONDITIONS, "tiny", cond)
+    results.run_condition(cond, 2, progress=False)
+    page = results.render()
+    assert "TTA against `random` on the same 2 pairs:" in page and "| random | 2 |" in page
