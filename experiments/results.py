@@ -77,7 +77,8 @@ class Condition:
     sees them (cross-domain conditions); ``thresholds`` is the test domain's recall preset. Methods: ``plain``,
     ``tta``, ``tta[key=value,...]`` (test-time settings of :func:`pcr_tta.pretrained`, e.g. ``steps=10``; ``adapt=GROUP``;
     ``tasks=a+b``: only these auxiliary tasks, see :func:`keep_tasks`; ``lambda=uniform``: fixed equal task weights),
-    ``plain[norm=frozen]``, ``random`` (a control: TTA's update with its direction randomised, see
+    ``plain[norm=frozen]``, ``plain[threads=2]`` (the same model with another torch thread count: only the floats'
+    rounding changes), ``random`` (a control: TTA's update with its direction randomised, see
     :func:`randomised_update`), and the classical ``fpfh-ransac`` / ``fgr`` (run on the unscaled clouds with the test
     domain's preset).
     """
@@ -348,6 +349,21 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               ("plain", "tta", "random"), knobs={"outlier_ratio": 0.6}, ablation=True, seed=CONFIRM_SEED,
               question="`dhvr-outdoor-outliers60-control` on the first 300 pairs of the confirmation seed (those of "
                        "`dhvr-outdoor-outliers60-confirm`), with the same reading."),
+    Condition("dhvr-outdoor-outliers60-threads", "Control, second backbone outdoors: plain inference on two torch "
+              "threads against one, 60 % outliers", DHVR_OUTDOOR, "outdoor-varied", "outdoor",
+              ("plain", "plain[threads=2]"), knobs={"outlier_ratio": 0.6}, ablation=True,
+              question="TTA's update is tiny: about 2e-6 of the adapted parameters' norm (measured on 4 of these "
+                       "pairs), a few float32 rounding steps per weight. The smallest perturbation there is: the same "
+                       "weights, with torch's reductions split over two threads instead of one, which changes only "
+                       "the rounding (encoder features differ by about 3e-7). On `dhvr-outdoor-outliers60`'s pairs. Reading decided "
+                       "before the run: if rounding alone moves about as many pairs as TTA (gained + lost within a "
+                       "factor of 1.5 of its 32), TTA's churn here is numerical sensitivity of the vote, not "
+                       "adaptation."),
+    Condition("dhvr-outdoor-outliers60-threads-fresh", "Control on fresh pairs, second backbone outdoors: plain "
+              "inference on two torch threads against one, 60 % outliers", DHVR_OUTDOOR, "outdoor-varied", "outdoor",
+              ("plain", "plain[threads=2]"), knobs={"outlier_ratio": 0.6}, ablation=True, seed=CONFIRM_SEED,
+              question="`dhvr-outdoor-outliers60-threads` on the first 300 pairs of the confirmation seed, with the "
+                       "same reading against TTA's churn on those pairs in `dhvr-outdoor-outliers60-control-fresh`."),
     Condition("indoor-steps", "Ablation, indoor: adaptation steps and step size", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta[steps=1]", "tta", "tta[steps=10]", "tta[lr=2.5e-4]", "tta[optimizer=adam,lr=1e-4]"),
               question="Steps (0, 1, 5, 10) and α (2.5e-5, 2.5e-4; Adam 1e-4).", ablation=True),
@@ -559,6 +575,9 @@ def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], Regis
         raise SystemExit(f"unknown method {spec!r} in condition {condition.name!r}")
     options = dict(options)
     adapt, tasks, lam = options.pop("adapt", None), options.pop("tasks", None), options.pop("lambda", None)
+    threads = options.pop("threads", None)
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise SystemExit(f"{spec!r}: threads must be a positive integer")
     wrapper = pretrained(condition.model, directory=condition.directory, **options)
     if kind in ("tta", "random") and wrapper.config.steps == 0:
         raise SystemExit(f"{spec!r}: {condition.model} has TTA off")
@@ -577,10 +596,16 @@ def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], Regis
 
     def run(pair: RegistrationPair) -> RegistrationResult:
         p = _scaled(pair, scale) if scale != 1.0 else pair
-        if kind == "random":
-            result = _random_control(wrapper, p)
-        else:
-            result = wrapper(p) if kind == "tta" else wrapper.register(p)
+        before = torch.get_num_threads()
+        if threads is not None:  # only the floats' summation order changes (torch's reductions split by thread)
+            torch.set_num_threads(threads)
+        try:
+            if kind == "random":
+                result = _random_control(wrapper, p)
+            else:
+                result = wrapper(p) if kind == "tta" else wrapper.register(p)
+        finally:
+            torch.set_num_threads(before)
         if scale != 1.0:
             T = result.transform.clone()
             T[:3, 3] /= scale

@@ -495,3 +495,18 @@ def test_random_control_adapts_then_registers_with_a_random_update_and_the_page_
     results.run_condition(cond, 2, progress=False)
     page = results.render()
     assert "TTA against `random` on the same 2 pairs:" in page and "| random | 2 |" in page
+
+
+def test_threads_option_runs_the_model_on_that_many_threads_and_restores_the_count(results, monkeypatch):
+    from pcr_tta.data.synthetic import valid_pairs
+
+    run = results.build(_tiny(results), "plain[threads=2]")
+    seen = []
+    register = run.wrapper.register
+    monkeypatch.setattr(run.wrapper, "register", lambda p: seen.append(torch.get_num_threads()) or register(p))
+    before = torch.get_num_threads()
+    run(valid_pairs("object", 1, seed=0)[0][0].without_ground_truth())
+    assert seen == [2] and torch.get_num_threads() == before
+    for bad in ("0", "1.5", "true"):
+        with pytest.raises(SystemExit, match="threads"):
+            results.build(_tiny(results), f"plain[threads={bad}]")
