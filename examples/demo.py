@@ -25,6 +25,7 @@ from pathlib import Path
 
 import torch
 
+import pcr_tta
 from pcr_tta import pretrained
 from pcr_tta.zoo import available
 from pcr_tta.data.folder import FolderPairs
@@ -82,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=str(ROOT / "outputs"), help="folder for the before/after picture")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    pcr_tta.tune_malloc()  # faster CPU inference, same results (pcr_tta.runtime)
     t0 = time.perf_counter()
     use_real = not args.quick and SHARED.is_dir()
     if not args.quick and not use_real:

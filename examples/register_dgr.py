@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import pcr_tta
 from pcr_tta.backbones.dgr import DGRConfig, DGRInlierNet, DGRModel, FPFHEncoder
 from pcr_tta.data.folder import FolderPairs
 from pcr_tta.geometry import apply_transform, random_transform
@@ -197,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="torch CPU threads (default 1: busy machines oversubscribe)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    pcr_tta.tune_malloc()  # faster CPU inference, same results (pcr_tta.runtime)
 
     g = torch.Generator().manual_seed(0)
     try:

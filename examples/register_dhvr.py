@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+import pcr_tta
 from pcr_tta.backbones.dgr import FPFHEncoder
 from pcr_tta.backbones.dhvr import DHVRConfig, DHVRModel, HoughRefiner
 
@@ -38,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="torch CPU threads (default 1: busy machines oversubscribe)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    pcr_tta.tune_malloc()  # faster CPU inference, same results (pcr_tta.runtime)
 
     g = torch.Generator().manual_seed(0)
     try:

@@ -36,6 +36,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+import pcr_tta
 from pcr_tta.backbones.pointdsc import PointDSC, PointDSCModel
 from pcr_tta.data.preprocessing import voxel_downsample
 from pcr_tta.geometry import apply_transform, random_transform
@@ -261,6 +262,7 @@ def load_input(args: argparse.Namespace, g: torch.Generator) -> tuple[torch.Tens
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
+    pcr_tta.tune_malloc()  # faster CPU inference, same results (pcr_tta.runtime)
     g = torch.Generator().manual_seed(args.seed)
     try:
         src, tgt, T_gt, name = load_input(args, g)

@@ -35,6 +35,7 @@ from tqdm.auto import tqdm
 
 from _provenance import commit
 
+import pcr_tta
 from pcr_tta._atomic import atomic_write
 from pcr_tta.data.folder import FolderPairs
 from pcr_tta.data.synthetic import valid_pairs
@@ -236,6 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--render", action="store_true", help="only rewrite the page from the stored per-model results")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    pcr_tta.tune_malloc()  # faster CPU inference, same results (pcr_tta.runtime)
     names = args.models or available(args.directory)
     if not names:
         raise SystemExit(f"no pretrained models in {args.directory or weights_dir()}")

@@ -26,6 +26,7 @@ MODULES = [
     "pcr_tta.multiway",
     "pcr_tta.protocol",
     "pcr_tta.recipes",
+    "pcr_tta.runtime",
     "pcr_tta.trainer",
     "pcr_tta.training",
     "pcr_tta.types",

@@ -52,6 +52,13 @@ class TestEval:
             cli.main(["eval", "--method", "magic", "--data", "object", "--out", str(tmp_path)])
         assert "unknown method 'magic'" in capsys.readouterr().err
 
+    def test_every_command_tunes_the_allocator_first(self, tmp_path, monkeypatch):
+        calls = []
+        monkeypatch.setattr(cli, "tune_malloc", lambda: calls.append(1) or True)
+        with pytest.raises(SystemExit):
+            cli.main(["eval", "--method", "magic", "--data", "object", "--out", str(tmp_path)])
+        assert calls == [1]
+
     def test_unknown_domain_or_path(self, tmp_path, capsys):
         with pytest.raises(SystemExit):
             cli.main(["eval", "--method", "fgr", "--data", "no-such-domain", "--out", str(tmp_path)])

@@ -32,6 +32,7 @@ SECTIONS = [
     ("Multiway registration", "pcr_tta.multiway", ["synthetic_trajectory", "Trajectory", "multiway_register",
                                                    "MultiwayResult", "MultiwayEdge", "absolute_trajectory_error",
                                                    "TrajectoryError"]),
+    ("Runtime (process-wide, opt-in)", "pcr_tta.runtime", ["tune_malloc"]),
 ]
 
 

@@ -34,6 +34,7 @@ from .models.reference import ReferenceConfig, ReferenceModel
 from .multiway import (MultiwayEdge, MultiwayResult, Trajectory, TrajectoryError, absolute_trajectory_error,
                        multiway_register, synthetic_trajectory)
 from .protocol import RegistrationModel, inlier_labels
+from .runtime import tune_malloc
 from .trainer import MetaAuxTrainer, TrainerConfig
 from .types import GroundTruthAccessError, RegistrationPair, RegistrationResult
 from .wrapper import DEFAULT_AUX_TASKS, Adaptation, TTADiagnostics, TTAWrapper
@@ -94,5 +95,6 @@ __all__ = [
     "rotation_error",
     "synthetic_trajectory",
     "translation_error",
+    "tune_malloc",
     "weighted_procrustes",
 ]

@@ -29,6 +29,7 @@ from ._atomic import atomic_write
 from .evaluation import PairScore, format_table, score_method, summarize
 from .methods import available_methods, build_method, is_classical
 from .metrics import PRESETS, RecallThresholds
+from .runtime import tune_malloc
 
 __all__ = ["main", "build_parser", "CSV_FIELDS", "read_scores", "recall_curves", "infer_preset"]
 
@@ -452,6 +453,7 @@ def _worker_init(setting: _Setting, dataset: Any, thresholds: dict[str, RecallTh
 
     # Several processes share the cores; intra-op threads would oversubscribe them.
     torch.set_num_threads(1)
+    tune_malloc()  # a spawned worker starts with glibc's defaults
     _WORKER["runner"] = _Runner(setting, dataset, thresholds, preset)
 
 
@@ -1180,6 +1182,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     prog = f"{parser.prog} {args.command}"
+    tune_malloc()  # reuse large freed blocks instead of page-faulting fresh ones (pcr_tta.runtime)
     try:
         if getattr(args, "voxel_size", None) is not None and not (math.isfinite(args.voxel_size)
                                                                   and args.voxel_size > 0):
