@@ -92,7 +92,8 @@ class Condition:
     knobs: dict[str, Any] = field(default_factory=dict)
     scale: float = 1.0
     question: str = ""
-    #: An ablation re-tests pairs of another condition (the first pairs of ``indoor``) with test-time variants;
+    #: An ablation (or a control) re-tests pairs of another condition (``indoor``'s, or ``dhvr-outdoor-outliers60``'s
+    #: for the controls) with test-time variants;
     #: it is left out of the TTA-against-plain counts so no pair counts twice.
     ablation: bool = False
     #: A retrained model (``experiments/train_seeds.py``): its folder of exported weights, relative to the
@@ -942,8 +943,8 @@ def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str,
              "Generated from the records, like every number on this page. The default is `tta` (Point-TTA as "
              "shipped); a condition counts as \"helps\" or \"hurts\" only when the paired 95 % interval of "
              "TTA − plain excludes 0.", ""]
-    lines.append(f"- **TTA against plain**, {len(tta)} synthetic condition(s) (ablations, which re-test `indoor`'s "
-                 "pairs, apart): "
+    lines.append(f"- **TTA against plain**, {len(tta)} synthetic condition(s) (ablations and controls, which "
+                 "re-test other conditions' pairs, apart): "
                  + ", ".join(f"{k} in {len(v)}" + (f" ({', '.join(v)})" if v else "") for k, v in verdict.items())
                  + ".")
     best = max(tta, key=lambda c: tta[c]["diff"])
@@ -982,6 +983,13 @@ def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str,
                          f"{_interval(d['diff_ci'])} | {d['wins']} / {d['losses']} | {d['seconds']:.2f} ({d['seconds_mean']:.2f}) / "
                          f"{summaries[c]['tta']['seconds']:.2f} ({summaries[c]['tta']['seconds_mean']:.2f}) | "
                          f"{d['fallback']} |")
+    controls = [c for c, s in summaries.items() if "random" in s and "tta" in s]
+    if controls:
+        lines += ["", "- **Controls for TTA's churn** (pairs TTA moves both ways where it nets nothing): " + "; ".join(
+            f"[{c}](#{c}): TTA moves {summaries[c]['tta']['wins'] + summaries[c]['tta']['losses']} of "
+            f"{summaries[c]['tta']['pairs']} pairs, a random update of the same size "
+            f"{summaries[c]['random']['wins'] + summaries[c]['random']['losses']}" for c in controls)
+            + "; the rounding controls (`plain[threads=2]`) are in their sections."]
     return lines + [""]
 
 
@@ -1280,12 +1288,39 @@ def _control_line(recs: dict[str, list[dict]]) -> str:
     plain, tta, rnd = ([r["success"] for r in recs[m][:n]] for m in ("plain", "tta", "random"))
     d = _summary(recs["tta"][:n], recs["random"][:n])
     moved = {m: {i for i in range(n) if v[i] != plain[i]} for m, v in (("tta", tta), ("random", rnd))}
-    both = moved["tta"] & moved["random"]
     return (f"TTA against `random` on the same {n} pairs: {100 * d['diff']:+.1f} {_interval(d['diff_ci'])} "
             f"(paired; {_reading(d)}), {d['wins']} pairs TTA registers and `random` does not, {d['losses']} the other "
-            f"way. Pairs whose outcome differs from plain: TTA {len(moved['tta'])}, `random` {len(moved['random'])}, "
-            f"both {len(both)} (of these, the same outcome under both: "
-            f"{sum(tta[i] == rnd[i] for i in both)}).")
+            f"way. " + _moved_sentence("TTA", moved["tta"], "`random`", moved["random"], n))
+
+
+def _moved_sentence(a: str, moved_a: set, b: str, moved_b: set, n: int) -> str:
+    """How many of ``n`` pairs two perturbations each move away from plain's outcome, and how many both move,
+    next to the overlap two independent choices of that many pairs would have on average."""
+    return (f"Pairs whose outcome differs from plain: {a} {len(moved_a)}, {b} {len(moved_b)}, both "
+            f"{len(moved_a & moved_b)} (independent choices would share {len(moved_a) * len(moved_b) / n:.1f} on "
+            f"average).")
+
+
+def _threads_line(cond: Condition, recs: dict[str, list[dict]], all_recs: dict[str, dict[str, list[dict]]]) -> str:
+    """For a ``plain[threads=N]`` condition: the pairs rounding moves against those TTA moves on the same pairs
+    (any other condition of the same model, pairs and seed with ``tta`` records)."""
+    spec = next((m for m in recs if m.startswith("plain[threads=")), None)
+    if spec is None:
+        return ""
+    for other, o in CONDITIONS.items():
+        same = (o.model, o.domain, o.knobs, o.scale, o.seed) == (cond.model, cond.domain, cond.knobs, cond.scale,
+                                                                 cond.seed)
+        if other == cond.name or not same or "tta" not in all_recs.get(other, {}):
+            continue
+        plain = {r["index"]: r["success"] for r in recs["plain"]}
+        rounded = {r["index"]: r["success"] for r in recs[spec]}
+        tta = {r["index"]: r["success"] for r in all_recs[other]["tta"]}
+        idx = sorted(set(plain) & set(rounded) & set(tta))
+        moved_r = {i for i in idx if rounded[i] != plain[i]}
+        moved_t = {i for i in idx if tta[i] != plain[i]}
+        return (f"Against TTA on the same {len(idx)} pairs ([{other}](#{other})): "
+                + _moved_sentence(f"`{spec}`", moved_r, "TTA", moved_t, len(idx)))
+    return ""
 
 
 def _condition_section(name: str, cond: Condition, state: dict, methods: list[str], summ: dict[str, dict],
@@ -1423,7 +1458,8 @@ def render() -> str:
         head.append(f"| [{name}](#{name}) | {cond.model} | {p['pairs']} | {_pct(p['rr'])} [{_pct(p['ci'][0])}, "
                     f"{_pct(p['ci'][1])}] | {tta_rr} | {tta_diff} | {_reading(t) if t else 'TTA off'} | "
                     f"{_pct(r['rr']) if r else '—'} | {p['seconds']:.2f} / {tta_s} |")
-        versus = " ".join(filter(None, [_versus_line(cond, recs, all_recs), _control_line(recs)]))
+        versus = " ".join(filter(None, [_versus_line(cond, recs, all_recs), _control_line(recs),
+                                        _threads_line(cond, recs, all_recs)]))
         sections += _condition_section(name, cond, state, methods, summ, recs, versus)
     short = [f"{n} ({all_summ[n][CONDITIONS[n].methods[0]]['pairs']})" for n in all_summ
              if not CONDITIONS[n].real and all_summ[n][CONDITIONS[n].methods[0]]["pairs"] < 300]

@@ -222,7 +222,7 @@ def test_findings_count_conditions_by_the_paired_interval_and_compare_variants_w
     summ = {c: {m: results._summary(r, None if m == "plain" else v["plain"]) for m, r in v.items()}
             for c, v in recs.items()}
     text = "\n".join(results.findings(summ, recs))
-    assert "2 synthetic condition(s) (ablations, which re-test `indoor`'s pairs, apart): helps in 1 (indoor), hurts in 0, " \
+    assert "2 synthetic condition(s) (ablations and controls, which re-test other conditions' pairs, apart): helps in 1 (indoor), hurts in 0, " \
         "no measurable effect in 1 (indoor-noisy)" in text
     assert "+20.0 points" in text and f"of {2 * n}" in text
     assert "4.5x plain's (4.0x to 5.0x" in text
@@ -495,6 +495,21 @@ def test_random_control_adapts_then_registers_with_a_random_update_and_the_page_
     results.run_condition(cond, 2, progress=False)
     page = results.render()
     assert "TTA against `random` on the same 2 pairs:" in page and "| random | 2 |" in page
+    assert "independent choices would share" in page
+
+    # A rounding control on the same pairs is compared with that condition's TTA records.
+    rounding = _tiny(results, name="tiny-threads", methods=("plain", "plain[threads=2]"))
+    monkeypatch.setitem(results.CONDITIONS, "tiny-threads", rounding)
+    results.run_condition(rounding, 2, progress=False)
+    page = results.render()
+    assert "Against TTA on the same 2 pairs ([tiny](#tiny)): Pairs whose outcome differs from plain: " \
+           "`plain[threads=2]` " in page
+
+
+def test_moved_sentence_counts_pairs_each_perturbation_moves_and_their_chance_overlap(results):
+    line = results._moved_sentence("A", {1, 2, 3, 4}, "B", {3, 4, 5}, 20)
+    assert line == ("Pairs whose outcome differs from plain: A 4, B 3, both 2 (independent choices would share 0.6 "
+                    "on average).")
 
 
 def test_threads_option_runs_the_model_on_that_many_threads_and_restores_the_count(results, monkeypatch):
