@@ -350,6 +350,15 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               ("plain", "tta", "random"), knobs={"outlier_ratio": 0.6}, ablation=True, seed=CONFIRM_SEED,
               question="`dhvr-outdoor-outliers60-control` on the first 300 pairs of the confirmation seed (those of "
                        "`dhvr-outdoor-outliers60-confirm`), with the same reading."),
+    Condition("dhvr-indoor-control", "Control, second backbone indoors: TTA against a random update of the same size "
+              "and against rounding, in domain", DHVR, "indoor-varied", "indoor",
+              ("plain", "tta", "random", "plain[threads=2]"), ablation=True,
+              question="`dhvr-indoor`'s pairs, where TTA moved 13 pairs (4 gained, 9 lost; −1.7 points [−4.0, +0.7]). "
+                       "Both controls of the outdoor 60 %-outlier conditions on one model in its own domain, with the "
+                       "same readings decided before the run: TTA's update carries signal beyond its size only if its "
+                       "paired interval against `random` lies above 0; `random`, or two threads instead of one, moving "
+                       "about as many pairs as TTA (within a factor of 1.5) supports the reading that TTA's churn is "
+                       "numerical sensitivity. Plain and TTA must reproduce `dhvr-indoor`'s records."),
     Condition("dhvr-outdoor-outliers60-threads", "Control, second backbone outdoors: plain inference on two torch "
               "threads against one, 60 % outliers", DHVR_OUTDOOR, "outdoor-varied", "outdoor",
               ("plain", "plain[threads=2]"), knobs={"outlier_ratio": 0.6}, ablation=True,
@@ -1303,24 +1312,24 @@ def _moved_sentence(a: str, moved_a: set, b: str, moved_b: set, n: int) -> str:
 
 def _threads_line(cond: Condition, recs: dict[str, list[dict]], all_recs: dict[str, dict[str, list[dict]]]) -> str:
     """For a ``plain[threads=N]`` condition: the pairs rounding moves against those TTA moves on the same pairs
-    (any other condition of the same model, pairs and seed with ``tta`` records)."""
+    (its own ``tta`` records, else those of another condition of the same model, pairs and seed)."""
     spec = next((m for m in recs if m.startswith("plain[threads=")), None)
-    if spec is None:
+    key = (cond.model, cond.domain, cond.knobs, cond.scale, cond.seed)
+    candidates = ([(cond.name, recs)] if "tta" in recs else []) + [
+        (n, all_recs[n]) for n, o in CONDITIONS.items()
+        if n != cond.name and "tta" in all_recs.get(n, {}) and (o.model, o.domain, o.knobs, o.scale, o.seed) == key]
+    if spec is None or not candidates:
         return ""
-    for other, o in CONDITIONS.items():
-        same = (o.model, o.domain, o.knobs, o.scale, o.seed) == (cond.model, cond.domain, cond.knobs, cond.scale,
-                                                                 cond.seed)
-        if other == cond.name or not same or "tta" not in all_recs.get(other, {}):
-            continue
-        plain = {r["index"]: r["success"] for r in recs["plain"]}
-        rounded = {r["index"]: r["success"] for r in recs[spec]}
-        tta = {r["index"]: r["success"] for r in all_recs[other]["tta"]}
-        idx = sorted(set(plain) & set(rounded) & set(tta))
-        moved_r = {i for i in idx if rounded[i] != plain[i]}
-        moved_t = {i for i in idx if tta[i] != plain[i]}
-        return (f"Against TTA on the same {len(idx)} pairs ([{other}](#{other})): "
-                + _moved_sentence(f"`{spec}`", moved_r, "TTA", moved_t, len(idx)))
-    return ""
+    other, other_recs = candidates[0]
+    plain = {r["index"]: r["success"] for r in recs["plain"]}
+    rounded = {r["index"]: r["success"] for r in recs[spec]}
+    tta = {r["index"]: r["success"] for r in other_recs["tta"]}
+    idx = sorted(set(plain) & set(rounded) & set(tta))
+    moved_r = {i for i in idx if rounded[i] != plain[i]}
+    moved_t = {i for i in idx if tta[i] != plain[i]}
+    where = "" if other == cond.name else f" ([{other}](#{other}))"
+    return (f"`{spec}` against TTA on the same {len(idx)} pairs{where}: "
+            + _moved_sentence(f"`{spec}`", moved_r, "TTA", moved_t, len(idx)))
 
 
 def _condition_section(name: str, cond: Condition, state: dict, methods: list[str], summ: dict[str, dict],

@@ -502,8 +502,8 @@ def test_random_control_adapts_then_registers_with_a_random_update_and_the_page_
     monkeypatch.setitem(results.CONDITIONS, "tiny-threads", rounding)
     results.run_condition(rounding, 2, progress=False)
     page = results.render()
-    assert "Against TTA on the same 2 pairs ([tiny](#tiny)): Pairs whose outcome differs from plain: " \
-           "`plain[threads=2]` " in page
+    assert "`plain[threads=2]` against TTA on the same 2 pairs ([tiny](#tiny)): Pairs whose outcome differs from " \
+           "plain: `plain[threads=2]` " in page
 
 
 def test_moved_sentence_counts_pairs_each_perturbation_moves_and_their_chance_overlap(results):
