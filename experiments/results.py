@@ -994,11 +994,16 @@ def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str,
                          f"{d['fallback']} |")
     controls = [c for c, s in summaries.items() if "random" in s and "tta" in s]
     if controls:
-        lines += ["", "- **Controls for TTA's churn** (pairs TTA moves both ways where it nets nothing): " + "; ".join(
-            f"[{c}](#{c}): TTA moves {summaries[c]['tta']['wins'] + summaries[c]['tta']['losses']} of "
-            f"{summaries[c]['tta']['pairs']} pairs, a random update of the same size "
-            f"{summaries[c]['random']['wins'] + summaries[c]['random']['losses']}" for c in controls)
-            + "; the rounding controls (`plain[threads=2]`) are in their sections."]
+        def control(c: str) -> str:
+            t, r = summaries[c]["tta"], summaries[c]["random"]
+            d = _summary(records[c]["tta"], records[c]["random"])
+            return (f"[{c}](#{c}): TTA gains / loses {t['wins']} / {t['losses']} of {t['pairs']} pairs against plain, "
+                    f"a random update of the same size {r['wins']} / {r['losses']}; TTA − random "
+                    f"{100 * d['diff']:+.1f} {_interval(d['diff_ci'])}")
+
+        lines += ["", "- **Controls for TTA's churn** (TTA's update against a random one of its size, same pairs): "
+                  + "; ".join(control(c) for c in controls)
+                  + ". The rounding controls (`plain[threads=2]`) are in their sections."]
     return lines + [""]
 
 
