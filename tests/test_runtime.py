@@ -9,16 +9,25 @@ import pytest
 
 from pcr_tta.runtime import MALLOC_ENV, tune_malloc
 
-# Three 16 MB tensors alive at once, then freed: with glibc's defaults the 48 MB free top of the heap exceeds the
-# (adaptive) trim threshold and goes back to the system, so the next round faults every page in again.
+# Three 16 MB blocks alive at once, touched, then freed: with glibc's defaults the 48 MB free top of the heap exceeds
+# the (adaptive) trim threshold and goes back to the system, so the next round faults every page in again. The
+# blocks come from the C allocator itself (torch tensors go through the same malloc): with torch tensors the default
+# side varied between runs (15k to 62k faults), because torch's own small allocations can pin the top of the heap.
 _CHILD = textwrap.dedent(
     """
-    import resource, sys, torch
+    import ctypes, resource, sys
     from pcr_tta.runtime import tune_malloc
     applied = tune_malloc() if sys.argv[1] == "tuned" else None
+    libc = ctypes.CDLL(None)
+    libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, (ctypes.c_size_t,)
+    libc.free.argtypes = (ctypes.c_void_p,)
+    SIZE = 16_000_000
     def one_round():
-        blocks = [torch.ones(4_000_000) for _ in range(3)]
-        del blocks
+        blocks = [libc.malloc(SIZE) for _ in range(3)]
+        for b in blocks:
+            ctypes.memset(b, 1, SIZE)
+        for b in blocks:
+            libc.free(b)
     one_round()
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for _ in range(10):
@@ -50,7 +59,7 @@ def test_repeated_large_allocations_stop_faulting():
     applied, tuned = _faults("tuned")
     _, default = _faults("default")
     assert applied == "True"
-    # Measured: ~62k faults with the defaults, ~4k tuned (one block's first touch).
+    # Measured: 116,891 faults with the defaults (every page of every round), 0 tuned (the blocks are reused).
     assert tuned * 5 < default, (tuned, default)
 
 
@@ -59,4 +68,7 @@ def test_the_users_environment_wins():
     applied, faults = _faults("tuned", MALLOC_TRIM_THRESHOLD_="1")
     assert applied == "False"
     _, tuned = _faults("tuned")
-    assert faults > 5 * tuned  # trimming at every free, as the user asked
+    _, default = _faults("default")
+    # Trimming at every free, as the user asked: at least as many faults as glibc's defaults give (117,210 vs
+    # 116,891 measured), far more than tuned.
+    assert faults > 5 * tuned and faults >= default, (faults, tuned, default)
