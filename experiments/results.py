@@ -604,18 +604,22 @@ def build(condition: Condition, spec: str) -> Callable[[RegistrationPair], Regis
         wrapper.adapt_names = wrapper._resolve(adapt or list(wrapper.recipe.tta.adapt))
     scale = condition.scale
 
+    def call(p: RegistrationPair) -> RegistrationResult:
+        if kind == "random":
+            return _random_control(wrapper, p)
+        return wrapper(p) if kind == "tta" else wrapper.register(p)
+
     def run(pair: RegistrationPair) -> RegistrationResult:
         p = _scaled(pair, scale) if scale != 1.0 else pair
-        before = torch.get_num_threads()
-        if threads is not None:  # only the floats' summation order changes (torch's reductions split by thread)
+        if threads is None:
+            result = call(p)
+        else:  # only the floats' summation order changes (torch's reductions split by thread)
+            before = torch.get_num_threads()
             torch.set_num_threads(threads)
-        try:
-            if kind == "random":
-                result = _random_control(wrapper, p)
-            else:
-                result = wrapper(p) if kind == "tta" else wrapper.register(p)
-        finally:
-            torch.set_num_threads(before)
+            try:
+                result = call(p)
+            finally:
+                torch.set_num_threads(before)
         if scale != 1.0:
             T = result.transform.clone()
             T[:3, 3] /= scale
@@ -1298,9 +1302,10 @@ def _control_line(recs: dict[str, list[dict]]) -> str:
     """For a condition with the ``random`` control: TTA against it (paired), and how many pairs each moves."""
     if not all(m in recs for m in ("plain", "tta", "random")):
         return ""
-    n = min(len(recs[m]) for m in ("plain", "tta", "random"))
-    plain, tta, rnd = ([r["success"] for r in recs[m][:n]] for m in ("plain", "tta", "random"))
-    d = _summary(recs["tta"][:n], recs["random"][:n])
+    # ``recs`` come from _common: every method's records on the same pairs, in the same order.
+    plain, tta, rnd = ([r["success"] for r in recs[m]] for m in ("plain", "tta", "random"))
+    n = len(plain)
+    d = _summary(recs["tta"], recs["random"])
     moved = {m: {i for i in range(n) if v[i] != plain[i]} for m, v in (("tta", tta), ("random", rnd))}
     return (f"TTA against `random` on the same {n} pairs: {100 * d['diff']:+.1f} {_interval(d['diff_ci'])} "
             f"(paired; {_reading(d)}), {d['wins']} pairs TTA registers and `random` does not, {d['losses']} the other "

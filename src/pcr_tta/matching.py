@@ -164,6 +164,7 @@ def bidirectional_nearest_neighbors(
     # Padding columns (whole groups for _row_argmax) get -inf through the offset; real columns get + 0, exactly.
     offset, b_aug_t = _padded_to_groups(b.new_zeros(m), b_aug)  # (1, M'), (C + 2, M')
     # One buffer for every block: a fresh ~4 MB block per step costs page faults that took as long as the product.
+    # (pcr_tta.tune_malloc avoids such faults for every allocation, but library calls do not assume it was called.)
     buffer = a.new_empty(min(rows, n), b_aug_t.shape[1])
     starts = range(0, n, rows)
     col_max = a.new_empty(len(starts), m)  # (blocks, M): each block's column maxima

@@ -11,7 +11,8 @@ the process's memory map: on this project's 2-core machines they are why torch's
 are reused without faults. The cost is resident memory: a process keeps (up to ``trim_threshold``) the peak heap it
 once reached instead of returning it to the system. Nothing changes numerically.
 
-The command line (``pcr-tta``), the demo, the examples and the benchmarks call it; library calls such as
+The command line (``pcr-tta``), the demo, the examples, ``experiments/pretrained_eval.py`` and
+``benchmarks/bench_vs_ransac.py`` call it; library calls such as
 :func:`pcr_tta.pretrained` never change process state on their own. Equivalent without code:
 ``MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=1073741824`` in the environment.
 """
@@ -42,7 +43,7 @@ def tune_malloc(*, mmap_threshold: int = _MAX_MMAP_THRESHOLD, trim_threshold: in
         mmap_threshold: bytes; blocks at least this large get their own ``mmap`` (and fresh pages every time).
             At most 32 MiB (glibc's limit on 64-bit).
         trim_threshold: bytes of free memory at the top of the heap that glibc keeps instead of returning it to
-            the system.
+            the system (at most ``2**31 - 1``, mallopt's ``int``; larger values are set to that).
 
     Returns:
         ``True`` if the settings were applied; ``False`` on a C library without ``mallopt`` (macOS, Windows,
@@ -67,7 +68,7 @@ def tune_malloc(*, mmap_threshold: int = _MAX_MMAP_THRESHOLD, trim_threshold: in
         return False
     mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
     mallopt.restype = ctypes.c_int
-    # Order matters: setting either threshold also turns off glibc's adaptive raising of the mmap threshold.
+    # Setting either threshold turns off glibc's adaptive thresholds, so both are set explicitly.
     ok = mallopt(_M_MMAP_THRESHOLD, mmap_threshold) == 1
     ok = mallopt(_M_TRIM_THRESHOLD, min(trim_threshold, 2**31 - 1)) == 1 and ok
     return ok
