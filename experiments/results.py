@@ -78,7 +78,8 @@ class Condition:
     ``tta``, ``tta[key=value,...]`` (test-time settings of :func:`pcr_tta.pretrained`, e.g. ``steps=10``; ``adapt=GROUP``;
     ``tasks=a+b``: only these auxiliary tasks, see :func:`keep_tasks`; ``lambda=uniform``: fixed equal task weights),
     ``plain[norm=frozen]``, ``plain[threads=2]`` (the same model with another torch thread count: only the floats'
-    rounding changes), ``random`` (a control: TTA's update with its direction randomised, see
+    rounding changes), ``plain[rotation_search=yaw:12]`` (:class:`pcr_tta.RotationSearch`: the source registered
+    under 12 yaws, the best-supported estimate kept), ``random`` (a control: TTA's update with its direction randomised, see
     :func:`randomised_update`), and the classical ``fpfh-ransac`` / ``fgr`` (run on the unscaled clouds with the test
     domain's preset).
     """
@@ -369,6 +370,37 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                        "before the run: if rounding alone moves about as many pairs as TTA (gained + lost within a "
                        "factor of 1.5 of its 32), TTA's churn here is numerical sensitivity of the vote, not "
                        "adaptation."),
+    Condition("indoor-yaw", "Unknown heading, indoor: the source turned by a uniform random yaw, with and without "
+              "rotation search", INDOOR, "indoor-varied", "indoor",
+              ("plain", "plain[rotation_search=yaw:12]"), knobs={"max_rotation_deg": 180.0, "rotation_axis": "up"},
+              ablation=True,
+              question="`indoor`'s pairs with the source turned about the vertical by an angle uniform in [0, 180] "
+                       "deg, either sense (a gravity-aligned scan in an unknown heading). The encoder was trained with "
+                       "30 deg of rotation augmentation, so plain inference should fail most pairs turned far. "
+                       "Rotation search registers the source under 12 yaws (30 deg apart: on 32 validation pairs, "
+                       "turned by ±15 deg, plain recall stayed at 28 / 32, and fell to 26 at ±22.5) and keeps the "
+                       "estimate with the most supporting correspondences. Reading decided before the run: the search "
+                       "recovers the rotation range if its recall here lies within noise of `indoor-search`'s on the "
+                       "unturned pairs (inside its 95 % interval). FPFH is rotation-invariant, so FPFH + RANSAC is not "
+                       "rerun here: `indoor` has it on the unturned pairs."),
+    Condition("indoor-search", "Rotation search on pairs that need none, indoor", INDOOR, "indoor-varied", "indoor",
+              ("plain", "plain[rotation_search=yaw:12]"), ablation=True,
+              question="`indoor`'s pairs as they come (relative yaw 10-60 deg between the views): does searching 12 "
+                       "yaws cost recall where plain inference needs no help? The search can also turn a pair's "
+                       "rotation closer to 0 than it came. Plain must reproduce `indoor`'s records."),
+    Condition("outdoor-yaw", "Unknown heading, outdoor: the source turned by a uniform random yaw, with and without "
+              "rotation search", OUTDOOR, "outdoor-varied", "outdoor",
+              ("plain", "plain[rotation_search=yaw:8]"), knobs={"max_rotation_deg": 180.0, "rotation_axis": "up"},
+              ablation=True,
+              question="`outdoor`'s pairs with the source turned about the vertical by an angle uniform in [0, 180] "
+                       "deg, either sense (a LiDAR sweep in an unknown heading, as at a loop closure). Trained with "
+                       "15 deg of rotation augmentation; on 32 validation pairs plain recall stayed at 32 / 32 turned "
+                       "by ±22.5 deg and fell to 30 at ±30, so the search uses 8 yaws, 45 deg apart. Reading decided "
+                       "before the run, as indoors: against `outdoor-search`'s interval."),
+    Condition("outdoor-search", "Rotation search on pairs that need none, outdoor", OUTDOOR, "outdoor-varied",
+              "outdoor", ("plain", "plain[rotation_search=yaw:8]"), ablation=True,
+              question="`outdoor`'s pairs as they come: does searching 8 yaws cost recall where plain inference needs "
+                       "no help? Plain must reproduce `outdoor`'s records."),
     Condition("dhvr-outdoor-outliers60-threads-fresh", "Control on fresh pairs, second backbone outdoors: plain "
               "inference on two torch threads against one, 60 % outliers", DHVR_OUTDOOR, "outdoor-varied", "outdoor",
               ("plain", "plain[threads=2]"), knobs={"outlier_ratio": 0.6}, ablation=True, seed=CONFIRM_SEED,
@@ -939,6 +971,12 @@ def _reading(d: dict) -> str:
     return f"{v} ({_WHY[v]})"
 
 
+def _no_tta(cond: Condition) -> str:
+    """The headline's reading for a condition without a ``tta`` method: the model's TTA is off, or not run here."""
+    steps = ((model_card(cond.model, cond.directory).get("recipe") or {}).get("tta") or {}).get("steps")
+    return "TTA off" if steps == 0 else "TTA not run here"
+
+
 def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str, list[dict]]]) -> list[str]:
     """The headline in sentences, computed from the same summaries as the tables (nothing typed in by hand).
 
@@ -1475,7 +1513,7 @@ def render() -> str:
         tta_diff = f"{100 * t['diff']:+.1f} {_interval(t['diff_ci'])}" if t else "—"
         tta_s = f"{t['seconds']:.2f}" if t else "—"
         head.append(f"| [{name}](#{name}) | {cond.model} | {p['pairs']} | {_pct(p['rr'])} [{_pct(p['ci'][0])}, "
-                    f"{_pct(p['ci'][1])}] | {tta_rr} | {tta_diff} | {_reading(t) if t else 'TTA off'} | "
+                    f"{_pct(p['ci'][1])}] | {tta_rr} | {tta_diff} | {_reading(t) if t else _no_tta(cond)} | "
                     f"{_pct(r['rr']) if r else '—'} | {p['seconds']:.2f} / {tta_s} |")
         versus = " ".join(filter(None, [_versus_line(cond, recs, all_recs), _control_line(recs),
                                         _threads_line(cond, recs, all_recs)]))

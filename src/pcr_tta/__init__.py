@@ -34,6 +34,7 @@ from .models.reference import ReferenceConfig, ReferenceModel
 from .multiway import (MultiwayEdge, MultiwayResult, Trajectory, TrajectoryError, absolute_trajectory_error,
                        multiway_register, synthetic_trajectory)
 from .protocol import RegistrationModel, inlier_labels
+from .rotation_search import RotationSearch, RotationSearchDiagnostics
 from .runtime import tune_malloc
 from .trainer import MetaAuxTrainer, TrainerConfig
 from .types import GroundTruthAccessError, RegistrationPair, RegistrationResult
@@ -68,6 +69,8 @@ __all__ = [
     "RegistrationModel",
     "RegistrationPair",
     "RegistrationResult",
+    "RotationSearch",
+    "RotationSearchDiagnostics",
     "TTADiagnostics",
     "TTAWrapper",
     "TrainerConfig",

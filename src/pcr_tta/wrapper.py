@@ -21,6 +21,7 @@ from .auxiliary.base import subsample_indices
 from .auxiliary.encodings import EncodingCache, cache_level
 from .functional import InnerLoopConfig, call_method, inner_loop
 from .protocol import RegistrationModel
+from .rotation_search import RotationSearch, search_rotations
 from .types import RegistrationPair, RegistrationResult
 
 __all__ = [
@@ -58,6 +59,18 @@ def _check_early_exit(threshold: Any) -> None:
         isinstance(threshold, (int, float)) and not isinstance(threshold, bool) and 0.0 <= threshold <= 1.0
     ):
         raise ValueError(f"early_exit must be None or an inlier ratio in [0, 1], got {threshold!r}")
+
+
+def _check_rotation_search(search: Any) -> None:
+    _as_rotation_search(search)
+
+
+def _as_rotation_search(search: Any) -> RotationSearch | None:
+    if search is None or isinstance(search, RotationSearch):
+        return search
+    if isinstance(search, str):
+        return RotationSearch.parse(search)
+    raise TypeError(f"rotation_search must be None, a RotationSearch or a spec such as 'yaw:8', got {search!r}")
 
 
 def _check_divergence_ratio(ratio: Any) -> None:
@@ -174,6 +187,12 @@ class TTAWrapper(nn.Module):
             confident, so the pair costs one plain registration (``None``: always adapt). Confident pairs cannot be
             made worse; the others are adapted as before and pay for the check (one plain registration, reused as
             the fallback and by ``accept``), so it saves time only when many pairs exit.
+        rotation_search: register the source under several candidate rotations and keep the best-supported
+            estimate, for pairs whose relative rotation exceeds what the encoder is robust to: a
+            :class:`~pcr_tta.RotationSearch` or a spec (``"yaw:8"``, ``"group:I"``); ``None`` (default): one
+            registration. Every registration of a call searches (the unadapted and the adapted one), each candidate
+            costing one registration; adaptation itself is unchanged. Its support threshold defaults to the model's
+            ``inlier_threshold``. See :mod:`pcr_tta.rotation_search`.
 
     Note:
         A call temporarily switches module train/eval flags and restores them afterwards, so one wrapper must not
@@ -200,6 +219,7 @@ class TTAWrapper(nn.Module):
         reuse_encodings: bool = True,
         divergence_ratio: float | None = 1e3,
         early_exit: float | None = None,
+        rotation_search: RotationSearch | str | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(model, RegistrationModel):
@@ -265,7 +285,18 @@ class TTAWrapper(nn.Module):
         self.divergence_ratio = divergence_ratio
         self.constant_tasks()  # refuse, at construction, a task list that cannot adapt this model
         self.early_exit = early_exit
+        self.rotation_search = rotation_search
         self.adapt_names = self._resolve(adapt)
+
+    @property
+    def rotation_search(self) -> RotationSearch | None:
+        """The :class:`~pcr_tta.RotationSearch` every registration uses, or ``None``; assign a spec string or an
+        instance to change it (validated)."""
+        return self._rotation_search
+
+    @rotation_search.setter
+    def rotation_search(self, search: RotationSearch | str | None) -> None:
+        self._rotation_search = _as_rotation_search(search)
 
     # ------------------------------------------------------------------------------------ parameter groups
     def parameter_groups(self) -> dict[str, list[str]]:
@@ -576,8 +607,14 @@ class TTAWrapper(nn.Module):
         return self._register(src, tgt, params)
 
     def _register(self, src: Tensor, tgt: Tensor, params: Mapping[str, Tensor] | None) -> RegistrationResult:
+        def run(source: Tensor, target: Tensor) -> RegistrationResult:
+            return call_method(self, self.functional_state(params), "_run_model", source, target)
+
         with torch.no_grad(), self.norm_mode():
-            return call_method(self, self.functional_state(params), "_run_model", src, tgt)
+            if self.rotation_search is None:
+                return run(src, tgt)
+            return search_rotations(run, src, tgt, self.rotation_search,
+                                    threshold=float(getattr(self.model, "inlier_threshold", 0.0)) or None)
 
     def forward(
         self,

@@ -95,7 +95,8 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
         directory: read the files from here instead of the package (for exported, not yet shipped models).
         **overrides: test-time settings to change on the returned wrapper: :class:`~pcr_tta.InnerLoopConfig`
             fields (e.g. ``steps=0`` for plain inference, ``lr=1e-4``), ``norm`` / ``accept`` /
-            ``divergence_ratio`` / ``early_exit`` (see :class:`~pcr_tta.TTAWrapper`) and the model's
+            ``divergence_ratio`` / ``early_exit`` / ``rotation_search`` (e.g. ``"yaw:8"`` for scans whose relative
+            rotation about the up axis is unknown; see :class:`~pcr_tta.TTAWrapper`) and the model's
             :data:`MODEL_SETTINGS` (``max_correspondences``: the cap on matches kept, best feature distance first;
             DHVR's ``max_bins``; DGR's ``global_refine`` and ``icp_refine``). The defaults are the
             card's ``test_time`` settings where it has them (chosen on the validation split after training), else
@@ -138,7 +139,7 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
 
 
 #: Wrapper attributes (not :class:`~pcr_tta.InnerLoopConfig` fields) that :func:`with_settings` may change.
-WRAPPER_SETTINGS = ("norm", "accept", "divergence_ratio", "early_exit")
+WRAPPER_SETTINGS = ("norm", "accept", "divergence_ratio", "early_exit", "rotation_search")
 #: Settings of the wrapped registration model that :func:`with_settings` may change, inference-time trade-offs of
 #: time against recall: ``max_correspondences``, the cap on correspondences kept by matching (best feature distance
 #: first), and ``max_bins``, how many of the most-voted Hough bins DHVR's refiner runs its network on (the others
@@ -174,7 +175,7 @@ def _check_dgr_switch(wrapper, name: str, value: Any) -> None:
 def with_settings(wrapper, overrides: dict[str, Any], what: str):
     """Replace test-time settings of ``wrapper`` (validated): :class:`~pcr_tta.InnerLoopConfig` fields (``steps``,
     ``lr``, ``optimizer``, ``grad_clip``, ...), the wrapper's ``norm`` / ``accept`` / ``divergence_ratio`` /
-    ``early_exit`` and the model's :data:`MODEL_SETTINGS` (``max_correspondences``, ``max_bins``, ``global_refine``,
+    ``early_exit`` / ``rotation_search`` and the model's :data:`MODEL_SETTINGS` (``max_correspondences``, ``max_bins``, ``global_refine``,
     ``icp_refine``).
     ``ValueError`` naming ``what`` for a setting that does not exist or an invalid value."""
     if overrides:
@@ -183,10 +184,12 @@ def with_settings(wrapper, overrides: dict[str, Any], what: str):
         unknown = sorted(set(overrides) - known)
         if unknown:
             raise ValueError(f"unknown test-time setting(s) {unknown} for {what}; valid: {sorted(known)}")
-        from .wrapper import _check_accept_rule, _check_divergence_ratio, _check_early_exit, _check_norm_policy
+        from .wrapper import (_check_accept_rule, _check_divergence_ratio, _check_early_exit, _check_norm_policy,
+                              _check_rotation_search)
 
         checks = {"norm": _check_norm_policy, "accept": _check_accept_rule,
                   "divergence_ratio": _check_divergence_ratio, "early_exit": _check_early_exit,
+                  "rotation_search": _check_rotation_search,
                   "max_correspondences": lambda value: _check_max_correspondences(wrapper, value),
                   "max_bins": lambda value: _check_max_bins(wrapper, value),
                   **{name: functools.partial(_check_dgr_switch, wrapper, name) for name in _DGR_SWITCHES}}

@@ -11,6 +11,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from pcr_tta.data import synthetic
+from pcr_tta.metrics import rotation_error
 from pcr_tta.data.dataset import collate_pairs, load_pair_npz, save_pair_npz
 from pcr_tta.data.preprocessing import voxel_downsample
 from pcr_tta.data.scenes import build_scene
@@ -79,6 +80,7 @@ class TestDomainConfig:
             ("overlap_range", (0.1, 1.5), "overlap_range"),
             ("view_rotation_deg", (0.0, 200.0), "view_rotation_deg"),
             ("max_rotation_deg", 181.0, "max_rotation_deg"),
+            ("rotation_axis", "sideways", "rotation_axis"),
             ("scene", "forest", "scene"),
             ("sensor", "sonar", "sensor"),
             ("image_width", 0, "image_width"),
@@ -89,6 +91,25 @@ class TestDomainConfig:
     def test_invalid_knobs_raise_value_error_naming_the_knob(self, knob, value, match):
         with pytest.raises(ValueError, match=match):
             shift("object", **{knob: value})
+
+    def test_an_up_axis_extra_rotation_is_a_yaw_of_the_same_pair(self):
+        # rotation_axis="up" changes only the axis of the extra motion: same views, noise and angle.
+        def pair(**knobs):
+            return SyntheticPairs(shift("object", num_points=300, **knobs), 1, seed=3)[0]
+
+        def extra(p):  # source = A source_base, so T = T_base A^-1 and A = T^-1 T_base
+            return torch.linalg.inv(p.T_target_source.double()) @ base.T_target_source.double()
+
+        base = pair()
+        up, free = pair(max_rotation_deg=180.0, rotation_axis="up"), pair(max_rotation_deg=180.0)
+        z = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        A_up, A_free = extra(up), extra(free)
+        assert torch.equal(up.target, base.target) and torch.equal(free.target, base.target)
+        assert torch.allclose(up.source.double(), base.source.double() @ A_up[:3, :3].T + A_up[:3, 3], atol=1e-4)
+        assert torch.allclose(A_up[:3, :3] @ z, z, atol=1e-9)
+        assert not torch.allclose(A_free[:3, :3] @ z, z, atol=1e-3)
+        angle = [float(rotation_error(A, torch.eye(4, dtype=torch.float64))) for A in (A_up, A_free)]
+        assert angle[0] > 1.0 and angle[0] == pytest.approx(angle[1], abs=1e-6)
 
     def test_fingerprint_changes_with_any_knob(self):
         assert DOMAINS["object"].fingerprint() != shift("object", noise_std=0.0021).fingerprint()

@@ -118,6 +118,9 @@ class DomainConfig:
         max_view_tries: source viewpoints tried to meet ``overlap_range``.
         max_rotation_deg: extra random rotation of the source cloud about its centroid, angle uniform in
             ``[0, max]``, degrees (0 = off); makes the ground truth harder than the sensor motion alone.
+        rotation_axis: axis of that extra rotation: ``"random"`` (uniform on the sphere) or ``"up"`` (the scene's
+            vertical z axis, either sense, so ``max_rotation_deg=180`` is a uniform yaw: a gravity-aligned scan in an
+            unknown heading). The same random draws either way, so the two differ only in the axis.
         max_translation_m: extra random translation of the source, norm uniform in ``[0, max]``, metres.
         object_scale_m: ``(min, max)`` object diameter, metres (object scenes).
         object_distance_factor: ``(min, max)`` camera distance as a multiple of the distance at which the object
@@ -172,6 +175,7 @@ class DomainConfig:
     depth_quantization: float = 0.0
     lidar_ring_bias_deg: float = 0.0
     strict_overlap: bool = False
+    rotation_axis: str = "random"
 
     def __post_init__(self) -> None:
         def setf(name: str, value: Any) -> None:
@@ -229,6 +233,8 @@ class DomainConfig:
         if isinstance(self.scene_detail, bool) or self.scene_detail not in (0, 1):
             raise ValueError(f"scene_detail must be 0 or 1, got {self.scene_detail!r}")
         setf("scene_detail", int(self.scene_detail))
+        if self.rotation_axis not in ("random", "up"):
+            raise ValueError(f"rotation_axis must be 'random' or 'up', got {self.rotation_axis!r}")
         if not isinstance(self.strict_overlap, bool):
             raise ValueError(f"strict_overlap must be True or False, got {self.strict_overlap!r}")
         setf("lidar_vertical_fov_deg", _range_pair(self.lidar_vertical_fov_deg, "lidar_vertical_fov_deg", -90, 90))
@@ -263,7 +269,7 @@ class DomainConfig:
 
 
 _LATER_DEFAULTS = {"scene_detail": 0, "dropout_ratio": 0.0, "depth_quantization": 0.0, "lidar_ring_bias_deg": 0.0,
-                   "strict_overlap": False}
+                   "strict_overlap": False, "rotation_axis": "random"}
 
 _INDOOR = dict(scene="indoor", sensor="pinhole", image_width=160, image_height=120, fov_deg=58.0, min_range=0.3,
                max_range=4.5, noise_std=0.0015, noise_depth_power=2.0, voxel_size=0.05,
@@ -580,6 +586,8 @@ def _random_motion(cfg: DomainConfig, centroid: np.ndarray, rng: np.random.Gener
     A = np.eye(4)
     if cfg.max_rotation_deg > 0:
         axis = _unit(rng.normal(size=3))
+        if cfg.rotation_axis == "up":
+            axis = np.array([0.0, 0.0, 1.0 if axis[2] >= 0 else -1.0])
         angle = np.radians(rng.uniform(0.0, cfg.max_rotation_deg))
         K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
         A[:3, :3] = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
