@@ -108,6 +108,9 @@ class Condition:
     #: Another condition on the same pairs with another model: the page compares the two models' plain recall
     #: pair by pair (e.g. what auxiliary training cost the outdoor model without TTA).
     versus: str | None = None
+    #: Another condition on the same pairs with the same model (e.g. the unturned pairs of a rotation condition): the
+    #: page compares each method both ran, pair by pair, and says whether plain reproduced the other's records.
+    same_pairs: str | None = None
     #: The test pairs' SyntheticPairs seed: :data:`TEST_SEED`, or :data:`CONFIRM_SEED` for a confirmation run on
     #: pairs no earlier condition saw (a variant that looked better on ``indoor``'s pairs, tested afresh).
     seed: int = TEST_SEED
@@ -370,10 +373,15 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                        "before the run: if rounding alone moves about as many pairs as TTA (gained + lost within a "
                        "factor of 1.5 of its 32), TTA's churn here is numerical sensitivity of the vote, not "
                        "adaptation."),
+    Condition("indoor-search", "Rotation search on pairs that need none, indoor", INDOOR, "indoor-varied", "indoor",
+              ("plain", "plain[rotation_search=yaw:12]"), ablation=True, same_pairs="indoor",
+              question="`indoor`'s pairs as they come (relative yaw 10-60 deg between the views): does searching 12 "
+                       "yaws cost recall where plain inference needs no help? The search can also turn a pair's "
+                       "rotation closer to 0 than it came. Plain must reproduce `indoor`'s records."),
     Condition("indoor-yaw", "Unknown heading, indoor: the source turned by a uniform random yaw, with and without "
               "rotation search", INDOOR, "indoor-varied", "indoor",
               ("plain", "plain[rotation_search=yaw:12]"), knobs={"max_rotation_deg": 180.0, "rotation_axis": "up"},
-              ablation=True,
+              ablation=True, same_pairs="indoor-search",
               question="`indoor`'s pairs with the source turned about the vertical by an angle uniform in [0, 180] "
                        "deg, either sense (a gravity-aligned scan in an unknown heading). The encoder was trained with "
                        "30 deg of rotation augmentation, so plain inference should fail most pairs turned far. "
@@ -383,24 +391,19 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                        "recovers the rotation range if its recall here lies within noise of `indoor-search`'s on the "
                        "unturned pairs (inside its 95 % interval). FPFH is rotation-invariant, so FPFH + RANSAC is not "
                        "rerun here: `indoor` has it on the unturned pairs."),
-    Condition("indoor-search", "Rotation search on pairs that need none, indoor", INDOOR, "indoor-varied", "indoor",
-              ("plain", "plain[rotation_search=yaw:12]"), ablation=True,
-              question="`indoor`'s pairs as they come (relative yaw 10-60 deg between the views): does searching 12 "
-                       "yaws cost recall where plain inference needs no help? The search can also turn a pair's "
-                       "rotation closer to 0 than it came. Plain must reproduce `indoor`'s records."),
+    Condition("outdoor-search", "Rotation search on pairs that need none, outdoor", OUTDOOR, "outdoor-varied",
+              "outdoor", ("plain", "plain[rotation_search=yaw:8]"), ablation=True, same_pairs="outdoor",
+              question="`outdoor`'s pairs as they come: does searching 8 yaws cost recall where plain inference needs "
+                       "no help? Plain must reproduce `outdoor`'s records."),
     Condition("outdoor-yaw", "Unknown heading, outdoor: the source turned by a uniform random yaw, with and without "
               "rotation search", OUTDOOR, "outdoor-varied", "outdoor",
               ("plain", "plain[rotation_search=yaw:8]"), knobs={"max_rotation_deg": 180.0, "rotation_axis": "up"},
-              ablation=True,
+              ablation=True, same_pairs="outdoor-search",
               question="`outdoor`'s pairs with the source turned about the vertical by an angle uniform in [0, 180] "
                        "deg, either sense (a LiDAR sweep in an unknown heading, as at a loop closure). Trained with "
                        "15 deg of rotation augmentation; on 32 validation pairs plain recall stayed at 32 / 32 turned "
                        "by ±22.5 deg and fell to 30 at ±30, so the search uses 8 yaws, 45 deg apart. Reading decided "
                        "before the run, as indoors: against `outdoor-search`'s interval."),
-    Condition("outdoor-search", "Rotation search on pairs that need none, outdoor", OUTDOOR, "outdoor-varied",
-              "outdoor", ("plain", "plain[rotation_search=yaw:8]"), ablation=True,
-              question="`outdoor`'s pairs as they come: does searching 8 yaws cost recall where plain inference needs "
-                       "no help? Plain must reproduce `outdoor`'s records."),
     Condition("dhvr-outdoor-outliers60-threads-fresh", "Control on fresh pairs, second backbone outdoors: plain "
               "inference on two torch threads against one, 60 % outliers", DHVR_OUTDOOR, "outdoor-varied", "outdoor",
               ("plain", "plain[threads=2]"), knobs={"outlier_ratio": 0.6}, ablation=True, seed=CONFIRM_SEED,
@@ -1046,7 +1049,33 @@ def findings(summaries: dict[str, dict[str, dict]], records: dict[str, dict[str,
         lines += ["", "- **Controls for TTA's churn** (TTA's update against a random one of its size, same pairs): "
                   + "; ".join(control(c) for c in controls)
                   + ". The rounding controls (`plain[threads=2]`) are in their sections."]
+    lines += _rotation_findings(summaries)
     return lines + [""]
+
+
+def _rotation_findings(summaries: dict[str, dict[str, dict]]) -> list[str]:
+    """One bullet: per turned condition, plain and rotation-search recall against the same pairs unturned."""
+    rows = []
+    for c, s in summaries.items():
+        cond = CONDITIONS[c]
+        other = summaries.get(cond.same_pairs or "")
+        search = next((m for m in s if "rotation_search" in m), None)
+        if other is None or search is None or search not in other or cond.knobs == CONDITIONS[cond.same_pairs].knobs:
+            continue
+        p, q, ps, qs = s["plain"], s[search], other["plain"], other[search]
+        cost = q["seconds"] / p["seconds"] if p["seconds"] > 0 else math.nan
+        rows.append(f"[{c}](#{c}) ({cond.model}, {p['pairs']} pairs): plain {_pct(p['rr'])} % turned against "
+                    f"{_pct(ps['rr'])} % unturned; `{search}` {_pct(q['rr'])} % {_interval_pct(q['ci'])} turned, "
+                    f"{_pct(qs['rr'])} % {_interval_pct(qs['ci'])} unturned, at {cost:.1f}x plain's median seconds")
+    if not rows:
+        return []
+    return ["", "- **Unknown heading** (the source turned by a uniform random yaw; "
+            "[`RotationSearch`](rotation.md) registers it under K headings and keeps the best-supported estimate): "
+            + "; ".join(rows) + "."]
+
+
+def _interval_pct(ci) -> str:
+    return f"[{_pct(ci[0])}, {_pct(ci[1])}]"
 
 
 def _train_command(condition: Condition) -> str:
@@ -1336,6 +1365,39 @@ def _versus_line(cond: Condition, recs: dict[str, list[dict]], all_recs: dict[st
             f"{100 * d['diff']:+.1f} {_interval(d['diff_ci'])} (paired), {d['wins']} gained / {d['losses']} lost.")
 
 
+def _same_pairs_line(cond: Condition, recs: dict[str, list[dict]], all_recs: dict[str, dict[str, list[dict]]]) -> str:
+    """Each method ``cond`` shares with ``cond.same_pairs`` (same model, same pairs by index), compared pair by pair;
+    whether plain reproduced the other's records (same-knob conditions); a rotation search's reading."""
+    other_name = cond.same_pairs
+    if other_name is None or other_name not in all_recs:
+        return ""
+    other_cond, other = CONDITIONS[other_name], all_recs[other_name]
+    parts = []
+    for m in recs:
+        if m not in other:
+            continue
+        theirs = {r["index"]: r for r in other[m]}
+        mine = [r for r in recs[m] if r["index"] in theirs]
+        if not mine:
+            continue
+        base = [theirs[r["index"]] for r in mine]
+        d = _summary(mine, base)
+        text = (f"`{m}` here against `{m}` on [{other_name}](#{other_name})'s pairs: {_pct(d['rr'])} vs "
+                f"{_pct(d['rr'] - d['diff'])} %, {100 * d['diff']:+.1f} {_interval(d['diff_ci'])} (paired), "
+                f"{d['wins']} gained / {d['losses']} lost")
+        if m == "plain" and cond.knobs == other_cond.knobs:
+            same = sum(a["success"] == b["success"] and a["re"] == b["re"] and a["te"] == b["te"]
+                       for a, b in zip(mine, base))
+            text += f"; {same} of {len(mine)} pairs with the same outcome and the same RE and TE to the last bit"
+        elif "rotation_search" in m and cond.knobs != other_cond.knobs:
+            lo, hi = _summary(other[m], None)["ci"]
+            where = "inside" if lo <= d["rr"] <= hi else ("below" if d["rr"] < lo else "above")
+            text += (f"; the reading fixed before the run: the search recovers the rotation range if its recall here "
+                     f"lies inside {other_name}'s 95 % interval [{_pct(lo)}, {_pct(hi)}]: it lies {where}")
+        parts.append(text + ".")
+    return " ".join(parts)
+
+
 def _control_line(recs: dict[str, list[dict]]) -> str:
     """For a condition with the ``random`` control: TTA against it (paired), and how many pairs each moves."""
     if not all(m in recs for m in ("plain", "tta", "random")):
@@ -1516,7 +1578,7 @@ def render() -> str:
                     f"{_pct(p['ci'][1])}] | {tta_rr} | {tta_diff} | {_reading(t) if t else _no_tta(cond)} | "
                     f"{_pct(r['rr']) if r else '—'} | {p['seconds']:.2f} / {tta_s} |")
         versus = " ".join(filter(None, [_versus_line(cond, recs, all_recs), _control_line(recs),
-                                        _threads_line(cond, recs, all_recs)]))
+                                        _threads_line(cond, recs, all_recs), _same_pairs_line(cond, recs, all_recs)]))
         sections += _condition_section(name, cond, state, methods, summ, recs, versus)
     short = [f"{n} ({all_summ[n][CONDITIONS[n].methods[0]]['pairs']})" for n in all_summ
              if not CONDITIONS[n].real and all_summ[n][CONDITIONS[n].methods[0]]["pairs"] < 300]

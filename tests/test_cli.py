@@ -113,6 +113,39 @@ class TestRegister:
         assert cli.main(["register", str(tmp_path / "s.npy"), str(tmp_path / "t.npy")]) == 0
         assert "(pointdsc-indoor)" in capsys.readouterr().out
 
+    @pytest.mark.skipif(not __import__("pcr_tta.zoo").zoo.available(), reason="no shipped weights")
+    def test_rotation_search_registers_a_source_turned_half_way_round(self, tmp_path, capsys):
+        # A pair the shipped indoor model registers (RE 1.0 deg); turned by 180 deg about z it fails, and a ring
+        # of 2 yaws holds the way back.
+        pair = make_pair("indoor-rgbd", 2)
+        c = pair.source.double().mean(0)
+        R = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))
+        turned = (pair.source.double() - c) @ R.T + c
+        A = torch.eye(4, dtype=torch.float64)
+        A[:3, :3], A[:3, 3] = R, c - R @ c
+        T_gt = pair.T_target_source.double() @ torch.linalg.inv(A)
+        np.save(tmp_path / "s.npy", turned.float().numpy())
+        np.save(tmp_path / "t.npy", pair.target.numpy())
+        errors = []
+        for extra in ([], ["--rotation-search", "yaw:2"]):
+            assert cli.main(["register", str(tmp_path / "s.npy"), str(tmp_path / "t.npy"),
+                             "--method", "pointdsc-indoor", *extra]) == 0
+            rows = [line.split() for line in capsys.readouterr().out.splitlines() if len(line.split()) == 4]
+            T = torch.tensor([[float(v) for v in r] for r in rows[:4]], dtype=torch.float64)
+            errors.append(float(__import__("pcr_tta").rotation_error(T, T_gt)))
+        assert errors[0] > 15.0 and errors[1] < 15.0, errors
+
+    def test_a_bad_rotation_search_spec_or_method_is_refused(self, tmp_path, capsys):
+        pair = make_pair("object", 0)
+        np.save(tmp_path / "s.npy", pair.source.numpy())
+        np.save(tmp_path / "t.npy", pair.target.numpy())
+        for method, spec, message in (("pointdsc-indoor", "yaw:0", "bad rotation search spec"),
+                                      ("reference", "yaw:4", "shipped models and 'trained'")):
+            with pytest.raises(SystemExit):
+                cli.main(["register", str(tmp_path / "s.npy"), str(tmp_path / "t.npy"), "--method", method,
+                          "--rotation-search", spec])
+            assert message in capsys.readouterr().err
+
     def test_missing_file(self, tmp_path, capsys):
         with pytest.raises(SystemExit):
             cli.main(["register", str(tmp_path / "nope.npy"), str(tmp_path / "nope2.npy")])

@@ -374,6 +374,18 @@ def _method_options(method: str, tta: bool, args: argparse.Namespace) -> tuple[d
             record["ransac_confidence"] = getattr(args, "ransac_confidence", None)
     else:
         options["checkpoint"] = args.checkpoint
+        spec = getattr(args, "rotation_search", None)
+        if spec is not None:
+            from .rotation_search import RotationSearch
+
+            try:
+                RotationSearch.parse(spec)
+            except ValueError as exc:
+                raise CLIError(f"--rotation-search: {exc}") from None
+            if method in ("reference", "dgr", "dhvr"):
+                raise CLIError(f"--rotation-search works with the shipped models and 'trained', not {method!r}")
+            options["rotation_search"] = spec
+            record["rotation_search"] = spec  # only when set: run.json files written before it still match
         fcgf = getattr(args, "fcgf_checkpoint", None)
         if fcgf is not None:
             if method != "dhvr":
@@ -1055,6 +1067,12 @@ def _add_method_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model-voxel-size", type=float,
                    help="LEARNED methods only: override the model's own preprocessing voxel (metres); by default "
                         "the one stored in --checkpoint (it was trained with it)")
+    p.add_argument("--rotation-search", metavar="SPEC",
+                   help="LEARNED methods only: register the source under several candidate rotations and keep the "
+                        "best-supported estimate, for clouds whose relative rotation is larger than the model's "
+                        "training range (the shipped models: about 20-40 deg). 'yaw:K' (K headings about z; "
+                        "'yaw:K:y' about y), 'group:T|O|I' (12/24/60 rotations, any orientation); each candidate "
+                        "costs one registration")
     p.add_argument("--threads", type=int, default=1,
                    help="torch intra-op threads for learned methods (default 1: on a shared machine more threads "
                         "were 5-10x slower; raise it on an idle many-core machine)")

@@ -1,0 +1,145 @@
+"""How far can the real pairs be turned before a shipped model fails, and does rotation search bring them back?
+
+    python experiments/rotation_robustness.py                       # 3DMatch with pointdsc-indoor, KITTI with
+                                                                    # pointdsc-outdoor, turned about z
+    python experiments/rotation_robustness.py --axis random --search-indoor group:I --datasets 3dmatch_redkitchen
+
+Each real pair of ``../shared/data/pairs/<dataset>`` is registered with its source turned about its centroid by
+each angle of ``--angles`` (both senses for 0 < angle < 180): about the source frame's z axis (``--axis z``: the
+vertical for LiDAR), or about ``--axes-per-angle`` random axes (``--axis random``, seeded). Methods: the shipped
+model as it comes (``plain``), the same with :class:`pcr_tta.RotationSearch` (``--search-indoor`` /
+``--search-outdoor``), and FPFH + RANSAC (1M iterations, seeded; rotation-invariant, the reference). One torch
+thread. The ground truth follows the turn, so the pair is the same pair in another heading.
+
+Prints a markdown table (successes / registrations per angle and method, with the domain's recall thresholds) and
+writes a recall-against-angle plot to ``--png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _provenance import ROOT, commit  # noqa: E402
+
+from pcr_tta import pretrained, tune_malloc  # noqa: E402
+from pcr_tta.data.folder import FolderPairs  # noqa: E402
+from pcr_tta.methods import build_method  # noqa: E402
+from pcr_tta.metrics import PRESETS, registration_success  # noqa: E402
+from pcr_tta.types import RegistrationPair  # noqa: E402
+
+PAIRS = ROOT.parent / "shared" / "data" / "pairs"
+#: dataset folder -> (shipped model, recall preset)
+DATASETS = {"3dmatch_redkitchen": ("pointdsc-indoor", "indoor"), "kitti_seq00": ("pointdsc-outdoor", "outdoor")}
+
+
+def turn(pair: RegistrationPair, axis: np.ndarray, angle_deg: float) -> RegistrationPair:
+    """The pair with its source turned by ``angle_deg`` about ``axis`` through the source's centroid; the ground
+    truth follows (``T' = T A⁻¹``)."""
+    src = pair.source.double()
+    c = src.mean(0)
+    a = torch.as_tensor(axis, dtype=torch.float64)
+    K = torch.tensor([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]], dtype=torch.float64)
+    th = math.radians(angle_deg)
+    R = torch.eye(3, dtype=torch.float64) + math.sin(th) * K + (1 - math.cos(th)) * (K @ K)
+    A = torch.eye(4, dtype=torch.float64)
+    A[:3, :3], A[:3, 3] = R, c - R @ c
+    T = pair.T_target_source.double() @ torch.linalg.inv(A)
+    return RegistrationPair((src @ R.T + A[:3, 3]).float(), pair.target, T, dict(pair.meta))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=list(DATASETS))
+    p.add_argument("--angles", nargs="+", type=float, default=[0, 30, 60, 90, 120, 150, 180])
+    p.add_argument("--axis", choices=("z", "random"), default="z")
+    p.add_argument("--axes-per-angle", type=int, default=2, help="random axes per angle and pair (--axis random)")
+    p.add_argument("--search-indoor", default="yaw:12", help="RotationSearch spec for the indoor model")
+    p.add_argument("--search-outdoor", default="yaw:8", help="RotationSearch spec for the outdoor model")
+    p.add_argument("--no-ransac", action="store_true", help="leave FPFH + RANSAC out")
+    p.add_argument("--png", default=str(ROOT / "docs" / "results" / "rotation-real.png"))
+    args = p.parse_args()
+    if not PAIRS.is_dir():
+        raise SystemExit(f"{PAIRS} is not present: this experiment runs on the real sample pairs")
+    tune_malloc()
+    torch.set_num_threads(1)
+    started, t_start = commit(), time.perf_counter()
+    rng = np.random.default_rng(0)
+    table: dict[str, dict[str, list[tuple[float, int, int]]]] = {}
+    for dataset in args.datasets:
+        model, preset = DATASETS[dataset]
+        spec = args.search_indoor if preset == "indoor" else args.search_outdoor
+        plain = pretrained(model, steps=0)
+        search = pretrained(model, steps=0, rotation_search=spec)
+        methods = {"plain": plain.register, f"search {spec}": search.register}
+        if not args.no_ransac:
+            methods["fpfh-ransac"] = build_method("fpfh-ransac", preset=preset, seed=0)
+        ds = FolderPairs(PAIRS / dataset)
+        pairs = [ds[i] for i in range(len(ds))]
+        rows: dict[str, list[tuple[float, int, int]]] = {m: [] for m in methods}
+        seconds = {m: 0.0 for m in methods}
+        for angle in args.angles:
+            turned = []
+            for pair in pairs:
+                if args.axis == "z":
+                    signs = [1.0] if angle in (0.0, 180.0) else [1.0, -1.0]
+                    turned += [turn(pair, np.array([0.0, 0.0, s]), angle) for s in signs]
+                else:
+                    for _ in range(args.axes_per_angle):
+                        v = rng.normal(size=3)
+                        turned.append(turn(pair, v / np.linalg.norm(v), angle))
+            for name, fn in methods.items():
+                ok = 0
+                for q in turned:
+                    t0 = time.perf_counter()
+                    T = fn(q.without_ground_truth()).transform.double()
+                    seconds[name] += time.perf_counter() - t0
+                    ok += bool(registration_success(T, q.T_target_source, PRESETS[preset]))
+                rows[name].append((angle, ok, len(turned)))
+                print(f"{dataset} {name:>16s} {angle:5.0f} deg: {ok}/{len(turned)}", file=sys.stderr, flush=True)
+        table[f"{dataset} ({model})"] = rows
+        per = {m: seconds[m] / sum(n for _, _, n in rows[m]) for m in methods}
+        print(f"{dataset}: seconds per registration " + ", ".join(f"{m} {s:.2f}" for m, s in per.items()),
+              file=sys.stderr)
+    axis = "z" if args.axis == "z" else f"{args.axes_per_angle} random axes per pair"
+    print(f"`python experiments/rotation_robustness.py {' '.join(sys.argv[1:])}` at commit `{started}`, "
+          f"axis {axis}, {time.perf_counter() - t_start:.0f} s in all\n")
+    for key, rows in table.items():
+        methods = list(rows)
+        print(f"**{key}**\n\n| turned by | " + " | ".join(methods) + " |\n|---|" + "---|" * len(methods))
+        for i, (angle, _, n) in enumerate(rows[methods[0]]):
+            print(f"| {angle:g} deg | " + " | ".join(f"{rows[m][i][1]}/{n}" for m in methods) + " |")
+        print()
+    _plot(table, args.png, axis)
+    print(f"wrote {args.png}", file=sys.stderr)
+
+
+def _plot(table, path: str, axis: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(table), figsize=(5.5 * len(table), 4), squeeze=False)
+    for ax, (key, rows) in zip(axes[0], table.items()):
+        for name, pts in rows.items():
+            ax.plot([a for a, _, _ in pts], [100 * ok / n for _, ok, n in pts], marker="o", label=name)
+        ax.set(title=key, xlabel=f"source turned by (deg; axis {axis})", ylabel="registration recall (%)",
+               ylim=(-5, 105), xticks=[a for a, _, _ in next(iter(rows.values()))])
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
