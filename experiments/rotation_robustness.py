@@ -3,6 +3,7 @@
     python experiments/rotation_robustness.py                       # 3DMatch with pointdsc-indoor, KITTI with
                                                                     # pointdsc-outdoor, turned about z
     python experiments/rotation_robustness.py --axis random --search-indoor group:I --datasets 3dmatch_redkitchen
+    python experiments/rotation_robustness.py --validation 32 --methods plain --angles 0 15 22.5 30 45
 
 Each real pair of ``../shared/data/pairs/<dataset>`` is registered with its source turned about its centroid by
 each angle of ``--angles`` (both senses for 0 < angle < 180): about the source frame's z axis (``--axis z``: the
@@ -10,6 +11,9 @@ vertical for LiDAR), or about ``--axes-per-angle`` random axes (``--axis random`
 model as it comes (``plain``), the same with :class:`pcr_tta.RotationSearch` (``--search-indoor`` /
 ``--search-outdoor``), and FPFH + RANSAC (1M iterations, seeded; rotation-invariant, the reference). One torch
 thread. The ground truth follows the turn, so the pair is the same pair in another heading.
+
+``--validation N`` replaces the real pairs by the first N *validation* pairs (seed 1) of each model's training
+domain, each turned by one angle of alternating sense: how the search's K was chosen without looking at test pairs.
 
 Prints a markdown table (successes / registrations per angle and method, with the domain's recall thresholds) and
 writes a recall-against-angle plot to ``--png``.
@@ -31,11 +35,13 @@ from _provenance import ROOT, commit  # noqa: E402
 
 from pcr_tta import pretrained, tune_malloc  # noqa: E402
 from pcr_tta.data.folder import FolderPairs  # noqa: E402
+from pcr_tta.data.synthetic import valid_pairs  # noqa: E402
 from pcr_tta.methods import build_method  # noqa: E402
 from pcr_tta.metrics import PRESETS, registration_success  # noqa: E402
 from pcr_tta.types import RegistrationPair  # noqa: E402
 
 PAIRS = ROOT.parent / "shared" / "data" / "pairs"
+VALIDATION_SEED = 1
 #: dataset folder -> (shipped model, recall preset)
 DATASETS = {"3dmatch_redkitchen": ("pointdsc-indoor", "indoor"), "kitti_seq00": ("pointdsc-outdoor", "outdoor")}
 
@@ -63,10 +69,13 @@ def main() -> None:
     p.add_argument("--axes-per-angle", type=int, default=2, help="random axes per angle and pair (--axis random)")
     p.add_argument("--search-indoor", default="yaw:12", help="RotationSearch spec for the indoor model")
     p.add_argument("--search-outdoor", default="yaw:8", help="RotationSearch spec for the outdoor model")
-    p.add_argument("--no-ransac", action="store_true", help="leave FPFH + RANSAC out")
+    p.add_argument("--methods", nargs="+", choices=("plain", "search", "fpfh-ransac"),
+                   default=["plain", "search", "fpfh-ransac"])
+    p.add_argument("--validation", type=int, metavar="N",
+                   help="turn the first N validation pairs (seed 1) of each model's domain instead of the real pairs")
     p.add_argument("--png", default=str(ROOT / "docs" / "results" / "rotation-real.png"))
     args = p.parse_args()
-    if not PAIRS.is_dir():
+    if args.validation is None and not PAIRS.is_dir():
         raise SystemExit(f"{PAIRS} is not present: this experiment runs on the real sample pairs")
     tune_malloc()
     torch.set_num_threads(1)
@@ -76,19 +85,32 @@ def main() -> None:
     for dataset in args.datasets:
         model, preset = DATASETS[dataset]
         spec = args.search_indoor if preset == "indoor" else args.search_outdoor
-        plain = pretrained(model, steps=0)
-        search = pretrained(model, steps=0, rotation_search=spec)
-        methods = {"plain": plain.register, f"search {spec}": search.register}
-        if not args.no_ransac:
+        methods = {}
+        if "plain" in args.methods:
+            methods["plain"] = pretrained(model, steps=0).register
+        if "search" in args.methods:
+            methods[f"search {spec}"] = pretrained(model, steps=0, rotation_search=spec).register
+        if "fpfh-ransac" in args.methods:
             methods["fpfh-ransac"] = build_method("fpfh-ransac", preset=preset, seed=0)
-        ds = FolderPairs(PAIRS / dataset)
-        pairs = [ds[i] for i in range(len(ds))]
+        if args.validation is None:
+            ds = FolderPairs(PAIRS / dataset)
+            pairs = [ds[i] for i in range(len(ds))]
+        else:
+            domain = pretrained(model, steps=0).recipe.domain
+            pairs, _ = valid_pairs(domain.config(), args.validation, VALIDATION_SEED)
+            dataset = f"{domain.name} validation"
         rows: dict[str, list[tuple[float, int, int]]] = {m: [] for m in methods}
         seconds = {m: 0.0 for m in methods}
         for angle in args.angles:
             turned = []
-            for pair in pairs:
-                if args.axis == "z":
+            for i, pair in enumerate(pairs):
+                if args.validation is not None:  # one turn per pair, the sense alternating
+                    axis_vec = np.array([0.0, 0.0, 1.0 if i % 2 else -1.0])
+                    if args.axis == "random":
+                        axis_vec = rng.normal(size=3)
+                        axis_vec /= np.linalg.norm(axis_vec)
+                    turned.append(turn(pair, axis_vec, angle))
+                elif args.axis == "z":
                     signs = [1.0] if angle in (0.0, 180.0) else [1.0, -1.0]
                     turned += [turn(pair, np.array([0.0, 0.0, s]), angle) for s in signs]
                 else:
@@ -103,7 +125,7 @@ def main() -> None:
                     seconds[name] += time.perf_counter() - t0
                     ok += bool(registration_success(T, q.T_target_source, PRESETS[preset]))
                 rows[name].append((angle, ok, len(turned)))
-                print(f"{dataset} {name:>16s} {angle:5.0f} deg: {ok}/{len(turned)}", file=sys.stderr, flush=True)
+                print(f"{dataset} {name:>16s} {angle:5g} deg: {ok}/{len(turned)}", file=sys.stderr, flush=True)
         table[f"{dataset} ({model})"] = rows
         per = {m: seconds[m] / sum(n for _, _, n in rows[m]) for m in methods}
         print(f"{dataset}: seconds per registration " + ", ".join(f"{m} {s:.2f}" for m, s in per.items()),
