@@ -144,6 +144,7 @@ def main() -> None:
 
 
 def _plot(table, path: str, axis: str) -> None:
+    """Grouped bars per angle (lines of equal recall would hide each other), each labelled successes / turns."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -151,12 +152,16 @@ def _plot(table, path: str, axis: str) -> None:
 
     fig, axes = plt.subplots(1, len(table), figsize=(5.5 * len(table), 4), squeeze=False)
     for ax, (key, rows) in zip(axes[0], table.items()):
-        for name, pts in rows.items():
-            ax.plot([a for a, _, _ in pts], [100 * ok / n for _, ok, n in pts], marker="o", label=name)
+        width = 0.8 / len(rows)
+        angles = [a for a, _, _ in next(iter(rows.values()))]
+        for j, (name, pts) in enumerate(rows.items()):
+            x = np.arange(len(pts)) + (j - (len(rows) - 1) / 2) * width
+            bars = ax.bar(x, [100 * ok / n for _, ok, n in pts], width, label=name)
+            ax.bar_label(bars, labels=[f"{ok}/{n}" for _, ok, n in pts], fontsize=7, padding=1)
         ax.set(title=key, xlabel=f"source turned by (deg; axis {axis})", ylabel="registration recall (%)",
-               ylim=(-5, 105), xticks=[a for a, _, _ in next(iter(rows.values()))])
-        ax.grid(alpha=0.3)
-        ax.legend()
+               ylim=(0, 115), xticks=np.arange(len(angles)), xticklabels=[f"{a:g}" for a in angles])
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
