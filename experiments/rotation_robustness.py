@@ -159,9 +159,10 @@ def _plot(table, path: str, axis: str) -> None:
             bars = ax.bar(x, [100 * ok / n for _, ok, n in pts], width, label=name)
             ax.bar_label(bars, labels=[f"{ok}/{n}" for _, ok, n in pts], fontsize=7, padding=1)
         ax.set(title=key, xlabel=f"source turned by (deg; axis {axis})", ylabel="registration recall (%)",
-               ylim=(0, 115), xticks=np.arange(len(angles)), xticklabels=[f"{a:g}" for a in angles])
+               ylim=(0, 130), yticks=range(0, 101, 20), xticks=np.arange(len(angles)),
+               xticklabels=[f"{a:g}" for a in angles])
         ax.grid(alpha=0.3, axis="y")
-        ax.legend(loc="upper right", fontsize=8)
+        ax.legend(loc="upper center", ncol=len(rows), fontsize=8)  # above the 100 % bars, not over them
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -128,6 +128,16 @@ class TestExportAndLoad:
         with pytest.raises(ValueError, match="early_exit"):
             pretrained("tiny", directory=out, early_exit=2.0)
 
+    def test_rotation_search_is_a_validated_setting(self, exported):
+        _, out = exported
+        assert pretrained("tiny", directory=out).rotation_search is None
+        search = pretrained("tiny", directory=out, rotation_search="yaw:4").rotation_search
+        assert search is not None and len(search) == 4 and search.spec == "yaw:4:z"
+        with pytest.raises(ValueError, match="bad rotation search spec 'yaw:0'"):
+            pretrained("tiny", directory=out, rotation_search="yaw:0")
+        with pytest.raises(TypeError, match="rotation_search must be"):
+            pretrained("tiny", directory=out, rotation_search=4)
+
     def test_max_correspondences_is_a_validated_model_setting(self, exported):
         _, out = exported
         default = pretrained("tiny", directory=out)
