@@ -1386,9 +1386,13 @@ def _same_pairs_line(cond: Condition, recs: dict[str, list[dict]], all_recs: dic
                 f"{_pct(d['rr'] - d['diff'])} %, {100 * d['diff']:+.1f} {_interval(d['diff_ci'])} (paired), "
                 f"{d['wins']} gained / {d['losses']} lost")
         if m == "plain" and cond.knobs == other_cond.knobs:
-            same = sum(a["success"] == b["success"] and a["re"] == b["re"] and a["te"] == b["te"]
-                       for a, b in zip(mine, base))
-            text += f"; {same} of {len(mine)} pairs with the same outcome and the same RE and TE to the last bit"
+            outcome = sum(a["success"] == b["success"] for a, b in zip(mine, base))
+            bits = sum(a["re"] == b["re"] and a["te"] == b["te"] for a, b in zip(mine, base))
+            dre = max(abs(a["re"] - b["re"]) for a, b in zip(mine, base))
+            dte = max(abs(a["te"] - b["te"]) for a, b in zip(mine, base))
+            text += (f"; the same outcome on {outcome} of {len(mine)} pairs, the same RE and TE to the last bit on "
+                     f"{bits}, the others within {dre:.2g} deg and {1000 * dte:.2g} mm (float rounding of inference "
+                     "changes made after those records; runs list their commits)")
         elif "rotation_search" in m and cond.knobs != other_cond.knobs:
             lo, hi = _summary(other[m], None)["ci"]
             where = "inside" if lo <= d["rr"] <= hi else ("below" if d["rr"] < lo else "above")

@@ -2,9 +2,9 @@
 
 A learned descriptor is only as rotation-robust as its training augmentation. The shipped encoders saw moderate
 rotations (30 deg per cloud indoors, 15 deg outdoors, ``docs/training.md``), so a pair whose relative rotation is
-much larger fails: on the real 3DMatch pairs, ``pointdsc-indoor`` registers every pair whose source is turned by
-up to 40 deg about a random axis and almost none beyond 90 deg (``docs/rotation.md``). FPFH + RANSAC does not
-care, because FPFH is rotation-invariant.
+much larger fails: on the real 3DMatch pairs, ``pointdsc-indoor`` registers all of them with the source turned by
+45 deg about z and none turned by 90 deg or more; about random axes, 4 of 6 at 60 deg and none at 120 deg
+(``docs/rotation.md``). FPFH + RANSAC does not care, because FPFH is rotation-invariant.
 
 :class:`RotationSearch` removes that limit at a price of K registrations per pair: the source is registered under
 each candidate rotation ``R_k`` (about its centroid), and the estimate that most of its own correspondences agree
