@@ -29,7 +29,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .geometry import apply_transform
+from .geometry import apply_transform, axis_angle_to_matrix
+from .protocol import inlier_labels
 from .types import RegistrationResult
 
 __all__ = ["RotationSearch", "RotationSearchDiagnostics", "search_rotations", "support"]
@@ -125,9 +126,7 @@ class RotationSearch:
             raise ValueError(f"k must be a positive integer, got {k!r}")
         a = _axis(axis)
         angles = 2.0 * math.pi * torch.arange(k, dtype=torch.float64) / k
-        K = torch.tensor([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]], dtype=torch.float64)
-        s, c = torch.sin(angles)[:, None, None], torch.cos(angles)[:, None, None]
-        R = torch.eye(3, dtype=torch.float64) + s * K + (1 - c) * (K @ K)  # Rodrigues
+        R = axis_angle_to_matrix(angles[:, None] * torch.from_numpy(a))  # (k, 3, 3)
         name = axis.lower() if isinstance(axis, str) else ",".join(f"{v:g}" for v in a)
         return cls(R, threshold, f"yaw:{k}:{name}")
 
@@ -209,10 +208,9 @@ def support(result: RegistrationResult, threshold: float) -> int:
     corr = result.correspondences
     if corr.numel() == 0:
         return 0
-    T = result.transform.detach().double()
-    s = result.source_points.detach().double()[corr[:, 0]]
-    t = result.target_points.detach().double()[corr[:, 1]]
-    return int(((apply_transform(T, s) - t).norm(dim=1) < threshold).sum())
+    labels = inlier_labels(result.source_points.detach().double(), result.target_points.detach().double(), corr,
+                           result.transform.detach().double(), threshold)
+    return int(labels.sum())
 
 
 def search_rotations(
