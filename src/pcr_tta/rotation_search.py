@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .geometry import apply_transform, axis_angle_to_matrix
+from .geometry import apply_transform, axis_angle_to_matrix, inverse_transform
 from .protocol import inlier_labels
 from .types import RegistrationResult
 
@@ -254,7 +254,7 @@ def search_rotations(
     supports: list[int] = []
     error: Exception | None = None
     for k in range(len(search)):
-        rotated = (src64 @ A[k, :3, :3].T.to(src64.device) + A[k, :3, 3].to(src64.device)).to(source.dtype)
+        rotated = apply_transform(A[k].to(src64.device), src64).to(source.dtype)
         try:
             result = register(rotated, target)
         except Exception as exc:  # one bad candidate (too few matches, ...) must not end the search
@@ -272,8 +272,7 @@ def search_rotations(
     transform = (result.transform.double() @ A_k).to(result.transform.dtype)
     src_pts = result.source_points
     if src_pts is not None:
-        A_inv = torch.linalg.inv(A_k).to(src_pts.device)
-        src_pts = apply_transform(A_inv, src_pts.double()).to(src_pts.dtype)
+        src_pts = apply_transform(inverse_transform(A_k).to(src_pts.device), src_pts.double()).to(src_pts.dtype)
     extras = dict(result.extras)
     extras["rotation_search"] = RotationSearchDiagnostics(spec=search.spec, index=k, transform=A[k], supports=supports,
                                                           threshold=float(tau), seconds=time.perf_counter() - t0)
