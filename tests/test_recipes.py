@@ -159,7 +159,9 @@ def test_builtin_inits_name_shipped_models_with_the_same_model_section():
             assert all(getattr(theirs, k) == getattr(ours, k) for k in ENCODER_SETTINGS), name
         else:
             assert theirs == ours, name
-            assert RECIPES[name].primary.steps == 0  # the shipped model's primary training is not redone
+            # The shipped model's primary training is not redone on its own data; a fine-tune on other data is.
+            same_data = TrainingRecipe.from_dict(model_card(init)["recipe"]).domain == RECIPES[name].domain
+            assert RECIPES[name].primary.steps == 0 or not same_data, name
 
 
 def test_heads_on_the_shared_encoder_train_the_head_alone_first():

@@ -587,6 +587,23 @@ def _outdoor_aux() -> TrainingRecipe:
     )
 
 
+def _outdoor_yaw() -> TrainingRecipe:
+    """``pointdsc-outdoor`` fine-tuned for any heading: every training source turned about the vertical by a uniform
+    random angle (on top of the 15 deg per-cloud augmentation), so the descriptor must match a sweep in any heading.
+
+    The shipped outdoor encoder saw 15 deg and registers few pairs turned beyond 45 deg (docs/rotation.md). Learning
+    full yaw from scratch did not look affordable on a CPU (full-sphere augmentation indoors: 12.5 % validation RR
+    after 250 steps), so this starts from the trained model; the validation split is turned the same way.
+    """
+    base = _real("pointdsc-outdoor-yaw", "pointdsc", False,
+                 "pointdsc-outdoor fine-tuned on sources turned by a uniform random heading (any yaw)")
+    return base.replace(
+        init="pointdsc-outdoor",
+        domain=dataclasses.replace(base.domain, overrides={"max_rotation_deg": 180.0, "rotation_axis": "vertical"}),
+        primary=dataclasses.replace(base.primary, steps=600, val_every=100, cpu_budget_hours=0.7),
+    )
+
+
 #: DHVR's Hough bins at 30 cm voxels. Upstream has no KITTI setting (its 0.02 m / 0.02 rad are for 5 cm voxels).
 #: Translation votes scatter with the voxel, so the translation bin scales with it (0.4 voxel in both domains);
 #: rotation votes scatter with noise over triplet edge length, both in voxels, so that bin stays. Untrained refiner
@@ -705,6 +722,7 @@ RECIPES: dict[str, TrainingRecipe] = {
         _real("pointdsc-outdoor", "pointdsc", False,
               "FCGF + PointDSC on synthetic LiDAR streets (KITTI-like, 30 cm)"),
         _outdoor_aux(),
+        _outdoor_yaw(),
         _shared_encoder("dgr-indoor", "dgr", "pointdsc-indoor's FCGF + a DGR head on synthetic RGB-D rooms"),
         # The fast k-NN head above sees 16 neighbours in 6-D, where the rigidity cue is weak (AUC 0.72 against 0.96
         # over all correspondences, experiments/dgr_receptive_field.py); DGR's own 6-D ResUNet reaches further

@@ -111,6 +111,34 @@ class TestDomainConfig:
         angle = [float(rotation_error(A, torch.eye(4, dtype=torch.float64))) for A in (A_up, A_free)]
         assert angle[0] > 1.0 and angle[0] == pytest.approx(angle[1], abs=1e-6)
 
+    def test_z_is_the_former_up_bit_for_bit(self):
+        def pair(axis):
+            return SyntheticPairs(shift("object", num_points=300, max_rotation_deg=180.0, rotation_axis=axis), 1,
+                                  seed=3)[0]
+
+        up, z = pair("up"), pair("z")
+        assert torch.equal(up.source, z.source) and torch.equal(up.T_target_source, z.T_target_source)
+
+    def test_a_vertical_extra_rotation_turns_about_the_worlds_up_in_the_source_frame(self):
+        # Pinhole frames are x right, y down, z forward; the synthetic indoor cameras look 5-35 deg down with
+        # ~2 deg of roll, so the world's up in the camera frame lies 5-35 deg from -y, nearly in the y-z plane.
+        # "z" would turn the camera about its optical axis instead.
+        cfg = shift("indoor-rgbd", image_width=40, image_height=30, min_points=50)
+        base = SyntheticPairs(cfg, 3, seed=11)
+        turned = SyntheticPairs(shift(cfg, max_rotation_deg=180.0, rotation_axis="vertical"), 3, seed=11)
+        for i in range(3):
+            A = torch.linalg.inv(turned[i].T_target_source.double()) @ base[i].T_target_source.double()
+            R = A[:3, :3]
+            angle = float(rotation_error(A, torch.eye(4, dtype=torch.float64)))
+            assert angle > 1.0
+            w = torch.stack([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+            axis = w / w.norm()
+            axis = axis if axis[1] < 0 else -axis  # the sense toward up (-y)
+            from_minus_y = math.degrees(math.acos(float(-axis[1])))
+            assert 4.0 < from_minus_y < 36.0, from_minus_y
+            assert abs(float(axis[0])) < math.sin(math.radians(8.0))
+            assert torch.equal(turned[i].target, base[i].target)
+
     def test_fingerprint_changes_with_any_knob(self):
         assert DOMAINS["object"].fingerprint() != shift("object", noise_std=0.0021).fingerprint()
         assert DOMAINS["object"].fingerprint() == dataclasses.replace(DOMAINS["object"]).fingerprint()

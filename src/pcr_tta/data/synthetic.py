@@ -118,9 +118,13 @@ class DomainConfig:
         max_view_tries: source viewpoints tried to meet ``overlap_range``.
         max_rotation_deg: extra random rotation of the source cloud about its centroid, angle uniform in
             ``[0, max]``, degrees (0 = off); makes the ground truth harder than the sensor motion alone.
-        rotation_axis: axis of that extra rotation: ``"random"`` (uniform on the sphere) or ``"up"`` (the scene's
-            vertical z axis, either sense, so ``max_rotation_deg=180`` is a uniform yaw: a gravity-aligned scan in an
-            unknown heading). The same random draws either way, so the two differ only in the axis.
+        rotation_axis: axis of that extra rotation, either sense: ``"random"`` (uniform on the sphere),
+            ``"vertical"`` (the world's up direction in the source's sensor frame, so ``max_rotation_deg=180`` is a
+            uniform heading: a gravity-aligned scan in an unknown heading, for any sensor), or ``"z"`` (the sensor
+            frame's z axis: the vertical for a LiDAR frame, up to its ~1 deg of tilt, but the *optical axis* of a
+            pinhole frame, x right, y down, z forward, so a roll there). ``"up"`` is the former name of ``"z"``,
+            kept so that configurations and records made with it reproduce; it is the vertical only for LiDAR
+            frames. The same random draws for every axis, so they differ only in the axis.
         max_translation_m: extra random translation of the source, norm uniform in ``[0, max]``, metres.
         object_scale_m: ``(min, max)`` object diameter, metres (object scenes).
         object_distance_factor: ``(min, max)`` camera distance as a multiple of the distance at which the object
@@ -233,8 +237,8 @@ class DomainConfig:
         if isinstance(self.scene_detail, bool) or self.scene_detail not in (0, 1):
             raise ValueError(f"scene_detail must be 0 or 1, got {self.scene_detail!r}")
         setf("scene_detail", int(self.scene_detail))
-        if self.rotation_axis not in ("random", "up"):
-            raise ValueError(f"rotation_axis must be 'random' or 'up', got {self.rotation_axis!r}")
+        if self.rotation_axis not in ROTATION_AXES:
+            raise ValueError(f"rotation_axis must be one of {ROTATION_AXES}, got {self.rotation_axis!r}")
         if not isinstance(self.strict_overlap, bool):
             raise ValueError(f"strict_overlap must be True or False, got {self.strict_overlap!r}")
         setf("lidar_vertical_fov_deg", _range_pair(self.lidar_vertical_fov_deg, "lidar_vertical_fov_deg", -90, 90))
@@ -267,6 +271,9 @@ class DomainConfig:
         blob = json.dumps([GENERATOR_VERSION, data], sort_keys=True)
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
+
+#: Axes of the extra source rotation (:attr:`DomainConfig.rotation_axis`); ``"up"`` is the former name of ``"z"``.
+ROTATION_AXES = ("random", "vertical", "z", "up")
 
 _LATER_DEFAULTS = {"scene_detail": 0, "dropout_ratio": 0.0, "depth_quantization": 0.0, "lidar_ring_bias_deg": 0.0,
                    "strict_overlap": False, "rotation_axis": "random"}
@@ -581,13 +588,20 @@ def _finalize(cfg: DomainConfig, scan: RangeScan, rng: np.random.Generator) -> n
     return pts
 
 
-def _random_motion(cfg: DomainConfig, centroid: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """``(4, 4)`` extra motion of the source: rotation about its centroid, then a translation."""
+def _random_motion(cfg: DomainConfig, centroid: np.ndarray, rng: np.random.Generator,
+                   up: np.ndarray) -> np.ndarray:
+    """``(4, 4)`` extra motion of the source: rotation about its centroid, then a translation.
+
+    ``up`` is the world's up direction in the source's sensor frame (unit ``(3,)``), the axis of
+    ``rotation_axis="vertical"``. Every axis uses the same draws: the sense comes from the sign of the random
+    axis's component along the chosen one."""
     A = np.eye(4)
     if cfg.max_rotation_deg > 0:
         axis = _unit(rng.normal(size=3))
-        if cfg.rotation_axis == "up":
+        if cfg.rotation_axis in ("z", "up"):
             axis = np.array([0.0, 0.0, 1.0 if axis[2] >= 0 else -1.0])
+        elif cfg.rotation_axis == "vertical":
+            axis = up if axis @ up >= 0 else -up
         angle = np.radians(rng.uniform(0.0, cfg.max_rotation_deg))
         K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
         A[:3, :3] = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
@@ -702,7 +716,8 @@ def _one_pair(cfg: DomainConfig, seed: int, scene: Scene, raycaster: Any, sensor
             raise PairGenerationError(f"{cfg.name} seed {seed}: {name} cloud has {cloud.shape[0]} points after corruption")
     T = np.linalg.inv(target_scan.T_world_sensor) @ source_scan.T_world_sensor
     if cfg.max_rotation_deg > 0 or cfg.max_translation_m > 0:
-        A = _random_motion(cfg, source.mean(0), rng_view)
+        up = source_scan.T_world_sensor[:3, :3].T @ np.array([0.0, 0.0, 1.0])  # world z in the source frame
+        A = _random_motion(cfg, source.mean(0), rng_view, up / np.linalg.norm(up))
         source = source @ A[:3, :3].T + A[:3, 3]
         T = T @ np.linalg.inv(A)
     T[3] = (0.0, 0.0, 0.0, 1.0)
