@@ -587,20 +587,26 @@ def _outdoor_aux() -> TrainingRecipe:
     )
 
 
-def _outdoor_yaw() -> TrainingRecipe:
-    """``pointdsc-outdoor`` fine-tuned for any heading: every training source turned about the vertical by a uniform
-    random angle (on top of the 15 deg per-cloud augmentation), so the descriptor must match a sweep in any heading.
+def _any_heading(indoor: bool) -> TrainingRecipe:
+    """A shipped PointDSC model fine-tuned for any heading: every training source turned about the world's vertical
+    (in its sensor frame) by a uniform random angle, on top of the per-cloud augmentation, so the descriptor must
+    match a scan in any heading. The validation split is turned the same way.
 
-    The shipped outdoor encoder saw 15 deg and registers few pairs turned beyond 45 deg (docs/rotation.md). Learning
-    full yaw from scratch did not look affordable on a CPU (full-sphere augmentation indoors: 12.5 % validation RR
-    after 250 steps), so this starts from the trained model; the validation split is turned the same way.
+    The shipped encoders saw 30 / 15 deg and register few pairs turned beyond 45 deg (docs/rotation.md). Learning
+    full rotation from scratch did not look affordable on a CPU (full-sphere augmentation indoors: 12.5 % validation
+    RR after 250 steps), so this starts from the trained model and learns one more degree of freedom. Primary stage
+    only: the indoor model's auxiliary heads would no longer fit the new encoder, so both run without TTA.
     """
-    base = _real("pointdsc-outdoor-yaw", "pointdsc", False,
-                 "pointdsc-outdoor fine-tuned on sources turned by a uniform random heading (any yaw)")
+    init = "pointdsc-indoor" if indoor else "pointdsc-outdoor"
+    base = _real(f"{init}-yaw", "pointdsc", indoor,
+                 f"{init} fine-tuned on sources turned by a uniform random heading (any yaw)")
     return base.replace(
-        init="pointdsc-outdoor",
+        init=init,
         domain=dataclasses.replace(base.domain, overrides={"max_rotation_deg": 180.0, "rotation_axis": "vertical"}),
-        primary=dataclasses.replace(base.primary, steps=600, val_every=100, cpu_budget_hours=0.7),
+        primary=dataclasses.replace(base.primary, steps=600, val_every=100, cpu_budget_hours=0.8 if indoor else 0.7),
+        joint=dataclasses.replace(base.joint, steps=0, cpu_budget_hours=0.0),
+        meta=dataclasses.replace(base.meta, steps=0, cpu_budget_hours=0.0),
+        tta=dataclasses.replace(base.tta, steps=0),
     )
 
 
@@ -722,7 +728,8 @@ RECIPES: dict[str, TrainingRecipe] = {
         _real("pointdsc-outdoor", "pointdsc", False,
               "FCGF + PointDSC on synthetic LiDAR streets (KITTI-like, 30 cm)"),
         _outdoor_aux(),
-        _outdoor_yaw(),
+        _any_heading(indoor=True),
+        _any_heading(indoor=False),
         _shared_encoder("dgr-indoor", "dgr", "pointdsc-indoor's FCGF + a DGR head on synthetic RGB-D rooms"),
         # The fast k-NN head above sees 16 neighbours in 6-D, where the rigidity cue is weak (AUC 0.72 against 0.96
         # over all correspondences, experiments/dgr_receptive_field.py); DGR's own 6-D ResUNet reaches further
