@@ -114,6 +114,9 @@ class Condition:
     #: The test pairs' SyntheticPairs seed: :data:`TEST_SEED`, or :data:`CONFIRM_SEED` for a confirmation run on
     #: pairs no earlier condition saw (a variant that looked better on ``indoor``'s pairs, tested afresh).
     seed: int = TEST_SEED
+    #: A correction of the declaration found after the run (dated), printed after the question: the declaration
+    #: itself stays as it was written before the run.
+    correction: str = ""
 
     @property
     def directory(self) -> Path | None:
@@ -390,7 +393,27 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                        "estimate with the most supporting correspondences. Reading decided before the run: the search "
                        "recovers the rotation range if its recall here lies within noise of `indoor-search`'s on the "
                        "unturned pairs (inside its 95 % interval). FPFH is rotation-invariant, so FPFH + RANSAC is not "
-                       "rerun here: `indoor` has it on the unturned pairs."),
+                       "rerun here: `indoor` has it on the unturned pairs.",
+              correction="(2026-12-24, after the run) The indoor clouds are in the camera's frame (x right, y down, "
+                         "z forward), where `rotation_axis=\"up\"` (now named `\"z\"`, the same draws) is the "
+                         "*optical axis*: the source here was rolled about the optical axis, not turned about the "
+                         "vertical, and `yaw:12` searched rolls. The numbers stand for that rotation. Outdoors the "
+                         "LiDAR's z is the vertical. [indoor-vertical](#indoor-vertical) turns the indoor source about "
+                         "the vertical."),
+    Condition("indoor-vertical", "Unknown heading, indoor, about the vertical: the source turned about the world's up "
+              "axis, with and without a rotation search about the camera's y axis", INDOOR, "indoor-varied", "indoor",
+              ("plain", "plain[rotation_search=yaw:12:y]"),
+              knobs={"max_rotation_deg": 180.0, "rotation_axis": "vertical"}, ablation=True, same_pairs="indoor-search",
+              question="`indoor`'s pairs with the source turned about the world's vertical (in the camera's frame) by "
+                       "an angle uniform in [0, 180] deg, either sense: a handheld RGB-D scan in an unknown heading, "
+                       "as `indoor-yaw` meant to be (see its correction). The search rings 12 rotations, 30 deg apart, "
+                       "about the camera's y axis, which is the vertical only for a level camera: the synthetic "
+                       "cameras look 5-35 deg down, so a y-ring candidate can be up to 18 deg (5 deg pitch) to 71 deg "
+                       "(35 deg) from the true turn (computed for 12 candidates), beyond the model's range for the "
+                       "steeper views. Reading decided before the run: the y-ring recovers headings if its recall "
+                       "lies inside `indoor-search`'s `yaw:12` interval on the unturned pairs; expected below it, by "
+                       "the pairs whose camera looks steeply down. Plain should fail about as often as in "
+                       "`indoor-yaw`."),
     Condition("outdoor-search", "Rotation search on pairs that need none, outdoor", OUTDOOR, "outdoor-varied",
               "outdoor", ("plain", "plain[rotation_search=yaw:8]"), ablation=True, same_pairs="outdoor",
               question="`outdoor`'s pairs as they come: does searching 8 yaws cost recall where plain inference needs "
@@ -1060,18 +1083,37 @@ def _rotation_findings(summaries: dict[str, dict[str, dict]]) -> list[str]:
         cond = CONDITIONS[c]
         other = summaries.get(cond.same_pairs or "")
         search = next((m for m in s if "rotation_search" in m), None)
-        if other is None or search is None or search not in other or cond.knobs == CONDITIONS[cond.same_pairs].knobs:
+        theirs = next((m for m in (other or {}) if "rotation_search" in m), None)
+        if other is None or search is None or theirs is None or cond.knobs == CONDITIONS[cond.same_pairs].knobs:
             continue
-        p, q, ps, qs = s["plain"], s[search], other["plain"], other[search]
+        p, q, ps, qs = s["plain"], s[search], other["plain"], other[theirs]
         cost = q["seconds"] / p["seconds"] if p["seconds"] > 0 else math.nan
-        rows.append(f"[{c}](#{c}) ({cond.model}, {p['pairs']} pairs): plain {_pct(p['rr'])} % turned against "
-                    f"{_pct(ps['rr'])} % unturned; `{search}` {_pct(q['rr'])} % {_interval_pct(q['ci'])} turned, "
-                    f"{_pct(qs['rr'])} % {_interval_pct(qs['ci'])} unturned, at {cost:.1f}x plain's median seconds")
+        spec = f"`{search}`" + (f" ({spec_of(theirs)} unturned)" if theirs != search else "")
+        rows.append(f"[{c}](#{c}) ({cond.model}, {p['pairs']} pairs, turned about {_turn_axis(cond)}): plain "
+                    f"{_pct(p['rr'])} % turned against {_pct(ps['rr'])} % unturned; {spec} {_pct(q['rr'])} % "
+                    f"{_interval_pct(q['ci'])} turned, {_pct(qs['rr'])} % {_interval_pct(qs['ci'])} unturned, at "
+                    f"{cost:.1f}x plain's median seconds")
     if not rows:
         return []
-    return ["", "- **Unknown heading** (the source turned by a uniform random yaw; "
-            "[`RotationSearch`](rotation.md) registers it under K headings and keeps the best-supported estimate): "
+    return ["", "- **Unknown heading** (the source turned by a uniform random angle about one axis; "
+            "[`RotationSearch`](rotation.md) registers it under K rotations and keeps the best-supported estimate): "
             + "; ".join(rows) + "."]
+
+
+def spec_of(method: str) -> str:
+    """``"yaw:12:y"`` from ``"plain[rotation_search=yaw:12:y]"``."""
+    return "`" + method.split("rotation_search=", 1)[1].split(",")[0].rstrip("]") + "`"
+
+
+def _turn_axis(cond: Condition) -> str:
+    """The axis a turned condition rotates its source about, in words (``rotation_axis`` in the camera's or the
+    LiDAR's frame)."""
+    axis = cond.knobs.get("rotation_axis", "random")
+    if axis == "vertical":
+        return "the vertical"
+    if axis in ("z", "up"):
+        return "the vertical (LiDAR z)" if get_domain(cond.domain).sensor == "lidar" else "the optical axis (camera z)"
+    return "random axes"
 
 
 def _interval_pct(ci) -> str:
@@ -1374,15 +1416,17 @@ def _same_pairs_line(cond: Condition, recs: dict[str, list[dict]], all_recs: dic
     other_cond, other = CONDITIONS[other_name], all_recs[other_name]
     parts = []
     for m in recs:
-        if m not in other:
+        theirs_m = m if m in other else next((o for o in other if "rotation_search" in m and "rotation_search" in o),
+                                             None)
+        if theirs_m is None:
             continue
-        theirs = {r["index"]: r for r in other[m]}
+        theirs = {r["index"]: r for r in other[theirs_m]}
         mine = [r for r in recs[m] if r["index"] in theirs]
         if not mine:
             continue
         base = [theirs[r["index"]] for r in mine]
         d = _summary(mine, base)
-        text = (f"`{m}` here against `{m}` on [{other_name}](#{other_name})'s pairs: {_pct(d['rr'])} vs "
+        text = (f"`{m}` here against `{theirs_m}` on [{other_name}](#{other_name})'s pairs: {_pct(d['rr'])} vs "
                 f"{_pct(d['rr'] - d['diff'])} %, {100 * d['diff']:+.1f} {_interval(d['diff_ci'])} (paired), "
                 f"{d['wins']} gained / {d['losses']} lost")
         if m == "plain" and cond.knobs == other_cond.knobs:
@@ -1394,7 +1438,7 @@ def _same_pairs_line(cond: Condition, recs: dict[str, list[dict]], all_recs: dic
                      f"{bits}, the others within {dre:.2g} deg and {1000 * dte:.2g} mm (float rounding of inference "
                      "changes made after those records; runs list their commits)")
         elif "rotation_search" in m and cond.knobs != other_cond.knobs:
-            lo, hi = _summary(other[m], None)["ci"]
+            lo, hi = _summary(other[theirs_m], None)["ci"]
             where = "inside" if lo <= d["rr"] <= hi else ("below" if d["rr"] < lo else "above")
             text += (f"; the reading fixed before the run: the search recovers the rotation range if its recall here "
                      f"lies inside {other_name}'s 95 % interval [{_pct(lo)}, {_pct(hi)}]: it lies {where}")
@@ -1452,6 +1496,7 @@ def _condition_section(name: str, cond: Condition, state: dict, methods: list[st
     runs = state.get("runs", [])
     first, last = (runs[0], runs[-1]) if runs else ({}, {})
     sec = [f"## {name}", "", f"**{cond.title}.** {cond.question}", "",
+           *([f"**Correction.** {cond.correction}", ""] if cond.correction else []),
            f"Model `{cond.model}` (sha256 `{state['sha256'][:12]}`, test-time settings {state['test_time']}); "
            f"pairs: " + (f"the real pairs of `../shared/data/pairs/{cond.domain.split(':', 1)[1]}`"
                          if cond.real else
