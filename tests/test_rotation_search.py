@@ -59,7 +59,12 @@ class TestCandidates:
         assert RotationSearch.parse("yaw:12:y").spec == "yaw:12:y"
         assert len(RotationSearch.parse("group:I")) == 60
         assert RotationSearch.parse("yaw:4", threshold=0.2).threshold == 0.2
-        for bad in ("yaw", "yaw:0", "yaw:x", "yaw:8:w", "group:Q", "spin:8", ""):
+        # A measured up vector (a tilted camera's gravity) round-trips through the spec the search records.
+        tilted = RotationSearch.yaw(6, (0.0, -0.88, -0.46))
+        again = RotationSearch.parse(tilted.spec)
+        assert again.spec == tilted.spec and torch.allclose(again.rotations, tilted.rotations, atol=1e-5)
+        for bad in ("yaw", "yaw:0", "yaw:x", "yaw:8:w", "yaw:8:1,2", "yaw:8:0,0,0", "yaw:8:a,b,c", "group:Q",
+                    "spin:8", ""):
             with pytest.raises(ValueError, match="bad rotation search spec"):
                 RotationSearch.parse(bad)
         with pytest.raises(TypeError, match="spec must be a str"):

@@ -1070,9 +1070,10 @@ def _add_method_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rotation-search", metavar="SPEC",
                    help="LEARNED methods only: register the source under several candidate rotations and keep the "
                         "best-supported estimate, for clouds whose relative rotation is larger than the model's "
-                        "training range (the shipped models: about 20-40 deg). 'yaw:K' (K headings about z; "
-                        "'yaw:K:y' about y), 'group:T|O|I' (12/24/60 rotations, any orientation); each candidate "
-                        "costs one registration")
+                        "training range (the shipped models: about 20-40 deg). 'yaw:K' (K headings about z, the "
+                        "vertical of a LiDAR frame); 'yaw:K:y' about y (the vertical of a level camera frame, whose z "
+                        "is the optical axis); 'yaw:K:a,b,c' about a measured up vector; 'group:T|O|I' (12/24/60 "
+                        "rotations, any orientation); each candidate costs one registration")
     p.add_argument("--threads", type=int, default=1,
                    help="torch intra-op threads for learned methods (default 1: on a shared machine more threads "
                         "were 5-10x slower; raise it on an idle many-core machine)")

@@ -3,15 +3,16 @@
 A learned descriptor is only as rotation-robust as its training augmentation. The shipped encoders saw moderate
 rotations (30 deg per cloud indoors, 15 deg outdoors, ``docs/training.md``), so a pair whose relative rotation is
 much larger fails: on the real 3DMatch pairs, ``pointdsc-indoor`` registers all of them with the source turned by
-45 deg about z and none turned by 90 deg or more; about random axes, 4 of 6 at 60 deg and none at 120 deg
-(``docs/rotation.md``). FPFH + RANSAC does not care, because FPFH is rotation-invariant.
+45 deg about its frame's z axis (the camera's optical axis) and none turned by 90 deg or more; about random axes,
+4 of 6 at 60 deg and none at 120 deg (``docs/rotation.md``). FPFH + RANSAC does not care, because FPFH is rotation-invariant.
 
 :class:`RotationSearch` removes that limit at a price of K registrations per pair: the source is registered under
 each candidate rotation ``R_k`` (about its centroid), and the estimate that most of its own correspondences agree
 with (RANSAC's support count, at the model's inlier threshold) is kept, composed back into the source's frame.
 Candidates only need to land one of them within the model's robust range of the true rotation: a ring of yaws
-about the up axis for gravity-aligned scans (LiDAR, terrestrial scanners, most RGB-D rigs), a finite rotation
-group (scipy's ``T``, ``O`` or ``I``: 12, 24, 60 rotations) for arbitrary orientations.
+about the up axis for gravity-aligned scans (z of a LiDAR frame; y of a level camera frame, whose z is the optical
+axis; the measured up vector of a tilted camera), a finite rotation group (scipy's ``T``, ``O`` or ``I``: 12, 24,
+60 rotations) for arbitrary orientations.
 
 Use it through :class:`~pcr_tta.TTAWrapper` (``rotation_search=``) or :func:`pcr_tta.pretrained`
 (``rotation_search="yaw:8"``); test-time adaptation is unaffected (its auxiliary tasks see each cloud alone), and
@@ -49,6 +50,12 @@ def _check_threshold(threshold: object) -> None:
 
 def _axis(axis: AxisLike) -> np.ndarray:
     if isinstance(axis, str):
+        if "," in axis:  # "a,b,c", as RotationSearch.spec writes a vector axis
+            try:
+                return _axis([float(v) for v in axis.split(",")])
+            except ValueError:
+                raise ValueError(f"axis must be 'x', 'y', 'z' or a finite non-zero 3-vector such as '0,-0.9,-0.4', "
+                                 f"got {axis!r}") from None
         if axis.lower() not in _AXES:
             raise ValueError(f"axis must be 'x', 'y', 'z' or a 3-vector, got {axis!r}")
         return np.array(_AXES[axis.lower()])
@@ -119,8 +126,12 @@ class RotationSearch:
     def yaw(cls, k: int = 8, axis: AxisLike = "z", *, threshold: float | None = None) -> "RotationSearch":
         """``k`` rotations by ``360 deg * i / k`` (``i = 0 … k-1``, the identity first) about ``axis``.
 
-        For gravity-aligned clouds whose up axis is ``axis`` (``"z"`` for LiDAR and the synthetic scenes). Choose
-        ``k`` so that half the spacing, ``180 / k`` deg, lies inside the model's robust range.
+        For clouds in an unknown heading about a known up direction ``axis``, in the source's frame: ``"z"`` for a
+        LiDAR frame (x forward, y left, z up); ``"y"`` for a *level* camera frame (x right, y down, z forward: the
+        synthetic indoor clouds, 3DMatch's fragments), where ``"z"`` is the optical axis and its ring searches
+        rolls; the measured up vector (an IMU's gravity, the floor's normal) for a tilted camera, since a ring
+        about the wrong axis misses a turn about the right one by up to twice the tilt. Choose ``k`` so that half
+        the spacing, ``180 / k`` deg, lies inside the model's robust range.
         """
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ValueError(f"k must be a positive integer, got {k!r}")
@@ -149,7 +160,8 @@ class RotationSearch:
 
     @classmethod
     def parse(cls, spec: str, *, threshold: float | None = None) -> "RotationSearch":
-        """``"yaw:K"``, ``"yaw:K:AXIS"`` (AXIS ``x``/``y``/``z``) or ``"group:T|O|I"``, as the command line takes."""
+        """``"yaw:K"``, ``"yaw:K:AXIS"`` (AXIS ``x``/``y``/``z`` or a vector ``a,b,c``) or ``"group:T|O|I"``, as the
+        command line takes."""
         if not isinstance(spec, str):
             raise TypeError(f"a rotation search spec must be a str such as 'yaw:8', got {type(spec).__name__}")
         parts = spec.strip().split(":")
@@ -160,7 +172,7 @@ class RotationSearch:
                 return cls.group(parts[1], threshold=threshold)
         except ValueError as exc:
             raise ValueError(f"bad rotation search spec {spec!r}: {exc}") from None
-        raise ValueError(f"bad rotation search spec {spec!r}: use 'yaw:K', 'yaw:K:AXIS' (AXIS x, y or z) or "
+        raise ValueError(f"bad rotation search spec {spec!r}: use 'yaw:K', 'yaw:K:AXIS' (AXIS x, y, z or a,b,c) or "
                          "'group:T', 'group:O', 'group:I'")
 
     # -------------------------------------------------------------------------------------------- geometry
