@@ -152,8 +152,9 @@ DGR_OUTDOOR_AUX = "dgr-outdoor-aux"
 #: The DHVR head trained on pointdsc-outdoor-aux's encoder (recipe ``dhvr-outdoor``, shipped 2026-12-24): TTA on,
 #: its conditions re-test the auxiliary-trained outdoor model's pairs.
 DHVR_OUTDOOR = "dhvr-outdoor"
-#: The shipped PointDSC models fine-tuned on sources in any heading (recipes ``pointdsc-*-yaw``).
-INDOOR_YAW, OUTDOOR_YAW = "pointdsc-indoor-yaw", "pointdsc-outdoor-yaw"
+#: The shipped outdoor PointDSC model fine-tuned on sources in any heading (recipe ``pointdsc-outdoor-yaw``; its
+#: indoor counterpart failed the shipping rule, docs/rotation.md).
+OUTDOOR_YAW = "pointdsc-outdoor-yaw"
 _CLASSICAL = ("fpfh-ransac", "fgr")
 #: Where experiments/train_seeds.py exports the retrained stages (not committed: rerun it to make them).
 SEED_WEIGHTS = "runs/seeds/weights"
@@ -443,21 +444,6 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               question="`outdoor`'s pairs, unturned, registered by `pointdsc-outdoor-yaw`: what learning headings "
                        "cost on the pairs the shipped model was trained for. Reading decided before the run: it costs "
                        "recall if the paired difference against plain `pointdsc-outdoor` excludes 0 below."),
-    Condition("indoor-anyheading", "A model for any heading, indoor: pointdsc-indoor fine-tuned on sources turned about "
-              "the vertical, on the turned pairs", INDOOR_YAW, "indoor-varied", "indoor", ("plain",),
-              knobs={"max_rotation_deg": 180.0, "rotation_axis": "vertical"}, ablation=True,
-              versus="indoor-vertical",
-              question="`indoor-vertical`'s pairs (the source turned about the world's vertical by a uniform random "
-                       "angle), registered by `pointdsc-indoor-yaw`: the shipped indoor model given 600 more primary "
-                       "steps on training sources turned the same way (recipe `pointdsc-indoor-yaw`; no auxiliary "
-                       "training, so no TTA), plain inference. Reading decided before the run: the fine-tune learned "
-                       "headings if its recall here lies inside its own unturned recall's 95 % interval "
-                       "(`indoor-anyheading-unturned`)."),
-    Condition("indoor-anyheading-unturned", "A model for any heading, indoor: the same model on the pairs as they "
-              "come", INDOOR_YAW, "indoor-varied", "indoor", ("plain",), ablation=True, versus="indoor",
-              question="`indoor`'s pairs, unturned, registered by `pointdsc-indoor-yaw`. Reading decided before the "
-                       "run: learning headings costs recall if the paired difference against plain `pointdsc-indoor` "
-                       "excludes 0 below."),
     Condition("dhvr-outdoor-outliers60-threads-fresh", "Control on fresh pairs, second backbone outdoors: plain "
               "inference on two torch threads against one, 60 % outliers", DHVR_OUTDOOR, "outdoor-varied", "outdoor",
               ("plain", "plain[threads=2]"), knobs={"outlier_ratio": 0.6}, ablation=True, seed=CONFIRM_SEED,

@@ -7,7 +7,9 @@
 
 Each real pair of ``../shared/data/pairs/<dataset>`` is registered with its source turned about its centroid by
 each angle of ``--angles`` (both senses for 0 < angle < 180): about the source frame's z axis (``--axis z``: the
-vertical for LiDAR), or about ``--axes-per-angle`` random axes (``--axis random``, seeded). Methods: the shipped
+vertical for LiDAR, the optical axis for a camera frame such as 3DMatch's), its y axis (``--axis y``: the vertical of a
+level camera, x right, y down), a vector of that frame (``--axis a,b,c``: e.g. a measured floor normal), or about
+``--axes-per-angle`` random axes (``--axis random``, seeded). Methods: the shipped
 model as it comes (``plain``), the same with :class:`pcr_tta.RotationSearch` (``--search-indoor`` /
 ``--search-outdoor``), and FPFH + RANSAC (1M iterations, seeded; rotation-invariant, the reference). One torch
 thread. The ground truth follows the turn, so the pair is the same pair in another heading.
@@ -61,11 +63,26 @@ def turn(pair: RegistrationPair, axis: np.ndarray, angle_deg: float) -> Registra
     return RegistrationPair((src @ R.T + A[:3, 3]).float(), pair.target, T, dict(pair.meta))
 
 
+def _axis_arg(text: str) -> np.ndarray | str:
+    """``--axis``: ``"random"``, or the unit vector of ``x`` / ``y`` / ``z`` / ``a,b,c``."""
+    named = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
+    if text == "random":
+        return text
+    try:
+        v = np.array(named[text] if text in named else [float(t) for t in text.split(",")], dtype=np.float64)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: use x, y, z, random or a vector a,b,c") from None
+    if v.shape != (3,) or not np.isfinite(v).all() or np.linalg.norm(v) == 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: a vector a,b,c must have three finite, not all zero, parts")
+    return v / np.linalg.norm(v)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=list(DATASETS))
     p.add_argument("--angles", nargs="+", type=float, default=[0, 30, 60, 90, 120, 150, 180])
-    p.add_argument("--axis", choices=("z", "random"), default="z")
+    p.add_argument("--axis", type=_axis_arg, default="z",
+                   help="x, y or z of the source's frame, a vector a,b,c in it, or random (default z)")
     p.add_argument("--axes-per-angle", type=int, default=2, help="random axes per angle and pair (--axis random)")
     p.add_argument("--search-indoor", default="yaw:12", help="RotationSearch spec for the indoor model")
     p.add_argument("--search-outdoor", default="yaw:8", help="RotationSearch spec for the outdoor model")
@@ -105,14 +122,15 @@ def main() -> None:
             turned = []
             for i, pair in enumerate(pairs):
                 if args.validation is not None:  # one turn per pair, the sense alternating
-                    axis_vec = np.array([0.0, 0.0, 1.0 if i % 2 else -1.0])
-                    if args.axis == "random":
+                    if isinstance(args.axis, str):  # random
                         axis_vec = rng.normal(size=3)
                         axis_vec /= np.linalg.norm(axis_vec)
+                    else:
+                        axis_vec = args.axis if i % 2 else -args.axis
                     turned.append(turn(pair, axis_vec, angle))
-                elif args.axis == "z":
+                elif not isinstance(args.axis, str):
                     signs = [1.0] if angle in (0.0, 180.0) else [1.0, -1.0]
-                    turned += [turn(pair, np.array([0.0, 0.0, s]), angle) for s in signs]
+                    turned += [turn(pair, s * args.axis, angle) for s in signs]
                 else:
                     for _ in range(args.axes_per_angle):
                         v = rng.normal(size=3)
@@ -130,7 +148,9 @@ def main() -> None:
         per = {m: seconds[m] / sum(n for _, _, n in rows[m]) for m in methods}
         print(f"{dataset}: seconds per registration " + ", ".join(f"{m} {s:.2f}" for m, s in per.items()),
               file=sys.stderr)
-    axis = "z" if args.axis == "z" else f"{args.axes_per_angle} random axes per pair"
+    axis = (f"{args.axes_per_angle} random axes per pair" if isinstance(args.axis, str)
+            else ",".join(f"{v:g}" for v in args.axis))
+    axis = {"0,0,1": "z", "0,1,0": "y", "1,0,0": "x"}.get(axis, axis)
     print(f"`python experiments/rotation_robustness.py {' '.join(sys.argv[1:])}` at commit `{started}`, "
           f"axis {axis}, {time.perf_counter() - t_start:.0f} s in all\n")
     for key, rows in table.items():
