@@ -37,7 +37,7 @@ from _provenance import ROOT, commit  # noqa: E402
 
 from pcr_tta import pretrained, tune_malloc  # noqa: E402
 from pcr_tta.data.folder import FolderPairs  # noqa: E402
-from pcr_tta.data.synthetic import valid_pairs  # noqa: E402
+from pcr_tta.data.synthetic import shift, valid_pairs  # noqa: E402
 from pcr_tta.methods import build_method  # noqa: E402
 from pcr_tta.metrics import PRESETS, registration_success  # noqa: E402
 from pcr_tta.types import RegistrationPair  # noqa: E402
@@ -84,6 +84,8 @@ def main() -> None:
     p.add_argument("--axis", type=_axis_arg, default="z",
                    help="x, y or z of the source's frame, a vector a,b,c in it, or random (default z)")
     p.add_argument("--axes-per-angle", type=int, default=2, help="random axes per angle and pair (--axis random)")
+    p.add_argument("--model-indoor", default=DATASETS["3dmatch_redkitchen"][0], help="shipped model for 3DMatch")
+    p.add_argument("--model-outdoor", default=DATASETS["kitti_seq00"][0], help="shipped model for KITTI")
     p.add_argument("--search-indoor", default="yaw:12", help="RotationSearch spec for the indoor model")
     p.add_argument("--search-outdoor", default="yaw:8", help="RotationSearch spec for the outdoor model")
     p.add_argument("--methods", nargs="+", choices=("plain", "search", "fpfh-ransac"),
@@ -100,7 +102,8 @@ def main() -> None:
     rng = np.random.default_rng(0)
     table: dict[str, dict[str, list[tuple[float, int, int]]]] = {}
     for dataset in args.datasets:
-        model, preset = DATASETS[dataset]
+        preset = DATASETS[dataset][1]
+        model = args.model_indoor if preset == "indoor" else args.model_outdoor
         spec = args.search_indoor if preset == "indoor" else args.search_outdoor
         methods = {}
         if "plain" in args.methods:
@@ -114,7 +117,10 @@ def main() -> None:
             pairs = [ds[i] for i in range(len(ds))]
         else:
             domain = pretrained(model, steps=0).recipe.domain
-            pairs, _ = valid_pairs(domain.config(), args.validation, VALIDATION_SEED)
+            cfg = domain.config()
+            if cfg.max_rotation_deg:  # a model trained on turned sources (pointdsc-*-yaw): turn unturned pairs here
+                cfg = shift(cfg, max_rotation_deg=0.0)
+            pairs, _ = valid_pairs(cfg, args.validation, VALIDATION_SEED)
             dataset = f"{domain.name} validation"
         rows: dict[str, list[tuple[float, int, int]]] = {m: [] for m in methods}
         seconds = {m: 0.0 for m in methods}

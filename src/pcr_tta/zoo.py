@@ -90,7 +90,9 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
             ``"dgr-outdoor"``: ``pointdsc-outdoor-aux``'s encoder with a trained DGR inlier network, TTA on, and
             upstream's GlobalRegistration and ICP refinements after weighted Procrustes; ``"dgr-outdoor-aux"``:
             ``dgr-outdoor`` after joint and meta-auxiliary training, FCGF's descriptor loss kept, same refinements);
-            ``"dhvr-outdoor"``: ``pointdsc-outdoor-aux``'s encoder with a trained DHVR head, TTA on).
+            ``"dhvr-outdoor"``: ``pointdsc-outdoor-aux``'s encoder with a trained DHVR head, TTA on;
+            ``"pointdsc-outdoor-yaw"``: ``pointdsc-outdoor`` fine-tuned on sweeps turned by a uniform random
+            heading, for LiDAR pairs in any relative heading at one registration per pair, TTA off).
         device: where the wrapper lives.
         directory: read the files from here instead of the package (for exported, not yet shipped models).
         **overrides: test-time settings to change on the returned wrapper: :class:`~pcr_tta.InnerLoopConfig`
