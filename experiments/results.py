@@ -444,6 +444,24 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               question="`outdoor`'s pairs, unturned, registered by `pointdsc-outdoor-yaw`: what learning headings "
                        "cost on the pairs the shipped model was trained for. Reading decided before the run: it costs "
                        "recall if the paired difference against plain `pointdsc-outdoor` excludes 0 below."),
+    Condition("outdoor-yaw-fpfh", "FPFH + RANSAC in an unknown heading: Open3D's unoriented normals against normals "
+              "oriented towards the centroid", OUTDOOR, "outdoor-varied", "outdoor",
+              ("plain", "fpfh-ransac", "fpfh-ransac[normal_orientation=centroid]"),
+              knobs={"max_rotation_deg": 180.0, "rotation_axis": "up"}, ablation=True, same_pairs="outdoor-yaw",
+              question="`outdoor-yaw`'s pairs. `outdoor-yaw` did not rerun FPFH + RANSAC, declaring FPFH rotation-"
+                       "invariant; but Open3D leaves each normal's sign to its eigen-solver, a turned cloud gets about "
+                       "a third of its normals flipped (`tests/test_baselines.py`), and `pointdsc-outdoor-yaw`'s "
+                       "evaluation on turned pairs measured RANSAC at 54.5 % (docs/pretrained.md) against 86.5 % on "
+                       "unturned ones. Readings decided before the run: unoriented normals cost RANSAC recall here if "
+                       "`fpfh-ransac`'s paired difference against `outdoor`'s `fpfh-ransac` on the unturned pairs "
+                       "excludes 0 below; normals oriented towards each cloud's centroid restore it if that variant's "
+                       "recall lies inside `outdoor`'s `fpfh-ransac` interval."),
+    Condition("outdoor-fpfh-centroid", "FPFH + RANSAC with normals oriented towards the centroid, on the pairs as they "
+              "come", OUTDOOR, "outdoor-varied", "outdoor", ("plain", "fpfh-ransac[normal_orientation=centroid]"),
+              ablation=True, same_pairs="outdoor",
+              question="`outdoor`'s pairs unturned: does orienting the normals cost RANSAC anything where the two "
+                       "clouds' signs already agree? Reading decided before the run: it costs recall if the paired "
+                       "difference against `outdoor`'s `fpfh-ransac` excludes 0 below."),
     Condition("dhvr-outdoor-outliers60-threads-fresh", "Control on fresh pairs, second backbone outdoors: plain "
               "inference on two torch threads against one, 60 % outliers", DHVR_OUTDOOR, "outdoor-varied", "outdoor",
               ("plain", "plain[threads=2]"), knobs={"outlier_ratio": 0.6}, ablation=True, seed=CONFIRM_SEED,
@@ -1433,8 +1451,10 @@ def _same_pairs_line(cond: Condition, recs: dict[str, list[dict]], all_recs: dic
     other_cond, other = CONDITIONS[other_name], all_recs[other_name]
     parts = []
     for m in recs:
+        # The same method, else for a variant the other condition lacks: its search (a rotation search of another
+        # spec) or its base method (``fpfh-ransac`` for ``fpfh-ransac[normal_orientation=centroid]``).
         theirs_m = m if m in other else next((o for o in other if "rotation_search" in m and "rotation_search" in o),
-                                             None)
+                                             m.split("[", 1)[0] if m.split("[", 1)[0] in other else None)
         if theirs_m is None:
             continue
         theirs = {r["index"]: r for r in other[theirs_m]}

@@ -110,6 +110,40 @@ class TestComputeFpfh:
         pts, feat = compute_fpfh(obj.source, voxel_size=VOXEL)
         assert pts.shape[1] == 3 and feat.shape == (pts.shape[0], 33)
 
+    @staticmethod
+    def _turned_features(cloud, orientation):
+        """FPFH of ``cloud`` and of ``cloud`` turned by 126 deg about a tilted axis (no voxelisation, so the points
+        are the same points), point by point."""
+        from dataclasses import replace
+
+        from scipy.spatial.transform import Rotation
+
+        config = replace(BASELINE_PRESETS["indoor"], voxel_size=VOXEL, voxelize=False,
+                         normal_orientation=orientation)
+        R = Rotation.from_rotvec(np.radians(126.0) * np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93]))
+        x = cloud.double().numpy()
+        _, a = compute_fpfh(x, voxel_size=VOXEL, config=config)
+        _, b = compute_fpfh(x @ R.as_matrix().T, voxel_size=VOXEL, config=config)
+        return np.abs(a - b).max(axis=1)  # (N,) worst bin difference per point
+
+    def test_normals_towards_the_centroid_make_fpfh_rotation_invariant(self, obj):
+        # Most points get the same descriptor to rounding; a few differ where a neighbour sits on a search radius
+        # or a normal is perpendicular to the direction of the centroid.
+        diff = self._turned_features(obj.source, "centroid")
+        assert np.median(diff) < 1e-6 and np.mean(diff > 1.0) < 0.1
+
+    def test_unoriented_normals_are_what_makes_fpfh_rotation_variant(self, obj):
+        # Open3D's sign is the eigen-solver's: a rotated cloud gets some normals flipped, and FPFH's angles with them.
+        # (If a later Open3D oriented normals consistently, this test tells the docs to stop saying otherwise.)
+        diff = self._turned_features(obj.source, "none")
+        assert np.mean(diff > 1.0) > 0.5
+
+    def test_bad_normal_orientation_is_named(self):
+        from dataclasses import replace
+
+        with pytest.raises(ValueError, match="normal_orientation"):
+            replace(BASELINE_PRESETS["indoor"], normal_orientation="up")
+
 
 class TestSeedsAndCost:
     """Seeded results are a function of (seed, pair) only; each cloud pays for one normal estimation."""

@@ -47,6 +47,12 @@ class BaselineConfig:
         icp_distance_mult: ICP max correspondence distance / voxel.
         voxelize: downsample to the voxel grid first (``False``: use the clouds as given; ``voxel_size`` then only
             sets the length scale of the radii and distances).
+        normal_orientation: the sign of each estimated normal, which FPFH's angles depend on. ``"none"`` (the
+            default, the usual Open3D pipeline): the eigen-solver's sign, which is arbitrary and not covariant: a
+            rotation of the cloud flips about a third of the normals, so FPFH is *not* rotation-invariant in
+            practice (docs/rotation.md measures what that costs RANSAC). ``"centroid"``: towards the cloud's
+            centroid, covariant under any rigid motion. ``"origin"``: towards the frame's origin, i.e. facing the
+            sensor for a scan in its own sensor frame.
     """
 
     voxel_size: float
@@ -55,6 +61,16 @@ class BaselineConfig:
     ransac_distance_mult: float = 1.5
     icp_distance_mult: float = 1.5
     voxelize: bool = True
+    normal_orientation: str = "none"
+
+    def __post_init__(self) -> None:
+        if self.normal_orientation not in NORMAL_ORIENTATIONS:
+            raise ValueError(f"normal_orientation must be one of {NORMAL_ORIENTATIONS}, "
+                             f"got {self.normal_orientation!r}")
+
+
+#: Values of :attr:`BaselineConfig.normal_orientation`.
+NORMAL_ORIENTATIONS = ("none", "centroid", "origin")
 
 
 BASELINE_PRESETS: dict[str, BaselineConfig] = {
@@ -88,6 +104,9 @@ def _cloud(points: np.ndarray, voxel_size: float, config: BaselineConfig) -> Any
     pcd.estimate_normals(
         o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius_mult * voxel_size, max_nn=30)
     )
+    if config.normal_orientation != "none" and len(pcd.points):
+        where = np.asarray(pcd.points).mean(axis=0) if config.normal_orientation == "centroid" else np.zeros(3)
+        pcd.orient_normals_towards_camera_location(where)
     return pcd
 
 

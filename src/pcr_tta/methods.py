@@ -121,7 +121,8 @@ class _Classical:
 
     def __init__(self, kind: str, preset: str, voxel_size: float | None, seed: int | None,
                  max_iterations: int, icp: bool, *, confidence: float = 0.999,
-                 ransac_distance_mult: float | None = None, voxelize: bool = True) -> None:
+                 ransac_distance_mult: float | None = None, voxelize: bool = True,
+                 normal_orientation: str = "none") -> None:
         from .baselines import BASELINE_PRESETS, BaselineConfig
 
         base = BASELINE_PRESETS[preset]
@@ -139,6 +140,7 @@ class _Classical:
             ransac_distance_mult=base.ransac_distance_mult if ransac_distance_mult is None else ransac_distance_mult,
             icp_distance_mult=base.icp_distance_mult,
             voxelize=bool(voxelize),
+            normal_orientation=normal_orientation,
         )
         self.kind, self.seed, self.max_iterations, self.icp = kind, seed, max_iterations, icp
         self.confidence = float(confidence)
@@ -169,13 +171,15 @@ def _stable_hash(text: str) -> int:
 def _classical_builder(kind: str, iterations: int, icp: bool) -> _Builder:
     def build(*, preset: str, checkpoint: Any, tta: bool, voxel_size: float | None = None, seed: int | None = 0,
               max_iterations: int | None = None, confidence: float = 0.999,
-              ransac_distance_mult: float | None = None, voxelize: bool = True) -> Method:
+              ransac_distance_mult: float | None = None, voxelize: bool = True,
+              normal_orientation: str = "none") -> Method:
         if checkpoint is not None:
             raise ValueError("classical methods take no checkpoint")
         if tta:
             raise ValueError("classical methods have no parameters to adapt; use tta=False")
         return _Classical(kind, preset, voxel_size, seed, max_iterations or iterations, icp, confidence=confidence,
-                          ransac_distance_mult=ransac_distance_mult, voxelize=voxelize)
+                          ransac_distance_mult=ransac_distance_mult, voxelize=voxelize,
+                          normal_orientation=normal_orientation)
 
     return build
 
