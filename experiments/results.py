@@ -402,7 +402,8 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                          "*optical axis*: the source here was rolled about the optical axis, not turned about the "
                          "vertical, and `yaw:12` searched rolls. The numbers stand for that rotation. Outdoors the "
                          "LiDAR's z is the vertical. [indoor-vertical](#indoor-vertical) turns the indoor source about "
-                         "the vertical."),
+                         "the vertical. Its premise that FPFH is rotation-invariant does not hold for FPFH as run here "
+                         "(Open3D's unoriented normals): see [outdoor-yaw-fpfh](#outdoor-yaw-fpfh)."),
     Condition("indoor-vertical", "Unknown heading, indoor, about the vertical: the source turned about the world's up "
               "axis, with and without a rotation search about the camera's y axis", INDOOR, "indoor-varied", "indoor",
               ("plain", "plain[rotation_search=yaw:12:y]"),
@@ -429,7 +430,10 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                        "deg, either sense (a LiDAR sweep in an unknown heading, as at a loop closure). Trained with "
                        "15 deg of rotation augmentation; on 32 validation pairs plain recall stayed at 32 / 32 turned "
                        "by ±22.5 deg and fell to 30 at ±30, so the search uses 8 yaws, 45 deg apart. Reading decided "
-                       "before the run, as indoors: against `outdoor-search`'s interval."),
+                       "before the run, as indoors: against `outdoor-search`'s interval.",
+              correction="(2026-12-24, after the run) Not rerunning FPFH + RANSAC here assumed FPFH rotation-invariant; "
+                         "with Open3D's unoriented normals it is not: [outdoor-yaw-fpfh](#outdoor-yaw-fpfh) runs it "
+                         "on these pairs."),
     Condition("outdoor-anyheading", "A model for any heading, outdoor: pointdsc-outdoor fine-tuned on sources turned "
               "about the vertical, on the turned pairs", OUTDOOR_YAW, "outdoor-varied", "outdoor", ("plain",),
               knobs={"max_rotation_deg": 180.0, "rotation_axis": "up"}, ablation=True, versus="outdoor-yaw",

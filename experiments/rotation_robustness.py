@@ -11,7 +11,8 @@ vertical for LiDAR, the optical axis for a camera frame such as 3DMatch's), its 
 level camera, x right, y down), a vector of that frame (``--axis a,b,c``: e.g. a measured floor normal), or about
 ``--axes-per-angle`` random axes (``--axis random``, seeded). Methods: the shipped
 model as it comes (``plain``), the same with :class:`pcr_tta.RotationSearch` (``--search-indoor`` /
-``--search-outdoor``), and FPFH + RANSAC (1M iterations, seeded; rotation-invariant, the reference). One torch
+``--search-outdoor``), and FPFH + RANSAC (1M iterations, seeded; rotation-invariant up to the sign of Open3D's unoriented normals, the
+reference). One torch
 thread. The ground truth follows the turn, so the pair is the same pair in another heading.
 
 ``--validation N`` replaces the real pairs by the first N *validation* pairs (seed 1) of each model's training

@@ -4,7 +4,8 @@ A learned descriptor is only as rotation-robust as its training augmentation. Th
 rotations (30 deg per cloud indoors, 15 deg outdoors, ``docs/training.md``), so a pair whose relative rotation is
 much larger fails: on the real 3DMatch pairs, ``pointdsc-indoor`` registers all of them with the source turned by
 45 deg about its frame's z axis (the camera's optical axis) and none turned by 90 deg or more; about random axes,
-4 of 6 at 60 deg and none at 120 deg (``docs/rotation.md``). FPFH + RANSAC does not care, because FPFH is rotation-invariant.
+4 of 6 at 60 deg and none at 120 deg (``docs/rotation.md``). FPFH + RANSAC registers them all, because FPFH is
+rotation-invariant (up to the sign of its normals: :attr:`pcr_tta.baselines.BaselineConfig.normal_orientation`).
 
 :class:`RotationSearch` removes that limit at a price of K registrations per pair: the source is registered under
 each candidate rotation ``R_k`` (about its centroid), and the estimate that most of its own correspondences agree
