@@ -451,7 +451,7 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("outdoor-yaw-fpfh", "FPFH + RANSAC in an unknown heading: Open3D's unoriented normals against normals "
               "oriented towards the centroid", OUTDOOR, "outdoor-varied", "outdoor",
               ("plain", "fpfh-ransac", "fpfh-ransac[normal_orientation=centroid]"),
-              knobs={"max_rotation_deg": 180.0, "rotation_axis": "up"}, ablation=True, same_pairs="outdoor-yaw",
+              knobs={"max_rotation_deg": 180.0, "rotation_axis": "up"}, ablation=True, same_pairs="outdoor",
               question="`outdoor-yaw`'s pairs. `outdoor-yaw` did not rerun FPFH + RANSAC, declaring FPFH rotation-"
                        "invariant; but Open3D leaves each normal's sign to its eigen-solver, a turned cloud gets about "
                        "a third of its normals flipped (`tests/test_baselines.py`), and `pointdsc-outdoor-yaw`'s "
@@ -466,6 +466,15 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               question="`outdoor`'s pairs unturned: does orienting the normals cost RANSAC anything where the two "
                        "clouds' signs already agree? Reading decided before the run: it costs recall if the paired "
                        "difference against `outdoor`'s `fpfh-ransac` excludes 0 below."),
+    Condition("indoor-fpfh-centroid", "FPFH + RANSAC with normals oriented towards the centroid, indoors, on the pairs "
+              "as they come", INDOOR, "indoor-varied", "indoor", ("plain", "fpfh-ransac[normal_orientation=centroid]"),
+              ablation=True, same_pairs="indoor",
+              question="`indoor`'s pairs: outdoors, orienting the normals cost RANSAC nothing on unturned pairs (+2.3 "
+                       "[-1.7, +6.3], `outdoor-fpfh-centroid`) and restored it on turned ones; is it a stronger "
+                       "baseline indoors, where issue 8's recall bar (the model at least RANSAC's recall) is closest? "
+                       "Readings decided before the run: orienting changes RANSAC's recall if the paired difference "
+                       "against `indoor`'s `fpfh-ransac` excludes 0; the bar holds against the oriented variant if "
+                       "its paired difference to plain `pointdsc-indoor` here is not above 0."),
     Condition("dhvr-outdoor-outliers60-threads-fresh", "Control on fresh pairs, second backbone outdoors: plain "
               "inference on two torch threads against one, 60 % outliers", DHVR_OUTDOOR, "outdoor-varied", "outdoor",
               ("plain", "plain[threads=2]"), knobs={"outlier_ratio": 0.6}, ablation=True, seed=CONFIRM_SEED,
