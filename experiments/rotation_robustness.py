@@ -40,6 +40,7 @@ from pcr_tta import pretrained, tune_malloc  # noqa: E402
 from pcr_tta.data.folder import FolderPairs  # noqa: E402
 from pcr_tta.data.synthetic import shift, valid_pairs  # noqa: E402
 from pcr_tta.methods import build_method  # noqa: E402
+from pcr_tta.rotation_search import _axis  # noqa: E402
 from pcr_tta.metrics import PRESETS, registration_success  # noqa: E402
 from pcr_tta.types import RegistrationPair  # noqa: E402
 
@@ -65,17 +66,14 @@ def turn(pair: RegistrationPair, axis: np.ndarray, angle_deg: float) -> Registra
 
 
 def _axis_arg(text: str) -> np.ndarray | str:
-    """``--axis``: ``"random"``, or the unit vector of ``x`` / ``y`` / ``z`` / ``a,b,c``."""
-    named = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
+    """``--axis``: ``"random"``, or the unit vector of ``x`` / ``y`` / ``z`` / ``a,b,c`` (parsed as
+    :class:`pcr_tta.RotationSearch` parses its axes)."""
     if text == "random":
         return text
     try:
-        v = np.array(named[text] if text in named else [float(t) for t in text.split(",")], dtype=np.float64)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: use x, y, z, random or a vector a,b,c") from None
-    if v.shape != (3,) or not np.isfinite(v).all() or np.linalg.norm(v) == 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: a vector a,b,c must have three finite, not all zero, parts")
-    return v / np.linalg.norm(v)
+        return _axis(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: random, or {exc}") from None
 
 
 def main() -> None:
