@@ -1136,7 +1136,8 @@ def _rotation_findings(summaries: dict[str, dict[str, dict]]) -> list[str]:
             continue
         p, q, ps, qs = s["plain"], s[search], other["plain"], other[theirs]
         cost = q["seconds"] / p["seconds"] if p["seconds"] > 0 else math.nan
-        spec = f"`{search}`" + (f" ({spec_of(theirs)} unturned)" if theirs != search else "")
+        spec = f"`{search}`" + (f" (`{parse_method(theirs)[1]['rotation_search']}` unturned)"
+                                if theirs != search else "")
         rows.append(f"[{c}](#{c}) ({cond.model}, {p['pairs']} pairs, turned about {_turn_axis(cond)}): plain "
                     f"{_pct(p['rr'])} % turned against {_pct(ps['rr'])} % unturned; {spec} {_pct(q['rr'])} % "
                     f"{_interval_pct(q['ci'])} turned, {_pct(qs['rr'])} % {_interval_pct(qs['ci'])} unturned, at "
@@ -1146,11 +1147,6 @@ def _rotation_findings(summaries: dict[str, dict[str, dict]]) -> list[str]:
     return ["", "- **Unknown heading** (the source turned by a uniform random angle about one axis; "
             "[`RotationSearch`](rotation.md) registers it under K rotations and keeps the best-supported estimate): "
             + "; ".join(rows) + "."]
-
-
-def spec_of(method: str) -> str:
-    """``"yaw:12:y"`` from ``"plain[rotation_search=yaw:12:y]"``."""
-    return "`" + method.split("rotation_search=", 1)[1].split(",")[0].rstrip("]") + "`"
 
 
 def _turn_axis(cond: Condition) -> str:
@@ -1466,8 +1462,9 @@ def _same_pairs_line(cond: Condition, recs: dict[str, list[dict]], all_recs: dic
     for m in recs:
         # The same method, else for a variant the other condition lacks: its search (a rotation search of another
         # spec) or its base method (``fpfh-ransac`` for ``fpfh-ransac[normal_orientation=centroid]``).
+        base = parse_method(m)[0]
         theirs_m = m if m in other else next((o for o in other if "rotation_search" in m and "rotation_search" in o),
-                                             m.split("[", 1)[0] if m.split("[", 1)[0] in other else None)
+                                             base if base in other else None)
         if theirs_m is None:
             continue
         theirs = {r["index"]: r for r in other[theirs_m]}
