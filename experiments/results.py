@@ -45,7 +45,7 @@ import torch
 from tqdm.auto import tqdm
 
 from _provenance import commit
-from train_seeds import ABLATIONS, CONTINUES
+from train_seeds import ABLATIONS, CONTINUES, WIDTHS, get_training_recipe
 
 from pcr_tta._atomic import atomic_write
 from pcr_tta.data.folder import FolderPairs
@@ -181,6 +181,16 @@ SEED_FAMILIES: dict[str, dict[str, Any]] = {
                     "FCGF's descriptor loss back on; GlobalRegistration + ICP as the shipped cards set; seed 0's "
                     "joint stage, which the shipped model does not keep, comes from running the shipped run again "
                     "from the shipped `dgr-outdoor` with seed 0)"},
+}
+#: The encoder's width (issue 8's "say which size you chose and why"): ``pointdsc-indoor``'s primary stage with
+#: FCGF's widths changed (experiments/train_seeds.py :data:`~train_seeds.WIDTHS`), against the recipe's widths'
+#: primary stages of the same training seeds (the seeds section's indoor conditions), on ``indoor``'s pairs. Key ->
+#: label and, per training seed, the condition that tests it.
+WIDTH_SEEDS = (1,)
+WIDTH_ROWS: dict[str, tuple[str, dict[int, str]]] = {
+    "half": ("half the recipe's", {s: f"indoor-width-half-seed{s}" for s in WIDTH_SEEDS}),
+    "recipe": ("the recipe's (shipped)", {s: f"indoor-seed{s}-primary" for s in (1, 2)}),
+    "fcgf": ("FCGF's official", {s: f"indoor-width-fcgf-seed{s}" for s in WIDTH_SEEDS}),
 }
 #: The training-time task ablation (issue 11's "tasks" row, retrained rather than switched off at test time):
 #: ``dgr-outdoor-aux``'s joint and meta stages run again from ``dgr-outdoor`` with fewer auxiliary tasks, and a
@@ -572,6 +582,16 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                           "steps. Its plain recall against the auxiliary-trained rows says what the tasks add."),
                 ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage="meta", family="dgr-tasks")
       for seed in TASK_SEEDS for key in ("none", "rec", "rec-cc")],
+    *[Condition(f"indoor-width-{key}-seed{seed}",
+                f"Encoder width, seed {seed}: pointdsc-indoor's primary stage with {WIDTH_ROWS[key][0]} FCGF widths",
+                f"{INDOOR}-{key}-s{seed}-primary", "indoor-varied", "indoor", ("plain",),
+                question=("Does the encoder's size limit accuracy? The recipe's primary stage (the same pairs, steps, "
+                          "head and seed) with FCGF's widths " + " / ".join(map(str, WIDTHS[f"{INDOOR}-{key}"]))
+                          + ", against the recipe's widths' primary stage of the same seed (`indoor-seed"
+                          f"{seed}-primary`). Declared before the runs: a width is \"better\" or \"worse\" only "
+                          "if the paired interval excludes 0."),
+                ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage="primary", family="indoor-width")
+      for seed in WIDTH_SEEDS for key in ("half", "fcgf")],
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-3dmatch-dhvr", "Real scans, second backbone: 3DMatch (redkitchen), the DHVR model", DHVR,
@@ -1371,6 +1391,60 @@ def tasks_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
     return lines + [""]
 
 
+def widths_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
+    """The encoder's width (:data:`WIDTH_ROWS`): per width, its encoder's parameters, plain recall per training
+    seed, and the paired difference to the recipe's widths of the same seeds (outcomes averaged per pair over the
+    seeds both have, as the seeds section does)."""
+    done = {key: {s: _by_index(records[n]["plain"]) for s, n in row.items() if n in records}
+            for key, (_, row) in WIDTH_ROWS.items()}
+    if not (done["half"] or done["fcgf"]):
+        return []
+    from pcr_tta.training import build_wrapper
+
+    def recipe_of(key: str):
+        return get_recipe(INDOOR) if key == "recipe" else get_training_recipe(f"{INDOOR}-{key}")
+
+    base = get_recipe(INDOOR)
+    lines = ["## Encoder width", "",
+             f"`{INDOOR}`'s primary stage ({base.primary.steps} × {base.primary.batch_size} steps, encoder + head, "
+             "FCGF's descriptor loss on) trained again with other FCGF widths and nothing else changed, against the "
+             "recipe's widths trained with the same seeds (the seeds section's indoor *primary* rows), on `indoor`'s "
+             "pairs, plain inference. Trained by " + ", ".join(
+                 f"`python experiments/train_seeds.py --recipe {r} --seeds {' '.join(map(str, WIDTH_SEEDS))}`"
+                 for r in WIDTHS) + ". Widths: encoder at strides 1, 2, 4, 8 / decoder at the same strides.", "",
+             "| FCGF widths | encoder / decoder | encoder parameters | seeds | pairs | plain RR % (per seed) | "
+             "− the recipe's widths, same seeds [paired 95 %] | s/pair (median) |", "|---|---|---|---|---|---|---|---|"]
+    for key, (label, row) in WIDTH_ROWS.items():
+        mine = done[key]
+        r = recipe_of(key)
+        params = sum(p.numel() for p in build_wrapper(r).model.encoder.parameters())
+        widths = f"{tuple(r.model.fcgf_channels)} / {tuple(r.model.fcgf_tr_channels)}"
+        if not mine:
+            lines.append(f"| {label} | {widths} | {params / 1e6:.2f} M | — | — | not run yet | — | — |")
+            continue
+        seeds = sorted(mine)
+        pairs = sorted(set.intersection(*(set(mine[s]) for s in seeds)))
+        plain = np.mean([[mine[s][i] for i in pairs] for s in seeds], axis=0).astype(float)
+        cell = "—"
+        if key != "recipe":
+            ref_seeds = [s for s in seeds if s in done["recipe"]]
+            common = sorted(set(pairs).intersection(*(set(done["recipe"][s]) for s in ref_seeds))) if ref_seeds else []
+            if common:
+                a = np.mean([[mine[s][i] for i in common] for s in ref_seeds], axis=0).astype(float)
+                b = np.mean([[done["recipe"][s][i] for i in common] for s in ref_seeds], axis=0).astype(float)
+                ci = bootstrap_interval(a, b, seed=1)
+                reading = "better" if ci[0] > 0 else "worse" if ci[1] < 0 else "no measurable difference"
+                cell = f"{100 * (a.mean() - b.mean()):+.1f} {_interval(ci)} ({reading})"
+            else:
+                cell = "seeds missing"
+        per_seed = ", ".join(_pct(np.mean([mine[s][i] for i in pairs])) for s in seeds)
+        secs = statistics.median(x["seconds"] for s in seeds for x in records[row[s]]["plain"])
+        lines.append(f"| {label} | {widths} | {params / 1e6:.2f} M | {', '.join(map(str, seeds))} | {len(pairs)} | "
+                     f"{_pct(plain.mean())} ({per_seed}) | {cell} | {secs:.2f} |")
+    return lines + ["", "Seconds per pair come from runs on a shared, noisy machine; the encoder's own time at "
+                        "20 k points is measured side by side in docs/training.md.", ""]
+
+
 def _common(state: dict) -> tuple[list[str], dict[str, list[dict]]]:
     """The methods' records restricted to the pairs every method finished (a run may stop between methods)."""
     methods = state["methods"]
@@ -1688,6 +1762,7 @@ def render() -> str:
         out += ["![registration recall per condition, 95 % intervals](results/recall.png)", ""]
     out += seeds_section(all_recs, states)
     out += tasks_section(all_recs)
+    out += widths_section(all_recs)
     out += sections
     for name, mcond in MULTIWAY.items():
         path = RECORDS / f"{name}.json"

@@ -75,13 +75,21 @@ ABLATIONS: dict[str, tuple[str, tuple[str, ...]]] = {
     "dgr-outdoor-aux-rec": ("dgr-outdoor-aux", ("reconstruction",)),
     "dgr-outdoor-aux-rec-cc": ("dgr-outdoor-aux", ("reconstruction", "correspondence")),
 }
+#: The encoder's width (issue 8: "say which size you chose and why, accuracy vs time, measured"): ``pointdsc-indoor``'s
+#: primary stage with FCGF's widths changed and nothing else (the same pairs, steps, head and seed). ``-half`` halves
+#: every width of the recipe's (16, 32, 64, 64) / (32, 32, 32, 64); ``-fcgf`` is FCGF's official (32, 64, 128, 256)
+#: / (64, 64, 64, 128). Primary stage only: the comparison is with the recipe's own primary-stage seeds.
+WIDTHS: dict[str, tuple[tuple[int, int, int, int], tuple[int, int, int, int]]] = {
+    "pointdsc-indoor-half": ((8, 16, 32, 32), (16, 16, 16, 32)),
+    "pointdsc-indoor-fcgf": ((32, 64, 128, 256), (64, 64, 64, 128)),
+}
 RECIPES = ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dgr-outdoor", "dgr-outdoor-aux",
-           *ABLATIONS)
+           *ABLATIONS, *WIDTHS)
 #: A recipe that continues another's run of the same seed (its ``init``); for seed 0, the shipped model.
 CONTINUES = {"pointdsc-outdoor-aux": "pointdsc-outdoor", "dgr-outdoor-aux": "dgr-outdoor",
              **{name: "dgr-outdoor" for name in ABLATIONS}}
 #: A recipe whose shipped model is one of its stages: its seeds train up to that stage only.
-SHIPPED_STAGE = {"dgr-outdoor": "primary"}
+SHIPPED_STAGE = {"dgr-outdoor": "primary", **{name: "primary" for name in WIDTHS}}
 #: Recipes whose exports take the shipped model's card ``test_time`` settings (chosen on seed 0's validation runs,
 #: not chosen again per seed): DGR's refinements, which training never runs.
 SHIPPED_TEST_TIME = ("dgr-outdoor", "dgr-outdoor-aux", *ABLATIONS)
@@ -91,12 +99,21 @@ SEED_ZERO = ("dgr-outdoor-aux", *ABLATIONS)
 
 
 def base_recipe(name: str) -> str:
-    """The shipped recipe ``name`` is (itself, or the recipe an ablation varies)."""
+    """The shipped recipe ``name`` is (itself, or the recipe an ablation or a width variant varies)."""
+    if name in WIDTHS:
+        return "pointdsc-indoor"
     return ABLATIONS[name][0] if name in ABLATIONS else name
 
 
 def get_training_recipe(name: str) -> TrainingRecipe:
-    """A recipe of :data:`RECIPES`: a built-in one, or an ablation of :data:`ABLATIONS` built from its base."""
+    """A recipe of :data:`RECIPES`: a built-in one, or an ablation of :data:`ABLATIONS` or a width variant of
+    :data:`WIDTHS` built from its base."""
+    if name in WIDTHS:
+        recipe = get_recipe(base_recipe(name))
+        channels, tr_channels = WIDTHS[name]
+        return recipe.replace(
+            name=name, description=f"{recipe.name} with FCGF widths {channels} / {tr_channels} (primary stage only)",
+            model=dataclasses.replace(recipe.model, fcgf_channels=channels, fcgf_tr_channels=tr_channels))
     if name not in ABLATIONS:
         return get_recipe(name)
     base, tasks = ABLATIONS[name]

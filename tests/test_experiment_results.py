@@ -48,6 +48,10 @@ def test_every_condition_is_well_formed(results):
                 assert c.recipe in train_seeds.ABLATIONS and c.training_seed in results.TASK_SEEDS
                 assert name in results.TASK_ROWS[c.recipe.removeprefix("dgr-outdoor-aux-")][1].values()
                 others = [n for _, row in results.TASK_ROWS.values() for n in row.values()]
+            elif c.family == "indoor-width":  # a width variant's rows compare with the recipe's own seeds
+                assert c.recipe in train_seeds.WIDTHS and c.stage == "primary" and c.training_seed != 0
+                assert name in results.WIDTH_ROWS[c.recipe.removeprefix("pointdsc-indoor-")][1].values()
+                others = results.WIDTH_ROWS["recipe"][1].values()
             else:  # seed 0 is the shipped model; only a stage it does not keep is retrained
                 assert c.family in results.SEED_FAMILIES and c.training_seed is not None
                 if c.training_seed == 0:
@@ -321,6 +325,40 @@ def test_tasks_section_compares_each_task_set_with_no_auxiliary_training_and_wit
     # the reference rows compare with each other
     assert "| 0, 1 | 4 | 62.5 (50.0, 75.0) | — | -37.5 [" in text  # primary: its "- no aux." cell is itself
     assert results.tasks_section({k: v for k, v in recs.items() if not k.startswith("dgr-tasks")}) == []
+
+
+def test_width_recipes_change_only_the_encoders_widths_and_train_the_primary_stage(results):
+    train_seeds = importlib.import_module("train_seeds")
+    from pcr_tta.recipes import get_recipe
+
+    full = get_recipe("pointdsc-indoor")
+    for name, (channels, tr_channels) in train_seeds.WIDTHS.items():
+        r = train_seeds.get_training_recipe(name)
+        assert r.name == name and train_seeds.base_recipe(name) == "pointdsc-indoor"
+        assert (r.model.fcgf_channels, r.model.fcgf_tr_channels) == (channels, tr_channels)
+        assert dataclasses.replace(r.model, fcgf_channels=full.model.fcgf_channels,
+                                   fcgf_tr_channels=full.model.fcgf_tr_channels) == full.model
+        assert (r.domain, r.primary, r.seed, r.init) == (full.domain, full.primary, full.seed, full.init)
+        assert train_seeds.SHIPPED_STAGE[name] == "primary"
+    assert train_seeds.WIDTHS["pointdsc-indoor-fcgf"] == ((32, 64, 128, 256), (64, 64, 64, 128))  # FCGF's release
+    assert results._train_command(results.CONDITIONS["indoor-width-half-seed1"]) == \
+        "python experiments/train_seeds.py --recipe pointdsc-indoor-half --seeds 1"
+
+
+def test_widths_section_compares_each_width_with_the_recipes_widths_of_the_same_seeds(results):
+    recs = {"indoor-seed1-primary": {"plain": _records([1, 1, 0, 0])},
+            "indoor-seed2-primary": {"plain": _records([1, 1, 1, 0])},
+            "indoor-width-half-seed1": {"plain": _records([1, 0, 0, 0])}}
+    text = "\n".join(results.widths_section(recs))
+    assert "python experiments/train_seeds.py --recipe pointdsc-indoor-half --seeds 1" in text
+    half = next(line for line in text.splitlines() if line.startswith("| half the recipe's |"))
+    # seed 1 only, against the recipe's seed 1 (not its seed 2) on the same 4 pairs
+    assert "| (8, 16, 32, 32) / (16, 16, 16, 32) |" in half and "| 1 | 4 | 25.0 (25.0) | -25.0 [" in half
+    assert "(no measurable difference)" in half
+    recipe = next(line for line in text.splitlines() if line.startswith("| the recipe's (shipped) |"))
+    assert "| 1, 2 | 4 | 62.5 (50.0, 75.0) | — |" in recipe
+    assert "| FCGF's official | (32, 64, 128, 256) / (64, 64, 64, 128) |" in text and "not run yet" in text
+    assert results.widths_section({k: v for k, v in recs.items() if "width" not in k}) == []
 
 
 def test_ablation_recipes_vary_the_shipped_dgr_recipe_and_train_seed_zero_too(results):
