@@ -238,6 +238,17 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               "outdoor", ("plain",), question="How far the outdoor model carries to a sparser LiDAR."),
     Condition("outdoor-lomatch", "Low overlap, outdoor (10-35 %, 20-40 m apart)", OUTDOOR, "outdoor-lomatch",
               "outdoor", ("plain",), question="The outdoor model at low overlap."),
+    Condition("outdoor-far", "Baseline shift, outdoor: scans 10-15 m apart (KITTI's benchmark pairs)", OUTDOOR,
+              "outdoor-varied", "outdoor", ("plain", "fpfh-ransac"), knobs={"view_translation_m": (10.0, 15.0)},
+              question="KITTI's registration benchmark (FCGF's, DGR's and PointDSC's protocol) pairs scans at least "
+                       "10 m apart; the training pairs and `outdoor`'s are 2-12 m apart. Declared before the run: "
+                       "the model holds at these baselines if its plain recall lies inside or above `outdoor`'s "
+                       "interval [97.3, 99.7]."),
+    Condition("outdoor-aux-far", "Baseline shift, outdoor, TTA: scans 10-15 m apart, the auxiliary-trained model",
+              OUTDOOR_AUX, "outdoor-varied", "outdoor", ("plain", "tta"), knobs={"view_translation_m": (10.0, 15.0)},
+              versus="outdoor-far",
+              question="`outdoor-far`'s pairs with the model that has trained auxiliary heads: does TTA help at the "
+                       "benchmark's baselines?"),
     Condition("outdoor-to-indoor", "Cross-domain: the outdoor model on RGB-D rooms (scaled x6)", OUTDOOR,
               "indoor-varied", "indoor", ("plain",), scale=6.0,
               question="The outdoor model on scenes and a sensor it never saw."),
