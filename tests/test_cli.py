@@ -151,6 +151,62 @@ class TestRegister:
             cli.main(["register", str(tmp_path / "nope.npy"), str(tmp_path / "nope2.npy")])
         assert "no such file" in capsys.readouterr().err
 
+    def test_a_folder_is_named_as_a_folder(self, tmp_path, capsys):
+        with pytest.raises(SystemExit):
+            cli.main(["register", str(tmp_path), str(tmp_path / "t.npy")])
+        assert "is a folder, not a point cloud file" in capsys.readouterr().err
+
+    def test_two_kitti_bin_files_take_the_outdoor_preset_unless_told_otherwise(self, tmp_path, capsys):
+        pair = make_pair("object", 0)
+        for name, cloud in (("s.bin", pair.source), ("t.bin", pair.target)):
+            rows = np.concatenate([cloud.numpy() * 100, np.zeros((len(cloud), 1), np.float32)], 1)
+            rows.astype("<f4").tofile(tmp_path / name)
+        files = [str(tmp_path / "s.bin"), str(tmp_path / "t.bin")]
+        assert cli._preset_of_files(files) == "outdoor"
+        assert "using --preset outdoor" in capsys.readouterr().err
+        assert cli._preset_of_files([files[0], str(tmp_path / "t.ply")]) == "indoor"
+        assert capsys.readouterr().err == ""
+        seen = []
+        real = cli._one_method
+        cli_args = ["register", *files, "--method", "fgr"]
+        try:
+            cli._one_method = lambda args: (seen.append(args.preset), real(args))[1]
+            assert cli.main(cli_args) == 0 and cli.main([*cli_args, "--preset", "indoor"]) == 0
+        finally:
+            cli._one_method = real
+        assert seen == ["outdoor", "indoor"]
+
+    def test_classical_methods_with_tta_name_the_flag_to_drop(self, tmp_path, capsys):
+        pair = make_pair("object", 0)
+        np.save(tmp_path / "s.npy", pair.source.numpy())
+        np.save(tmp_path / "t.npy", pair.target.numpy())
+        with pytest.raises(SystemExit):
+            cli.main(["register", str(tmp_path / "s.npy"), str(tmp_path / "t.npy"), "--method", "fgr", "--tta"])
+        assert "drop --tta" in capsys.readouterr().err
+
+    @pytest.mark.skipif(not __import__("pcr_tta.zoo").zoo.available(), reason="no shipped weights")
+    def test_shipped_models_refuse_another_voxel_and_say_when_tta_does_nothing(self, tmp_path, capsys):
+        pair = make_pair("outdoor-lidar", 0)
+        np.save(tmp_path / "s.npy", pair.source[::4].numpy())
+        np.save(tmp_path / "t.npy", pair.target[::4].numpy())
+        args = ["register", str(tmp_path / "s.npy"), str(tmp_path / "t.npy"), "--preset", "outdoor"]
+        with pytest.raises(SystemExit):
+            cli.main([*args, "--model-voxel-size", "0.1"])
+        assert "does not apply to the shipped model 'pointdsc-outdoor': it was trained at 0.3 m" in \
+            capsys.readouterr().err
+        assert cli.main([*args, "--tta"]) == 0
+        captured = capsys.readouterr()
+        assert "takes no adaptation steps" in captured.err and "(pointdsc-outdoor)" in captured.out
+
+    @pytest.mark.skipif(not __import__("pcr_tta.zoo").zoo.available(), reason="no shipped weights")
+    def test_every_shipped_model_is_a_register_method(self):
+        from pcr_tta.zoo import SHIPPED_MODELS
+
+        parser = cli.build_parser()
+        for name in SHIPPED_MODELS:
+            assert name in cli.available_methods()
+            assert parser.parse_args(["register", "a.npy", "b.npy", "--method", name]).method == name
+
 
 class TestDemo:
     def test_mentions_make_demo(self, capsys):

@@ -64,3 +64,34 @@ def test_readme_three_line_usage_runs(tmp_path):
     exec(code, scope)
     T = scope["T"]
     assert T.shape == (4, 4) and bool(torch.isfinite(T).all())
+
+
+def test_custom_md_examples_run_and_the_custom_task_draws_once_per_call():
+    """docs/custom.md's two examples, executed in order as written (a user copies them); the rotation task's draw
+    is made in prepare, so under resample="call" every adaptation step sees the same objective."""
+    import torch
+
+    from pcr_tta.auxiliary.base import _REGISTRY
+
+    text = (REPO / "docs" / "custom.md").read_text()
+    blocks = [block.split("```", 1)[0] for block in text.split("```python\n")[1:]]
+    assert len(blocks) == 2
+    torch.manual_seed(0)
+    scope: dict = {}
+    try:
+        for code in blocks:
+            exec(code, scope)
+        result = scope["result"]
+        assert result.transform.shape == (4, 4) and bool(torch.isfinite(result.transform).all())
+        diag = result.extras["tta"]
+        assert diag.steps > 0 and len(diag.losses) >= 2  # it adapted
+        task = scope["RotationPrediction"](32)
+        model = scope["MyModel"]()
+        pts = torch.rand(300, 3)
+        from pcr_tta import AuxContext
+
+        plan = task.prepare(model, pts, pts, AuxContext(generator=torch.Generator().manual_seed(3)))
+        same = task.loss_from_plan(model, plan, AuxContext())
+        assert torch.equal(same, task.loss_from_plan(model, plan, AuxContext()))  # a plan is a fixed objective
+    finally:
+        _REGISTRY.pop("rotation-prediction", None)  # the example registers a task name; leave the registry clean

@@ -111,6 +111,18 @@ class TestReadPoints:
         with pytest.raises(PointCloudFormatError, match=r"bad\.bin.*multiple of 16"):
             read_points(tmp_path / "bad.bin")
 
+    def test_kitti_bin_of_float64_rows_says_what_it_looks_like(self, tmp_path):
+        scan = np.random.default_rng(3).uniform(-40, 40, size=(200, 4))
+        scan.astype(np.float64).tofile(tmp_path / "f64.bin")  # 200 x 32 bytes: a multiple of 16, so it reads
+        with pytest.raises(PointCloudFormatError, match=r"f64\.bin: \d+ of 400 rows have coordinates beyond.*float64 rows"):
+            read_points(tmp_path / "f64.bin")
+
+    def test_pickled_npy_is_refused_without_numpys_unsafe_advice(self, tmp_path):
+        np.save(tmp_path / "obj.npy", np.array([{"points": 1}], dtype=object), allow_pickle=True)
+        with pytest.raises(PointCloudFormatError, match=r"obj\.npy: is not a plain numeric \.npy array") as err:
+            read_points(tmp_path / "obj.npy")
+        assert "allow_pickle" not in str(err.value)
+
     def test_pth_needs_trusted(self, tmp_path):
         pts = _cloud()
         torch.save(pts, tmp_path / "frag.pth")

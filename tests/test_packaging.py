@@ -14,6 +14,7 @@ def test_every_package_is_listed():
     listed = set(config["packages"])
     found = {".".join(p.parent.relative_to(REPO / "src").parts) for p in (REPO / "src").rglob("__init__.py")}
     found.add("pcr_tta.adapters")
+    found.add("pcr_tta.weights")  # data only (no __init__.py), listed so setuptools ships it without a warning
     assert config["package-dir"]["pcr_tta.adapters"] == "adapters"
     assert found == listed, f"unlisted: {sorted(found - listed)}, stale: {sorted(listed - found)}"
 
@@ -29,8 +30,9 @@ def test_console_script_entry_point_exists():
 def test_shipped_weights_are_package_data():
     import fnmatch
 
-    globs = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["pcr_tta"]
-    pkg = REPO / "src" / "pcr_tta"
-    for path in (pkg / "weights").glob("*"):
-        rel = path.relative_to(pkg).as_posix()
-        assert any(fnmatch.fnmatch(rel, g) for g in globs), f"{rel} would be left out of the wheel"
+    data = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    globs = data["pcr_tta.weights"]
+    folder = REPO / "src" / "pcr_tta" / "weights"
+    assert any(folder.glob("*.pt"))
+    for path in folder.glob("*"):
+        assert any(fnmatch.fnmatch(path.name, g) for g in globs), f"{path.name} would be left out of the wheel"

@@ -228,12 +228,22 @@ class TestBadInput:
         with pytest.raises((ValueError, TypeError), match=message):
             w(source, pair.target)
 
-    def test_mismatched_dtype(self, model, pair):
-        w = TTAWrapper(model, steps=1)
-        with pytest.raises(ValueError, match="float64"):
-            w(pair.source.double(), pair.target)
-        with pytest.raises(ValueError, match="model's parameters"):
-            w(pair.source.double(), pair.target.double())
+    def test_float64_clouds_are_cast_to_the_models_dtype_and_the_transform_returns_in_float64(self, model, pair):
+        """Any floating input is accepted (numpy or torch, either cloud); the transform comes back in the callers'
+        promoted dtype, equal to the float32 registration's."""
+        w = TTAWrapper(model, steps=0)
+        ref = w.register(pair.source, pair.target)
+        for src, tgt in [(pair.source.double(), pair.target.double()), (pair.source.double(), pair.target),
+                         (pair.source.numpy().astype(np.float64), pair.target)]:
+            out = w.register(src, tgt)
+            assert out.transform.dtype == torch.float64
+            torch.testing.assert_close(out.transform.float(), ref.transform)
+        assert w.register(pair.source.numpy(), pair.target.numpy()).transform.dtype == torch.float32
+
+    def test_integer_clouds_are_refused_as_numpy_too(self, model, pair):
+        w = TTAWrapper(model, steps=0)
+        with pytest.raises(TypeError, match="floating-point coordinates in metres.*int64"):
+            w.register(pair.source.numpy().astype(np.int64), pair.target)
 
     def test_missing_target(self, model, pair):
         with pytest.raises(ValueError, match="target"):

@@ -243,8 +243,18 @@ def test_the_indoor_model_ships():
 
 
 def test_shipped_models_are_methods():
-    assert {"pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dhvr-indoor", "dhvr-outdoor",
-            "trained"} <= set(available_methods())
+    from pcr_tta.zoo import SHIPPED_MODELS
+
+    assert {*SHIPPED_MODELS, "trained"} <= set(available_methods())
+
+
+@pytest.mark.skipif(not SHIPPED, reason="no shipped weights in this checkout")
+def test_the_list_of_shipped_models_is_the_weights_folder():
+    """The registry names the models from a constant (so a checkout without weights still lists them); it must
+    name exactly the weights the wheel holds (pointdsc-outdoor-yaw shipped once without being a CLI method)."""
+    from pcr_tta.zoo import SHIPPED_MODELS
+
+    assert sorted(SHIPPED_MODELS) == available()
 
 
 @pytest.mark.skipif(not SHIPPED, reason="no shipped weights in this checkout")

@@ -15,6 +15,7 @@ from .auxiliary import (
     build_task,
     register_task,
 )
+from ._inputs import SparseCloudWarning
 from .functional import InnerLoopConfig, InnerLoopResult, NonFiniteLossError, call_method, inner_loop
 from .geometry import (
     InsufficientPointsError,
@@ -71,6 +72,7 @@ __all__ = [
     "RegistrationResult",
     "RotationSearch",
     "RotationSearchDiagnostics",
+    "SparseCloudWarning",
     "TTADiagnostics",
     "TTAWrapper",
     "TrainerConfig",

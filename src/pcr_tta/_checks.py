@@ -120,7 +120,8 @@ def check_points(points: Tensor, name: str = "points", min_points: int = 3) -> N
     if points.shape[0] == 0:
         raise ValueError(f"{name} is empty (0 points)")
     if points.shape[0] < min_points:
-        raise ValueError(f"{name} has {points.shape[0]} points; at least {min_points} are needed")
+        n = points.shape[0]
+        raise ValueError(f"{name} has {n} point{'s' if n != 1 else ''}; at least {min_points} are needed")
     # One reduction (one device sync) serves both checks: max propagates NaN and inf.
     largest = float(points.detach().abs().max())
     if not math.isfinite(largest):

@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 from ._atomic import atomic_write
 from .evaluation import PairScore, format_table, score_method, summarize
 from .methods import available_methods, build_method, is_classical
+from .zoo import SHIPPED_MODELS
 from .metrics import PRESETS, RecallThresholds
 from .runtime import tune_malloc
 
@@ -342,7 +343,8 @@ def _labels(methods: Sequence[str], tta: str) -> list[tuple[str, str, bool]]:
             raise CLIError(f"unknown method {m!r}; available methods: {', '.join(available_methods())}")
         if is_classical(m):
             if tta == "on":
-                raise CLIError(f"method {m!r} is classical and has nothing to adapt; use --tta off")
+                raise CLIError(f"method {m!r} is classical and has nothing to adapt; drop --tta (register, "
+                               "multiway) or use --tta off (eval)")
             out.append((m, m, False))
             continue
         if tta in ("off", "both"):
@@ -393,6 +395,15 @@ def _method_options(method: str, tta: bool, args: argparse.Namespace) -> tuple[d
             options["fcgf_checkpoint"] = fcgf
             record["fcgf_checkpoint"] = {"path": str(Path(fcgf).resolve()), "sha256": _sha256(fcgf)}
         if args.model_voxel_size is not None:
+            if method in SHIPPED_MODELS:
+                from .zoo import model_card
+
+                trained_at = model_card(method).get("recipe", {}).get("model", {}).get("voxel_size")
+                raise CLIError(
+                    f"--model-voxel-size does not apply to the shipped model {method!r}: it was trained at "
+                    f"{trained_at if trained_at is not None else 'its own'} m voxels and keeps them (its kernels "
+                    "learned that scale). Give the clouds in metres instead, or train your own model and use "
+                    "--method trained")
             options["voxel_size"] = args.model_voxel_size
         record["model_voxel_size"] = args.model_voxel_size
         # torch's reductions are not bit-identical across thread counts: the count is part of the result.
@@ -802,7 +813,23 @@ def _one_method(args: argparse.Namespace) -> tuple[str, str, bool, Any]:
     options, _ = _method_options(method, tta, args)
     if not is_classical(method):
         _set_threads(args.threads)
-    return label, method, tta, _build(_Setting(label, method, tta, options, {}), args.preset)
+    fn = _build(_Setting(label, method, tta, options, {}), args.preset)
+    wrapper = getattr(fn, "wrapper", None)
+    if tta and wrapper is not None and wrapper.config.steps == 0:
+        print(f"note: {method} takes no adaptation steps (its TTA is off: no trained auxiliary heads), so --tta "
+              "changes nothing", file=sys.stderr)
+        label = method
+    return label, method, tta, fn
+
+
+def _preset_of_files(files: Sequence[str | Path]) -> str:
+    """``outdoor`` when every file is a KITTI velodyne ``.bin`` (LiDAR), else ``indoor``; said on stderr when
+    outdoor, so a user who meant otherwise sees why."""
+    if files and all(Path(f).suffix.lower() == ".bin" for f in files):
+        print("note: .bin files are KITTI velodyne (LiDAR) scans: using --preset outdoor; pass --preset indoor to "
+              "override", file=sys.stderr)
+        return "outdoor"
+    return "indoor"
 
 
 def _cmd_register(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
@@ -810,8 +837,12 @@ def _cmd_register(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
     from .types import RegistrationPair
 
     for p in (args.source, args.target):
+        if Path(p).is_dir():
+            raise CLIError(f"{p!r} is a folder, not a point cloud file (.npy/.npz/.ply/.pcd/.bin)")
         if not Path(p).is_file():
             raise CLIError(f"{p!r}: no such file")
+    if args.preset is None:
+        args.preset = _preset_of_files([args.source, args.target])
     if args.threads < 1:
         raise CLIError("--threads must be >= 1")
     _positive(args, "model_voxel_size")
@@ -959,7 +990,7 @@ def _cmd_multiway(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
         prefix = "fragments"
         origin = f"{len(files)} files" + (f" from {args.clouds[0]}" if len(args.clouds) == 1 else "")
         if args.preset is None:
-            args.preset = "indoor"
+            args.preset = _preset_of_files(files)
     label, method, tta, fn = _one_method(args)
     voxel = args.graph_voxel_size if args.graph_voxel_size is not None else method_voxel_size(args.preset)
     n = len(fragments)
@@ -1135,8 +1166,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"method name: {methods} (default: the shipped model of --preset, pointdsc-indoor or "
                          "pointdsc-outdoor, or fpfh-ransac-icp where that model is not shipped)")
     rg.add_argument("--tta", action="store_true", help="adapt to the pair (learned methods)")
-    rg.add_argument("--preset", choices=sorted(PRESETS), default="indoor",
-                    help="classical voxel size and distances (indoor 5 cm, outdoor 30 cm)")
+    rg.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                    help="the default model (pointdsc-indoor / pointdsc-outdoor) and the classical voxel size and "
+                         "distances (indoor 5 cm, outdoor 30 cm); default: outdoor for two .bin (KITTI velodyne) "
+                         "files, else indoor")
     _add_method_options(rg)
     rg.add_argument("--png", help="write a before/after top-view scatter (x-y plane) to this PNG")
     rg.set_defaults(func=_cmd_register)

@@ -155,6 +155,10 @@ def _load_npy(path: Path) -> np.ndarray:
     try:
         return np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError, SyntaxError, tokenize.TokenError) as exc:  # numpy parses the header
+        if "allow_pickle" in str(exc):
+            # numpy's own advice (load it unsafely) is wrong for a corrupt file and unsafe for a foreign one.
+            raise _fail(path, "is not a plain numeric .npy array (corrupt, or pickled Python objects, which "
+                              "pcr-tta never unpickles): save the points with np.save(path, float_array)") from exc
         raise _fail(path, f"not a readable .npy array ({exc})") from exc
 
 
@@ -175,6 +179,10 @@ def _load_npz(path: Path) -> np.ndarray:
     raise _fail(path, f"cannot tell which array holds the points: keys {keys}; name it 'points'")
 
 
+#: A KITTI ``.bin`` coordinate beyond this (metres) means the file is not float32 x y z reflectance rows.
+_MAX_BIN_RANGE_M = 1.0e5
+
+
 def _read_kitti_bin(path: Path) -> np.ndarray:
     size = path.stat().st_size
     if size % 16:
@@ -183,7 +191,19 @@ def _read_kitti_bin(path: Path) -> np.ndarray:
             f"size {size} bytes is not a multiple of 16; a KITTI velodyne scan is float32 rows of "
             "x y z reflectance (truncated or not a velodyne file?)",
         )
-    return np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    rows = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    # Real velodyne coordinates are within a few hundred metres; float64 rows, or another layout (e.g. nuScenes'
+    # five values per point), read as float32 x y z r give astronomically large values. (Non-finite rows are left
+    # to read_points' own check, which can drop them.)
+    far = (np.abs(np.nan_to_num(rows[:, :3], nan=0.0, posinf=0.0, neginf=0.0)) > _MAX_BIN_RANGE_M).any(axis=1)
+    if far.any():
+        raise _fail(
+            path,
+            f"{int(far.sum())} of {len(rows)} rows have coordinates beyond {_MAX_BIN_RANGE_M:g} m when read as "
+            "KITTI velodyne float32 rows of x y z reflectance: float64 rows, or another layout (nuScenes .pcd.bin "
+            "has 5 values per point)? Convert it to .npy or .ply",
+        )
+    return rows
 
 
 def _read_pth(path: Path, trusted: bool) -> np.ndarray:

@@ -6,9 +6,8 @@ target). The callable never reads ``pair.T_target_source`` (the evaluator hides 
 
 Registered names: ``fpfh-ransac`` (1M iterations), ``fpfh-ransac-4m`` (4M), ``fgr``, ``fpfh-ransac-icp``,
 ``reference`` (the library's :class:`~pcr_tta.models.ReferenceModel` inside a :class:`~pcr_tta.TTAWrapper`),
-``dgr`` and ``dhvr``, the shipped models ``pointdsc-indoor`` / ``pointdsc-outdoor`` / ``pointdsc-outdoor-aux`` /
-``dhvr-indoor`` / ``dgr-outdoor`` (:func:`pcr_tta.pretrained`) and ``trained`` (a ``final.pt``
-written by ``pcr-tta train``, given as ``checkpoint=``).
+``dgr`` and ``dhvr``, the shipped models (:data:`pcr_tta.zoo.SHIPPED_MODELS`, :func:`pcr_tta.pretrained`) and
+``trained`` (a ``final.pt`` written by ``pcr-tta train``, given as ``checkpoint=``).
 
 ``dgr`` and ``dhvr`` run an official DGR / DHVR checkpoint (pure PyTorch, no MinkowskiEngine), see
 :func:`pcr_tta.adapters._common.official_method`; ``dhvr`` also needs ``fcgf_checkpoint=``.
@@ -23,6 +22,7 @@ from typing import Any, Callable
 
 from .metrics import PRESETS
 from .types import RegistrationPair, RegistrationResult
+from .zoo import SHIPPED_MODELS
 
 __all__ = ["Method", "build_method", "available_methods", "register_method", "method_voxel_size"]
 
@@ -283,8 +283,7 @@ def _pretrained_builder(model_name: str) -> _Builder:
 
 # The shipped models (pcr_tta.pretrained); registered by name so that they are listed even where weights are
 # missing, in which case building them says so.
-for _name in ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dhvr-indoor", "dgr-outdoor",
-              "dgr-outdoor-aux", "dhvr-outdoor"):
+for _name in SHIPPED_MODELS:
     register_method(_name)(_pretrained_builder(_name))
 
 

@@ -15,7 +15,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn.modules.batchnorm import _NormBase
 
-from ._checks import as_points_tensor, check_preprocessed_points, check_same_device_dtype
+from ._checks import check_preprocessed_points
+from ._inputs import InputFrame, model_inputs, warn_if_sparse
 from .auxiliary import AuxContext, AuxiliaryTask, LossBalancer, build_task
 from .auxiliary.base import subsample_indices
 from .auxiliary.encodings import EncodingCache, cache_level
@@ -475,7 +476,10 @@ class TTAWrapper(nn.Module):
             for m, flag in flags:
                 m.training = flag
 
-    def _inputs(self, source: PointsLike | RegistrationPair, target: PointsLike | None) -> tuple[Tensor, Tensor]:
+    def _inputs(
+        self, source: PointsLike | RegistrationPair, target: PointsLike | None
+    ) -> tuple[Tensor, Tensor, InputFrame]:
+        """The clouds as the model's tensors, and the frame the result goes back to (:mod:`pcr_tta._inputs`)."""
         if isinstance(source, RegistrationPair):
             if target is not None:
                 raise ValueError("pass either a RegistrationPair or (source, target), not both")
@@ -483,20 +487,21 @@ class TTAWrapper(nn.Module):
         if target is None:
             raise ValueError("target cloud is missing: call wrapper(source, target) or wrapper(pair)")
         ref = next(self.model.parameters(), None)
-        dtype = ref.dtype if ref is not None and isinstance(source, np.ndarray) else None
-        src = as_points_tensor(source, "source", dtype=dtype)
-        tgt = as_points_tensor(target, "target", dtype=dtype)
-        check_same_device_dtype(src, tgt, "source", "target")
-        if ref is not None:
-            if src.device != ref.device:
-                raise ValueError(f"source/target are on {src.device} but the model is on {ref.device}")
-            if src.dtype != ref.dtype:
-                raise ValueError(f"source/target are {src.dtype} but the model's parameters are {ref.dtype}")
+        src, tgt, frame = model_inputs(source, target, None if ref is None else ref.dtype,
+                                       None if ref is None else ref.device, self._voxel_size())
         if src.is_inference() or tgt.is_inference():
             # Tensors made under inference_mode cannot be saved for backward; adapting on normal copies makes TTA
             # work there too instead of silently skipping it (callers run inside torch.inference_mode(False)).
             src, tgt = src.clone(), tgt.clone()
-        return src, tgt
+        return src, tgt, frame
+
+    def _voxel_size(self) -> float | None:
+        v = getattr(self.model, "voxel_size", None)
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 else None
+
+    def _returned(self, result: RegistrationResult, frame: InputFrame) -> RegistrationResult:
+        warn_if_sparse(result, self._voxel_size())
+        return frame.restore(result)
 
     @staticmethod
     def _check_generator(generator: torch.Generator | None) -> None:
@@ -536,7 +541,7 @@ class TTAWrapper(nn.Module):
         """
         self._check_generator(generator)
         with torch.inference_mode(False):  # adaptation needs autograd even when the caller is in inference mode
-            src, tgt = self._inputs(source, target)
+            src, tgt, _ = self._inputs(source, target)
             return self._adapt(src, tgt, generator)
 
     def _adapt(self, src: Tensor, tgt: Tensor, generator: torch.Generator | None) -> Adaptation:
@@ -594,17 +599,28 @@ class TTAWrapper(nn.Module):
     ) -> RegistrationResult:
         """Register without adapting, using the model's own parameters or the given (adapted) ones.
 
+        Args:
+            source: ``(N, 3)`` source cloud, metres: a tensor or numpy array of any floating dtype (cast to the
+                model's), or a :class:`~pcr_tta.RegistrationPair`.
+            target: ``(M, 3)`` target cloud (omit when passing a pair).
+            params: adapted parameters from :meth:`adapt` (default: the model's own).
+
         Returns ``T_target_source`` (4x4, ``y = R x + t``, source → target) in a
-        :class:`~pcr_tta.RegistrationResult`. Runs under the wrapper's norm policy and without gradients.
+        :class:`~pcr_tta.RegistrationResult`, in the clouds' (promoted) dtype. Runs under the wrapper's norm policy
+        and without gradients. Float64 clouds beyond 10 km from the origin are registered about a common offset and
+        returned in their own frame; a cloud far sparser than the model's voxel (millimetres given as metres)
+        warns with :class:`~pcr_tta.SparseCloudWarning` (docs/concepts.md, "Inputs").
 
         Raises:
-            ValueError: ``params`` names something that is not a parameter of this wrapper (a misspelt name would
+            TypeError: integer, bool or non-array clouds.
+            ValueError: a cloud of the wrong shape, with NaN/inf or too few points, or on another device than the
+                model; ``params`` names something that is not a parameter of this wrapper (a misspelt name would
                 otherwise silently register with the model's own tensor), or an entry's shape/dtype/device differs.
         """
         if params:
             self._check_params(params)
-        src, tgt = self._inputs(source, target)
-        return self._register(src, tgt, params)
+        src, tgt, frame = self._inputs(source, target)
+        return self._returned(self._register(src, tgt, params), frame)
 
     def _register(self, src: Tensor, tgt: Tensor, params: Mapping[str, Tensor] | None) -> RegistrationResult:
         def run(source: Tensor, target: Tensor) -> RegistrationResult:
@@ -640,7 +656,7 @@ class TTAWrapper(nn.Module):
     ) -> RegistrationResult:
         t0 = time.perf_counter()
         self._check_generator(generator)
-        src, tgt = self._inputs(source, target)
+        src, tgt, frame = self._inputs(source, target)
         base: RegistrationResult | None = None
         early: dict[str, float] = {}  # phases timed before the adaptation's diagnostics exist
         if self.early_exit is not None and self.config.steps > 0:
@@ -652,7 +668,7 @@ class TTAWrapper(nn.Module):
                                                       f">= {self.early_exit:g}")
                 diag.total_seconds = time.perf_counter() - t0
                 base.extras["tta"] = diag
-                return base
+                return self._returned(base, frame)
         adaptation = self._adapt(src, tgt, generator)
         diag = adaptation.diagnostics
         phases = diag.phases
@@ -688,7 +704,7 @@ class TTAWrapper(nn.Module):
         assert out is not None
         diag.total_seconds = time.perf_counter() - t0
         out.extras["tta"] = diag
-        return out
+        return self._returned(out, frame)
 
     def _pre_registration_veto(self, diag: TTADiagnostics) -> str | None:
         if not diag.finite:

@@ -34,6 +34,12 @@ __all__ = ["pretrained", "available", "model_card", "export_pretrained", "weight
 
 _FORMAT = "pcr_tta.pretrained/1"
 
+#: The models the wheel ships (``<name>.pt`` + ``<name>.json`` in :func:`weights_dir`). The method registry
+#: (:mod:`pcr_tta.methods`, the CLI's ``--method``) lists them from here, so a checkout without the weights still
+#: names them; a test checks this list against the weights folder.
+SHIPPED_MODELS = ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "pointdsc-outdoor-yaw", "dhvr-indoor",
+                  "dhvr-outdoor", "dgr-outdoor", "dgr-outdoor-aux")
+
 
 class PretrainedIntegrityError(ValueError):
     """A shipped weight file is missing, truncated or does not match the sha256 of its model card."""
@@ -108,12 +114,14 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
         The :class:`~pcr_tta.TTAWrapper`; its recipe is ``wrapper.recipe`` and its card ``wrapper.model_card``.
 
     Raises:
-        ValueError: unknown name (the message lists the available ones) or unknown override.
+        ValueError: unknown name (the message lists the available ones), unknown override, or a ``device``
+            that is not ``cpu`` / ``cuda[:N]`` or is CUDA where torch has none.
         PretrainedIntegrityError: the weight file is missing or its sha256 differs from the card's.
     """
     from .recipes import TrainingRecipe
-    from .training import build_wrapper
+    from .training import _check_device, build_wrapper
 
+    device = _check_device(device)  # before any file is read: "cuda" on a CPU-only torch says so plainly
     weights_path, _ = _paths(name, directory)
     card = model_card(name, directory)
     if not weights_path.is_file():
