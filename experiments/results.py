@@ -186,11 +186,13 @@ SEED_FAMILIES: dict[str, dict[str, Any]] = {
 #: FCGF's widths changed (experiments/train_seeds.py :data:`~train_seeds.WIDTHS`), against the recipe's widths'
 #: primary stages of the same training seeds (the seeds section's indoor conditions), on ``indoor``'s pairs. Key ->
 #: label and, per training seed, the condition that tests it.
-WIDTH_SEEDS = (1,)
+#: Training seeds per width variant: seed 2 of the official widths was added after seed 1 beat the recipe's widths
+#: (declared before its run, as seed 1 was).
+WIDTH_SEEDS = {"half": (1,), "fcgf": (1, 2)}
 WIDTH_ROWS: dict[str, tuple[str, dict[int, str]]] = {
-    "half": ("half the recipe's", {s: f"indoor-width-half-seed{s}" for s in WIDTH_SEEDS}),
+    "half": ("half the recipe's", {s: f"indoor-width-half-seed{s}" for s in WIDTH_SEEDS["half"]}),
     "recipe": ("the recipe's (shipped)", {s: f"indoor-seed{s}-primary" for s in (1, 2)}),
-    "fcgf": ("FCGF's official", {s: f"indoor-width-fcgf-seed{s}" for s in WIDTH_SEEDS}),
+    "fcgf": ("FCGF's official", {s: f"indoor-width-fcgf-seed{s}" for s in WIDTH_SEEDS["fcgf"]}),
 }
 #: The training-time task ablation (issue 11's "tasks" row, retrained rather than switched off at test time):
 #: ``dgr-outdoor-aux``'s joint and meta stages run again from ``dgr-outdoor`` with fewer auxiliary tasks, and a
@@ -602,7 +604,7 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                           f"{seed}-primary`). Declared before the runs: a width is \"better\" or \"worse\" only "
                           "if the paired interval excludes 0."),
                 ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage="primary", family="indoor-width")
-      for seed in WIDTH_SEEDS for key in ("half", "fcgf")],
+      for key in ("half", "fcgf") for seed in WIDTH_SEEDS[key]],
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-3dmatch-dhvr", "Real scans, second backbone: 3DMatch (redkitchen), the DHVR model", DHVR,
@@ -1421,8 +1423,8 @@ def widths_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
              "FCGF's descriptor loss on) trained again with other FCGF widths and nothing else changed, against the "
              "recipe's widths trained with the same seeds (the seeds section's indoor *primary* rows), on `indoor`'s "
              "pairs, plain inference. Trained by " + ", ".join(
-                 f"`python experiments/train_seeds.py --recipe {r} --seeds {' '.join(map(str, WIDTH_SEEDS))}`"
-                 for r in WIDTHS) + ". Widths: encoder at strides 1, 2, 4, 8 / decoder at the same strides.", "",
+                 f"`python experiments/train_seeds.py --recipe {r} --seeds "
+                 f"{' '.join(map(str, WIDTH_SEEDS[r.removeprefix(INDOOR + '-')]))}`" for r in WIDTHS) + ". Widths: encoder at strides 1, 2, 4, 8 / decoder at the same strides.", "",
              "| FCGF widths | encoder / decoder | encoder parameters | seeds | pairs | plain RR % (per seed) | "
              "− the recipe's widths, same seeds [paired 95 %] | s/pair (median) |", "|---|---|---|---|---|---|---|---|"]
     for key, (label, row) in WIDTH_ROWS.items():
