@@ -59,7 +59,7 @@ from typing import Any
 import torch
 
 from pcr_tta._atomic import atomic_write
-from pcr_tta.recipes import STAGES, TrainingRecipe, get_recipe, with_aux_tasks
+from pcr_tta.recipes import FCGF_OFFICIAL_WIDTHS, STAGES, TrainingRecipe, get_recipe, with_aux_tasks
 from pcr_tta.training import FINAL, run_recipe
 from pcr_tta.zoo import available, export_pretrained, model_card, pretrained
 
@@ -81,7 +81,7 @@ ABLATIONS: dict[str, tuple[str, tuple[str, ...]]] = {
 #: / (64, 64, 64, 128). Primary stage only: the comparison is with the recipe's own primary-stage seeds.
 WIDTHS: dict[str, tuple[tuple[int, int, int, int], tuple[int, int, int, int]]] = {
     "pointdsc-indoor-half": ((8, 16, 32, 32), (16, 16, 16, 32)),
-    "pointdsc-indoor-fcgf": ((32, 64, 128, 256), (64, 64, 64, 128)),
+    "pointdsc-indoor-fcgf": FCGF_OFFICIAL_WIDTHS,
 }
 RECIPES = ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dgr-outdoor", "dgr-outdoor-aux",
            *ABLATIONS, *WIDTHS)

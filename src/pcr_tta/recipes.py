@@ -610,6 +610,30 @@ def _any_heading(indoor: bool) -> TrainingRecipe:
     )
 
 
+#: FCGF's official widths (its release's encoder / decoder channels at strides 1, 2, 4, 8).
+FCGF_OFFICIAL_WIDTHS = ((32, 64, 128, 256), (64, 64, 64, 128))
+
+
+def _wide_indoor() -> TrainingRecipe:
+    """``pointdsc-indoor`` with FCGF's official widths (8.8 M encoder parameters instead of 1.3 M), the three stages.
+
+    The encoder-width experiment (docs/training.md) trained this primary stage with training seed 1 first, as
+    ``experiments/train_seeds.py --recipe pointdsc-indoor-fcgf --seeds 1``; this recipe is that run with its joint
+    and meta stages (``tools/extend_run.py`` continues the finished primary run), so its seed is 1.
+    """
+    base = _real("pointdsc-indoor-fcgf", "pointdsc", True,
+                 "pointdsc-indoor with FCGF's official widths (32, 64, 128, 256) / (64, 64, 64, 128)")
+    channels, tr_channels = FCGF_OFFICIAL_WIDTHS
+    return base.replace(
+        seed=1,
+        model=dataclasses.replace(base.model, fcgf_channels=channels, fcgf_tr_channels=tr_channels),
+        # Measured on the primary run (one thread beside two other jobs): 3854 s for 1000 steps.
+        primary=dataclasses.replace(base.primary, cpu_budget_hours=1.2),
+        joint=dataclasses.replace(base.joint, cpu_budget_hours=0.5),
+        meta=dataclasses.replace(base.meta, cpu_budget_hours=0.8),
+    )
+
+
 #: DHVR's Hough bins at 30 cm voxels. Upstream has no KITTI setting (its 0.02 m / 0.02 rad are for 5 cm voxels).
 #: Translation votes scatter with the voxel, so the translation bin scales with it (0.4 voxel in both domains);
 #: rotation votes scatter with noise over triplet edge length, both in voxels, so that bin stays. Untrained refiner
@@ -725,6 +749,7 @@ RECIPES: dict[str, TrainingRecipe] = {
     r.name: r
     for r in [
         _real("pointdsc-indoor", "pointdsc", True, "FCGF + PointDSC on synthetic RGB-D rooms (3DMatch-like, 5 cm)"),
+        _wide_indoor(),
         _real("pointdsc-outdoor", "pointdsc", False,
               "FCGF + PointDSC on synthetic LiDAR streets (KITTI-like, 30 cm)"),
         _outdoor_aux(),
