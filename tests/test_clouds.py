@@ -46,6 +46,12 @@ class TestVoxelKeyOverflow:
             voxel_downsample(pts, 0.05)
         assert voxel_downsample(pts.double(), 0.05).shape[0] == 3  # float64 resolves them
 
+    def test_a_few_far_points_are_named_as_outliers_not_as_a_cloud_to_recentre(self):
+        pts = torch.rand(500, 3)
+        pts[7] = torch.tensor([1e6, 0.0, 0.0])  # one stray return
+        with pytest.raises(ValueError, match="only 1 of 500 points lie that far: outliers"):
+            voxel_downsample(pts, 0.05)
+
     @pytest.mark.parametrize("vs", [0.0, -1.0, float("nan"), float("inf")])
     def test_bad_voxel_size(self, vs):
         with pytest.raises(ValueError, match="voxel_size"):

@@ -170,11 +170,15 @@ def check_voxel_range(points: Tensor, voxel_size: float, name: str = "points") -
     largest = float(points.detach().abs().max().to(torch.float64))
     limit = max_voxel_index(points.dtype) if points.is_floating_point() else MAX_VOXEL_INDEX
     if not largest / voxel_size < limit:
+        far = int((points.detach().abs().amax(dim=-1).to(torch.float64) / voxel_size >= limit).sum())
+        n = points.shape[0] if points.dim() > 1 else 1
+        hint = (f"only {far} of {n} points lie that far: outliers? drop them" if far * 100 < n else
+                "recentre the cloud (subtract its centroid; float64 clouds given to TTAWrapper are recentred for "
+                "you), check its units or use a larger voxel size")
         raise ValueError(
             f"{name} has a coordinate of magnitude {largest:.3g} m, {largest / voxel_size:.3g} voxels of "
             f"{voxel_size:g} m from the origin; in {points.dtype} voxel indices are exact only below {limit:.3g} "
-            f"(beyond it neighbouring voxels merge or int64 overflows): recentre the cloud (subtract its "
-            f"centroid), check its units or use a larger voxel size"
+            f"(beyond it neighbouring voxels merge or int64 overflows): {hint}"
         )
 
 

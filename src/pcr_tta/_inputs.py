@@ -148,5 +148,5 @@ def warn_if_sparse(result: RegistrationResult, voxel_size: float | None) -> None
                 f"the {name.split('_')[0]} cloud's median point spacing is {spacing:.3g} m, {spacing / voxel_size:.0f} "
                 f"voxels of the model's {voxel_size:g} m: its convolutions see no neighbours, so the registration is "
                 "unreliable. Are the coordinates in metres? (Millimetres look like this.) Or the cloud is far "
-                "sparser than the model's training data.", SparseCloudWarning, stacklevel=3)
+                "sparser than the model's training data.", SparseCloudWarning, stacklevel=4)
             return
