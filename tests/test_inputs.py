@@ -8,8 +8,7 @@ import torch
 from helpers import surface_pair, tiny_model
 
 from pcr_tta import TTAWrapper
-from pcr_tta._inputs import (RECENTRE_BEYOND_M, InputFrame, SparseCloudWarning, median_spacing, model_inputs,
-                             warn_if_sparse)
+from pcr_tta._inputs import RECENTRE_BEYOND_M, InputFrame, SparseCloudWarning, model_inputs, warn_if_sparse
 from pcr_tta.geometry import random_transform
 from pcr_tta.types import RegistrationResult
 
@@ -79,18 +78,13 @@ def test_clouds_on_another_device_than_the_model_are_named():
         model_inputs(torch.rand(10, 3), torch.rand(10, 3), torch.float32, torch.device("meta"), 0.05)
 
 
-def test_median_spacing_of_a_grid_is_its_step():
-    g = torch.stack(torch.meshgrid(*[torch.arange(6.0)] * 3, indexing="ij"), -1).reshape(-1, 3) * 0.1
-    assert median_spacing(g) == pytest.approx(0.1, rel=1e-6)
-    assert median_spacing(g[:1]) == float("inf")
-
-
 def test_sparse_clouds_warn_once_and_dense_ones_do_not():
     g = torch.stack(torch.meshgrid(*[torch.arange(6.0)] * 3, indexing="ij"), -1).reshape(-1, 3) * 0.05
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         warn_if_sparse(_result(torch.eye(4), g), 0.05)  # one voxel apart: fine
         warn_if_sparse(_result(torch.eye(4), g * 1000), None)  # no voxel size: nothing to compare with
+        warn_if_sparse(_result(torch.eye(4), g[:1] * 1000), 0.05)  # one point has no spacing
     with pytest.warns(SparseCloudWarning, match=r"1000 voxels of the model's 0.05 m.*Millimetres") as record:
         warn_if_sparse(_result(torch.eye(4), g * 1000), 0.05)
     assert len(record) == 1

@@ -14,7 +14,6 @@ Policy (documented on :meth:`TTAWrapper.register <pcr_tta.TTAWrapper.register>`)
 
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass
 
@@ -23,6 +22,7 @@ import torch
 from torch import Tensor
 
 from ._checks import as_points_tensor
+from .auxiliary.base import point_spacing
 from .types import RegistrationResult
 
 __all__ = ["RECENTRE_BEYOND_M", "SPARSE_SPACING_VOXELS", "InputFrame", "model_inputs", "warn_if_sparse",
@@ -120,19 +120,6 @@ def model_inputs(source: object, target: object, dtype: torch.dtype | None, devi
     return src.to(dtype).contiguous(), tgt.to(dtype).contiguous(), InputFrame(caller, offset)
 
 
-def median_spacing(points: Tensor, samples: int = 256) -> float:
-    """Median distance from ``samples`` evenly spaced points of ``points`` ``(N, 3)`` to their nearest other point
-    (metres); ``inf`` for fewer than 2 points. Deterministic (no random draw)."""
-    n = points.shape[0]
-    if n < 2:
-        return math.inf
-    idx = torch.linspace(0, n - 1, min(samples, n), device=points.device).long()
-    with torch.no_grad():
-        d = torch.cdist(points[idx].double(), points.double())  # (S, N)
-        nearest = d.topk(2, dim=1, largest=False).values[:, 1]  # [:, 0] is the point itself
-    return float(nearest.median())
-
-
 def warn_if_sparse(result: RegistrationResult, voxel_size: float | None) -> None:
     """Warn (:class:`SparseCloudWarning`) when the clouds the model registered have a median spacing above
     :data:`SPARSE_SPACING_VOXELS` voxels: the registration is then unreliable, and wrong units are the usual cause."""
@@ -142,7 +129,7 @@ def warn_if_sparse(result: RegistrationResult, voxel_size: float | None) -> None
         points = getattr(result, name)
         if points is None or points.shape[0] < 2:
             continue
-        spacing = median_spacing(points)
+        spacing = float(point_spacing(points))
         if spacing > SPARSE_SPACING_VOXELS * voxel_size:
             warnings.warn(
                 f"the {name.split('_')[0]} cloud's median point spacing is {spacing:.3g} m, {spacing / voxel_size:.0f} "
