@@ -59,7 +59,8 @@ from typing import Any
 import torch
 
 from pcr_tta._atomic import atomic_write
-from pcr_tta.recipes import FCGF_OFFICIAL_WIDTHS, STAGES, TrainingRecipe, get_recipe, with_aux_tasks
+from pcr_tta.recipes import (FCGF_OFFICIAL_WIDTHS, STAGES, TrainingRecipe, get_recipe, with_aux_tasks,
+                             with_fcgf_widths)
 from pcr_tta.training import FINAL, run_recipe
 from pcr_tta.zoo import available, export_pretrained, model_card, pretrained
 
@@ -111,9 +112,8 @@ def get_training_recipe(name: str) -> TrainingRecipe:
     if name in WIDTHS:
         recipe = get_recipe(base_recipe(name))
         channels, tr_channels = WIDTHS[name]
-        return recipe.replace(
-            name=name, description=f"{recipe.name} with FCGF widths {channels} / {tr_channels} (primary stage only)",
-            model=dataclasses.replace(recipe.model, fcgf_channels=channels, fcgf_tr_channels=tr_channels))
+        return with_fcgf_widths(recipe, WIDTHS[name], name,
+                                f"{recipe.name} with FCGF widths {channels} / {tr_channels} (primary stage only)")
     if name not in ABLATIONS:
         return get_recipe(name)
     base, tasks = ABLATIONS[name]

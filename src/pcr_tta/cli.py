@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 from ._atomic import atomic_write
 from .evaluation import PairScore, format_table, score_method, summarize
 from .methods import available_methods, build_method, is_classical
-from .zoo import SHIPPED_MODELS
+from .zoo import SHIPPED_MODELS, model_card
 from .metrics import PRESETS, RecallThresholds
 from .runtime import tune_malloc
 
@@ -396,8 +396,6 @@ def _method_options(method: str, tta: bool, args: argparse.Namespace) -> tuple[d
             record["fcgf_checkpoint"] = {"path": str(Path(fcgf).resolve()), "sha256": _sha256(fcgf)}
         if args.model_voxel_size is not None:
             if method in SHIPPED_MODELS:
-                from .zoo import model_card
-
                 trained_at = model_card(method).get("recipe", {}).get("model", {}).get("voxel_size")
                 raise CLIError(
                     f"--model-voxel-size does not apply to the shipped model {method!r}: it was trained at "
@@ -410,7 +408,7 @@ def _method_options(method: str, tta: bool, args: argparse.Namespace) -> tuple[d
         record["threads"] = args.threads
         record["checkpoint"] = None if args.checkpoint is None else {
             "path": str(Path(args.checkpoint).resolve()), "sha256": _sha256(args.checkpoint)}
-        from .zoo import available as shipped, model_card
+        from .zoo import available as shipped
 
         if method in shipped():  # results belong to these weights: a reinstall with new ones is another setting
             record["weights_sha256"] = model_card(method)["sha256"]

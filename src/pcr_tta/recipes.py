@@ -45,6 +45,7 @@ __all__ = [
     "ENCODER_SETTINGS",
     "get_recipe",
     "with_aux_tasks",
+    "with_fcgf_widths",
 ]
 
 #: Stage names in training order.
@@ -614,6 +615,16 @@ def _any_heading(indoor: bool) -> TrainingRecipe:
 FCGF_OFFICIAL_WIDTHS = ((32, 64, 128, 256), (64, 64, 64, 128))
 
 
+def with_fcgf_widths(recipe: TrainingRecipe, widths: tuple[tuple[int, ...], tuple[int, ...]], name: str,
+                     description: str | None = None) -> TrainingRecipe:
+    """The same recipe with other FCGF widths, ``(encoder, decoder)`` channels at strides 1, 2, 4, 8, and nothing
+    else changed (the encoder-width experiment, docs/training.md)."""
+    channels, tr_channels = widths
+    return recipe.replace(
+        name=name, description=description or f"{recipe.name} with FCGF widths {channels} / {tr_channels}",
+        model=dataclasses.replace(recipe.model, fcgf_channels=channels, fcgf_tr_channels=tr_channels))
+
+
 def _wide_indoor() -> TrainingRecipe:
     """``pointdsc-indoor`` with FCGF's official widths (8.8 M encoder parameters instead of 1.3 M), the three stages.
 
@@ -621,12 +632,11 @@ def _wide_indoor() -> TrainingRecipe:
     ``experiments/train_seeds.py --recipe pointdsc-indoor-fcgf --seeds 1``; this recipe is that run with its joint
     and meta stages (``tools/extend_run.py`` continues the finished primary run), so its seed is 1.
     """
-    base = _real("pointdsc-indoor-fcgf", "pointdsc", True,
-                 "pointdsc-indoor with FCGF's official widths (32, 64, 128, 256) / (64, 64, 64, 128)")
-    channels, tr_channels = FCGF_OFFICIAL_WIDTHS
+    base = with_fcgf_widths(
+        _real("pointdsc-indoor", "pointdsc", True, ""), FCGF_OFFICIAL_WIDTHS, "pointdsc-indoor-fcgf",
+        "pointdsc-indoor with FCGF's official widths (32, 64, 128, 256) / (64, 64, 64, 128)")
     return base.replace(
         seed=1,
-        model=dataclasses.replace(base.model, fcgf_channels=channels, fcgf_tr_channels=tr_channels),
         # Measured on the primary run (one thread beside two other jobs): 3854 s for 1000 steps.
         primary=dataclasses.replace(base.primary, cpu_budget_hours=1.2),
         joint=dataclasses.replace(base.joint, cpu_budget_hours=0.5),
