@@ -187,11 +187,13 @@ SEED_FAMILIES: dict[str, dict[str, Any]] = {
 #: primary stages of the same training seeds (the seeds section's indoor conditions), on ``indoor``'s pairs. Key ->
 #: label and, per training seed, the condition that tests it.
 #: Training seeds per width variant: seed 2 of the official widths was added after seed 1 beat the recipe's widths
-#: (declared before its run, as seed 1 was).
-WIDTH_SEEDS = {"half": (1,), "fcgf": (1, 2)}
+#: (declared before its run, as seed 1 was). The mid width (seeds 1 and 2, declared together before either ran) is
+#: the widest that fits the weights budget beside the shipped models.
+WIDTH_SEEDS = {"half": (1,), "mid": (1, 2), "fcgf": (1, 2)}
 WIDTH_ROWS: dict[str, tuple[str, dict[int, str]]] = {
     "half": ("half the recipe's", {s: f"indoor-width-half-seed{s}" for s in WIDTH_SEEDS["half"]}),
     "recipe": ("the recipe's (shipped)", {s: f"indoor-seed{s}-primary" for s in (1, 2)}),
+    "mid": ("mid-size (fits the weights budget)", {s: f"indoor-width-mid-seed{s}" for s in WIDTH_SEEDS["mid"]}),
     "fcgf": ("FCGF's official", {s: f"indoor-width-fcgf-seed{s}" for s in WIDTH_SEEDS["fcgf"]}),
 }
 #: The training-time task ablation (issue 11's "tasks" row, retrained rather than switched off at test time):
@@ -602,9 +604,11 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                           "head and seed) with FCGF's widths " + " / ".join(map(str, WIDTHS[f"{INDOOR}-{key}"]))
                           + ", against the recipe's widths' primary stage of the same seed (`indoor-seed"
                           f"{seed}-primary`). Declared before the runs: a width is \"better\" or \"worse\" only "
-                          "if the paired interval excludes 0."),
+                          "if the paired interval excludes 0." + (
+                              " The mid width ships (all three stages, as `pointdsc-indoor-mid`) only if it is "
+                              "\"better\" over both its seeds." if key == "mid" else "")),
                 ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage="primary", family="indoor-width")
-      for key in ("half", "fcgf") for seed in WIDTH_SEEDS[key]],
+      for key in ("half", "mid", "fcgf") for seed in WIDTH_SEEDS[key]],
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-3dmatch-dhvr", "Real scans, second backbone: 3DMatch (redkitchen), the DHVR model", DHVR,
