@@ -59,8 +59,8 @@ from typing import Any
 import torch
 
 from pcr_tta._atomic import atomic_write
-from pcr_tta.recipes import (FCGF_OFFICIAL_WIDTHS, STAGES, TrainingRecipe, get_recipe, with_aux_tasks,
-                             with_fcgf_widths)
+from pcr_tta.recipes import (FCGF_OFFICIAL_WIDTHS, MID_INDOOR_WIDTHS, STAGES, TrainingRecipe, get_recipe,
+                             with_aux_tasks, with_fcgf_widths)
 from pcr_tta.training import FINAL, run_recipe
 from pcr_tta.zoo import available, export_pretrained, model_card, pretrained
 
@@ -84,7 +84,7 @@ ABLATIONS: dict[str, tuple[str, tuple[str, ...]]] = {
 #: models already shipped, after the official widths (8.8 M, 18 MB) beat the recipe's and did not fit.
 WIDTHS: dict[str, tuple[tuple[int, int, int, int], tuple[int, int, int, int]]] = {
     "pointdsc-indoor-half": ((8, 16, 32, 32), (16, 16, 16, 32)),
-    "pointdsc-indoor-mid": ((24, 48, 96, 128), (48, 48, 48, 96)),
+    "pointdsc-indoor-mid": MID_INDOOR_WIDTHS,
     "pointdsc-indoor-fcgf": FCGF_OFFICIAL_WIDTHS,
 }
 RECIPES = ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dgr-outdoor", "dgr-outdoor-aux",

@@ -625,23 +625,30 @@ def with_fcgf_widths(recipe: TrainingRecipe, widths: tuple[tuple[int, ...], tupl
         model=dataclasses.replace(recipe.model, fcgf_channels=channels, fcgf_tr_channels=tr_channels))
 
 
-def _wide_indoor() -> TrainingRecipe:
-    """``pointdsc-indoor`` with FCGF's official widths (8.8 M encoder parameters instead of 1.3 M), the three stages.
+def _wider_indoor(name: str, widths: tuple[tuple[int, int, int, int], tuple[int, int, int, int]], what: str,
+                  budgets: tuple[float, float, float]) -> TrainingRecipe:
+    """``pointdsc-indoor`` with wider FCGF widths, the three stages, training seed 1.
 
-    The encoder-width experiment (docs/training.md) trained this primary stage with training seed 1 first, as
-    ``experiments/train_seeds.py --recipe pointdsc-indoor-fcgf --seeds 1``; this recipe is that run with its joint
-    and meta stages (``tools/extend_run.py`` continues the finished primary run), so its seed is 1.
+    The encoder-width experiment (docs/training.md) trained its primary stage with training seed 1 first, as
+    ``experiments/train_seeds.py --recipe <name> --seeds 1``; this recipe is that run with its joint and meta stages
+    (``tools/extend_run.py`` continues the finished primary run), so its seed is 1. ``budgets`` are the declared CPU
+    hours of the primary, joint and meta stages, from the runs' measured times.
     """
-    base = with_fcgf_widths(
-        _real("pointdsc-indoor", "pointdsc", True, ""), FCGF_OFFICIAL_WIDTHS, "pointdsc-indoor-fcgf",
-        "pointdsc-indoor with FCGF's official widths (32, 64, 128, 256) / (64, 64, 64, 128)")
+    channels, tr_channels = widths
+    base = with_fcgf_widths(_real("pointdsc-indoor", "pointdsc", True, ""), widths, name,
+                            f"pointdsc-indoor with {what} widths {channels} / {tr_channels}")
+    primary, joint, meta = budgets
     return base.replace(
         seed=1,
-        # Measured on the primary run (one thread beside two other jobs): 3854 s for 1000 steps.
-        primary=dataclasses.replace(base.primary, cpu_budget_hours=1.2),
-        joint=dataclasses.replace(base.joint, cpu_budget_hours=0.5),
-        meta=dataclasses.replace(base.meta, cpu_budget_hours=0.8),
+        primary=dataclasses.replace(base.primary, cpu_budget_hours=primary),
+        joint=dataclasses.replace(base.joint, cpu_budget_hours=joint),
+        meta=dataclasses.replace(base.meta, cpu_budget_hours=meta),
     )
+
+
+#: The widest FCGF that fits the 30 MB weights budget beside the other shipped models (3.5 M encoder parameters,
+#: 7.3 MB in float16), after FCGF's official widths (8.8 M, 18 MB) beat the recipe's (docs/training.md).
+MID_INDOOR_WIDTHS = ((24, 48, 96, 128), (48, 48, 48, 96))
 
 
 #: DHVR's Hough bins at 30 cm voxels. Upstream has no KITTI setting (its 0.02 m / 0.02 rad are for 5 cm voxels).
@@ -759,7 +766,9 @@ RECIPES: dict[str, TrainingRecipe] = {
     r.name: r
     for r in [
         _real("pointdsc-indoor", "pointdsc", True, "FCGF + PointDSC on synthetic RGB-D rooms (3DMatch-like, 5 cm)"),
-        _wide_indoor(),
+        # Measured (one thread beside another job): primary 3854 s, joint 1197 s, meta 852 s.
+        _wider_indoor("pointdsc-indoor-fcgf", FCGF_OFFICIAL_WIDTHS, "FCGF's official", (1.2, 0.5, 0.8)),
+        _wider_indoor("pointdsc-indoor-mid", MID_INDOOR_WIDTHS, "mid-size FCGF", (1.2, 0.5, 0.8)),
         _real("pointdsc-outdoor", "pointdsc", False,
               "FCGF + PointDSC on synthetic LiDAR streets (KITTI-like, 30 cm)"),
         _outdoor_aux(),
