@@ -53,23 +53,28 @@ def bench_stages(name: str, steps: int, warmup: int, threads: int, pairs: int | 
 def bench_encoders(points: int) -> None:
     from pcr_tta.backbones.fcgf import FCGFConfig, FCGFEncoder
     from pcr_tta.data.synthetic import make_pair, shift
+    from pcr_tta.recipes import FCGF_OFFICIAL_WIDTHS, MID_INDOOR_WIDTHS
 
     cloud = make_pair(shift("indoor-varied", voxel_size=None, image_width=320, image_height=240), 0).source
     cloud = cloud[torch.randperm(cloud.shape[0], generator=torch.Generator().manual_seed(0))[:points]]
     widths = {
-        "official (32,64,128,256)/(64,64,64,128)": ((32, 64, 128, 256), (64, 64, 64, 128)),
+        "official (32,64,128,256)/(64,64,64,128)": FCGF_OFFICIAL_WIDTHS,
+        "mid (24,48,96,128)/(48,48,48,96)": MID_INDOOR_WIDTHS,
         "recipe (16,32,64,64)/(32,32,32,64)": ((16, 32, 64, 64), (32, 32, 32, 64)),
         "small (8,16,32,32)/(16,16,16,32)": ((8, 16, 32, 32), (16, 16, 16, 32)),
     }
-    print(f"FCGF encode, {cloud.shape[0]} points at 5 cm, kernel 7, eval mode:")
+    print(f"FCGF encode, {cloud.shape[0]} points at 5 cm, kernel 7, eval mode, median of 5 after a warm-up:")
     for label, (ch, tr) in widths.items():
         enc = FCGFEncoder(FCGFConfig(voxel_size=0.05, channels=ch, tr_channels=tr)).eval()
+        times = []
         with torch.no_grad():
             enc(cloud)
-            t0 = time.perf_counter()
-            enc(cloud)
+            for _ in range(5):
+                t0 = time.perf_counter()
+                enc(cloud)
+                times.append(time.perf_counter() - t0)
         n = sum(p.numel() for p in enc.parameters())
-        print(f"  {label:42s} {time.perf_counter() - t0:6.3f} s  ({n / 1e6:.2f} M parameters)")
+        print(f"  {label:42s} {sorted(times)[2]:6.3f} s  ({n / 1e6:.2f} M parameters)")
 
 
 def main() -> None:

@@ -143,6 +143,9 @@ OUTDOOR_AUX = "pointdsc-outdoor-aux"
 #: The DHVR head trained on pointdsc-indoor's encoder (recipe ``dhvr-indoor``): TTA on, its conditions re-test the
 #: indoor conditions' pairs.
 DHVR = "dhvr-indoor"
+#: ``pointdsc-indoor`` with a wider FCGF (recipe ``pointdsc-indoor-mid``, 3.5 M encoder parameters, training seed 1;
+#: shipped 2026-12-24 after the encoder-width experiment): TTA on, its conditions re-test the indoor conditions' pairs.
+MID = "pointdsc-indoor-mid"
 #: The DGR head trained on pointdsc-outdoor-aux's encoder (recipe ``dgr-outdoor``): TTA on, its conditions re-test
 #: the auxiliary-trained outdoor model's pairs.
 DGR_OUTDOOR = "dgr-outdoor"
@@ -291,6 +294,17 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               "indoor-lomatch", "indoor", ("plain", "tta"), versus="indoor-lomatch",
               question="`indoor-lomatch`'s pairs with the DHVR model: the paper's largest TTA gain was at low overlap "
                        "with DGR, a backbone other than PointDSC."),
+    Condition("indoor-mid", "In-domain, indoor, a wider encoder: the mid-width PointDSC model", MID,
+              "indoor-varied", "indoor", ("plain", "tta"), versus="indoor",
+              question="`indoor`'s pairs with `pointdsc-indoor-mid` (FCGF (24, 48, 96, 128) / (48, 48, 48, 96), 3.5 M "
+                       "encoder parameters against 1.3 M, the same recipe's three stages, training seed 1): does the "
+                       "wider encoder register more pairs than `pointdsc-indoor` pair by pair, and does TTA help it? "
+                       "Declared before the run: it becomes the default indoor model (the README, `pcr-tta register`) "
+                       "only if its plain recall is better than `pointdsc-indoor`'s (paired interval above 0)."),
+    Condition("indoor-mid-lomatch", "Low overlap, indoor, a wider encoder: the mid-width model at 10-30 % overlap",
+              MID, "indoor-lomatch", "indoor", ("plain", "tta"), versus="indoor-lomatch",
+              question="`indoor-lomatch`'s pairs with `pointdsc-indoor-mid`: low overlap is where the paper's TTA "
+                       "gains were largest; does a wider encoder leave TTA more to do, or less?"),
     Condition("dgr-outdoor", "In-domain, outdoor, third backbone: a DGR head on the outdoor encoder", DGR_OUTDOOR,
               "outdoor-varied", "outdoor", ("plain", "tta"), versus="outdoor-aux",
               question="`outdoor`'s pairs with the shipped DGR model (pointdsc-outdoor-aux's FCGF and auxiliary heads, "
@@ -612,6 +626,8 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-3dmatch-dhvr", "Real scans, second backbone: 3DMatch (redkitchen), the DHVR model", DHVR,
+              "real:3dmatch_redkitchen", "indoor", ("plain", "tta"), versus="real-3dmatch", question="Reality check."),
+    Condition("real-3dmatch-mid", "Real scans, a wider encoder: 3DMatch (redkitchen), the mid-width model", MID,
               "real:3dmatch_redkitchen", "indoor", ("plain", "tta"), versus="real-3dmatch", question="Reality check."),
     Condition("real-kitti", "Real scans: KITTI (sequence 00)", OUTDOOR, "real:kitti_seq00", "outdoor",
               ("plain", *_CLASSICAL), question="Reality check."),

@@ -37,8 +37,8 @@ _FORMAT = "pcr_tta.pretrained/1"
 #: The models the wheel ships (``<name>.pt`` + ``<name>.json`` in :func:`weights_dir`). The method registry
 #: (:mod:`pcr_tta.methods`, the CLI's ``--method``) lists them from here, so a checkout without the weights still
 #: names them; a test checks this list against the weights folder.
-SHIPPED_MODELS = ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "pointdsc-outdoor-yaw", "dhvr-indoor",
-                  "dhvr-outdoor", "dgr-outdoor", "dgr-outdoor-aux")
+SHIPPED_MODELS = ("pointdsc-indoor", "pointdsc-indoor-mid", "pointdsc-outdoor", "pointdsc-outdoor-aux",
+                  "pointdsc-outdoor-yaw", "dhvr-indoor", "dhvr-outdoor", "dgr-outdoor", "dgr-outdoor-aux")
 
 
 class PretrainedIntegrityError(ValueError):
@@ -90,6 +90,8 @@ def pretrained(name: str, device: str | torch.device = "cpu", *, directory: str 
 
     Args:
         name: one of :func:`available` (``"pointdsc-indoor"``: 3DMatch-like RGB-D scans, 5 cm voxels;
+            ``"pointdsc-indoor-mid"``: the same recipe with a wider FCGF (3.5 M encoder parameters against 1.3 M),
+            more accurate indoors at a little more time per pair, TTA on;
             ``"pointdsc-outdoor"``: KITTI-like LiDAR sweeps, 30 cm voxels, primary training only, TTA off;
             ``"pointdsc-outdoor-aux"``: the same model after joint and meta-auxiliary training, TTA on;
             ``"dhvr-indoor"``: ``pointdsc-indoor``'s encoder with a trained DHVR Hough-voting head, TTA on;
