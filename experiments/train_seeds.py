@@ -80,7 +80,7 @@ ABLATIONS: dict[str, tuple[str, tuple[str, ...]]] = {
 #: primary stage with FCGF's widths changed and nothing else (the same pairs, steps, head and seed). ``-half`` halves
 #: every width of the recipe's (16, 32, 64, 64) / (32, 32, 32, 64); ``-fcgf`` is FCGF's official (32, 64, 128, 256)
 #: / (64, 64, 64, 128). Primary stage only: the comparison is with the recipe's own primary-stage seeds. ``-mid``
-#: (3.5 M encoder parameters, 7.3 MB of float16 weights) is the widest that fits the 30 MB weights budget beside the
+#: (3.5 M encoder parameters, 7.5 MB of float16 weights) is the widest that fits the 30 MiB weights budget beside the
 #: models already shipped, after the official widths (8.8 M, 18 MB) beat the recipe's and did not fit.
 WIDTHS: dict[str, tuple[tuple[int, int, int, int], tuple[int, int, int, int]]] = {
     "pointdsc-indoor-half": ((8, 16, 32, 32), (16, 16, 16, 32)),

@@ -632,7 +632,7 @@ def _wider_indoor(name: str, widths: tuple[tuple[int, int, int, int], tuple[int,
     The encoder-width experiment (docs/training.md) trained its primary stage with training seed 1 first, as
     ``experiments/train_seeds.py --recipe <name> --seeds 1``; this recipe is that run with its joint and meta stages
     (``tools/extend_run.py`` continues the finished primary run), so its seed is 1. ``budgets`` are the declared CPU
-    hours of the primary, joint and meta stages, from the runs' measured times.
+    hours of the primary, joint and meta stages.
     """
     channels, tr_channels = widths
     base = with_fcgf_widths(_real("pointdsc-indoor", "pointdsc", True, ""), widths, name,
@@ -646,8 +646,8 @@ def _wider_indoor(name: str, widths: tuple[tuple[int, int, int, int], tuple[int,
     )
 
 
-#: The widest FCGF that fits the 30 MB weights budget beside the other shipped models (3.5 M encoder parameters,
-#: 7.3 MB in float16), after FCGF's official widths (8.8 M, 18 MB) beat the recipe's (docs/training.md).
+#: The widest FCGF that fits the 30 MiB weights budget beside the other shipped models (3.5 M encoder parameters,
+#: 7.5 MB in float16), after FCGF's official widths (8.8 M, 18 MB) beat the recipe's (docs/training.md).
 MID_INDOOR_WIDTHS = ((24, 48, 96, 128), (48, 48, 48, 96))
 
 
@@ -766,7 +766,8 @@ RECIPES: dict[str, TrainingRecipe] = {
     r.name: r
     for r in [
         _real("pointdsc-indoor", "pointdsc", True, "FCGF + PointDSC on synthetic RGB-D rooms (3DMatch-like, 5 cm)"),
-        # Measured (one thread beside another job): primary 3854 s, joint 1197 s, meta 852 s.
+        # Declared before the runs; measured (one thread beside another job): official widths primary 3854 s, joint
+        # 1197 s, meta 852 s; mid widths 2185 s, 638 s, 924 s.
         _wider_indoor("pointdsc-indoor-fcgf", FCGF_OFFICIAL_WIDTHS, "FCGF's official", (1.2, 0.5, 0.8)),
         _wider_indoor("pointdsc-indoor-mid", MID_INDOOR_WIDTHS, "mid-size FCGF", (1.2, 0.5, 0.8)),
         _real("pointdsc-outdoor", "pointdsc", False,
