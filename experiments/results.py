@@ -622,7 +622,7 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                               " The mid width ships (all three stages, as `pointdsc-indoor-mid`) only if it is "
                               "\"better\" over both its seeds." if key == "mid" else "")),
                 ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage="primary", family="indoor-width")
-      for key in ("half", "mid", "fcgf") for seed in WIDTH_SEEDS[key]],
+      for key in WIDTH_SEEDS for seed in WIDTH_SEEDS[key]],
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-3dmatch-dhvr", "Real scans, second backbone: 3DMatch (redkitchen), the DHVR model", DHVR,
@@ -1430,7 +1430,7 @@ def widths_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
     seeds both have, as the seeds section does)."""
     done = {key: {s: _by_index(records[n]["plain"]) for s, n in row.items() if n in records}
             for key, (_, row) in WIDTH_ROWS.items()}
-    if not (done["half"] or done["fcgf"]):
+    if not any(done[key] for key in WIDTH_SEEDS):
         return []
     from pcr_tta.training import build_wrapper
 
