@@ -305,6 +305,19 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               MID, "indoor-lomatch", "indoor", ("plain", "tta"), versus="indoor-lomatch",
               question="`indoor-lomatch`'s pairs with `pointdsc-indoor-mid`: low overlap is where the paper's TTA "
                        "gains were largest; does a wider encoder leave TTA more to do, or less?"),
+    Condition("indoor-lowoverlap", "Low overlap, indoor, the training's viewpoints (10-30 % overlap)", INDOOR,
+              "indoor-varied", "indoor", ("plain", "tta", "fpfh-ransac"), knobs={"overlap_range": (0.1, 0.3)},
+              question="`indoor`'s scenes and view changes (5-45 degrees, 0.1-1 m between views) with the overlap held "
+                       "in 10-30 %. `indoor-lomatch` also turns the views 30-110 degrees apart, beyond the training's "
+                       "5-45 and its 30-degree augmentation, and every method fails there (2-4 %; in a look at 30 of its "
+                       "pairs, 2026-12-24, the model 1 and FPFH + RANSAC 0); here only the overlap drops (a look at 20 "
+                       "pairs: the model 6, FPFH + RANSAC 0). Does TTA help at low overlap where the model registers some pairs? "
+                       "Declared before the run: TTA helps here only if its paired interval lies above 0."),
+    Condition("indoor-mid-lowoverlap", "Low overlap, indoor, a wider encoder: the mid-width model at 10-30 % overlap",
+              MID, "indoor-varied", "indoor", ("plain", "tta"), knobs={"overlap_range": (0.1, 0.3)},
+              versus="indoor-lowoverlap",
+              question="`indoor-lowoverlap`'s pairs with `pointdsc-indoor-mid`: does the wider encoder register more "
+                       "low-overlap pairs than `pointdsc-indoor`, and does TTA help it there?"),
     Condition("dgr-outdoor", "In-domain, outdoor, third backbone: a DGR head on the outdoor encoder", DGR_OUTDOOR,
               "outdoor-varied", "outdoor", ("plain", "tta"), versus="outdoor-aux",
               question="`outdoor`'s pairs with the shipped DGR model (pointdsc-outdoor-aux's FCGF and auxiliary heads, "
