@@ -87,8 +87,14 @@ WIDTHS: dict[str, tuple[tuple[int, int, int, int], tuple[int, int, int, int]]] =
     "pointdsc-indoor-mid": MID_INDOOR_WIDTHS,
     "pointdsc-indoor-fcgf": FCGF_OFFICIAL_WIDTHS,
 }
+#: Low-overlap training (issue 11's low-overlap condition): the shipped ``pointdsc-indoor`` (its ``init``, every
+#: module) trained further through the three stages on ``indoor-varied`` with the overlap drawn from 10-90 % instead
+#: of 30-90 % and nothing else changed (scenes, view changes, augmentation, head, TTA). The primary stage is a
+#: fine-tune: 300 steps at a third of the recipe's learning rate. Not shipped (the weights budget is full), so seed 0
+#: is trained here; every seed starts from the shipped weights, so the seed varies the fine-tune's draws only.
+OVERLAPS: dict[str, dict[str, Any]] = {"pointdsc-indoor-lo": {"overlap_range": (0.1, 0.9)}}
 RECIPES = ("pointdsc-indoor", "pointdsc-outdoor", "pointdsc-outdoor-aux", "dgr-outdoor", "dgr-outdoor-aux",
-           *ABLATIONS, *WIDTHS)
+           *ABLATIONS, *WIDTHS, *OVERLAPS)
 #: A recipe that continues another's run of the same seed (its ``init``); for seed 0, the shipped model.
 CONTINUES = {"pointdsc-outdoor-aux": "pointdsc-outdoor", "dgr-outdoor-aux": "dgr-outdoor",
              **{name: "dgr-outdoor" for name in ABLATIONS}}
@@ -99,24 +105,32 @@ SHIPPED_STAGE = {"dgr-outdoor": "primary", **{name: "primary" for name in WIDTHS
 SHIPPED_TEST_TIME = ("dgr-outdoor", "dgr-outdoor-aux", *ABLATIONS)
 #: Recipes whose seed 0 may be trained here too: from the shipped model it continues, so seed 0 is the shipped run
 #: again (its stages the shipped model does not keep, e.g. ``dgr-outdoor-aux``'s joint stage), or not shipped at all.
-SEED_ZERO = ("dgr-outdoor-aux", *ABLATIONS)
+SEED_ZERO = ("dgr-outdoor-aux", *ABLATIONS, *OVERLAPS)
 
 
 def base_recipe(name: str) -> str:
     """The shipped recipe ``name`` is (itself, or the recipe an ablation or a width variant varies)."""
-    if name in WIDTHS:
+    if name in WIDTHS or name in OVERLAPS:
         return "pointdsc-indoor"
     return ABLATIONS[name][0] if name in ABLATIONS else name
 
 
 def get_training_recipe(name: str) -> TrainingRecipe:
     """A recipe of :data:`RECIPES`: a built-in one, or an ablation of :data:`ABLATIONS` or a width variant of
-    :data:`WIDTHS` built from its base."""
+    :data:`WIDTHS` or a low-overlap variant of :data:`OVERLAPS` built from its base."""
     if name in WIDTHS:
         recipe = get_recipe(base_recipe(name))
         channels, tr_channels = WIDTHS[name]
         return with_fcgf_widths(recipe, WIDTHS[name], name,
                                 f"{recipe.name} with FCGF widths {channels} / {tr_channels} (primary stage only)")
+    if name in OVERLAPS:
+        recipe = get_recipe(base_recipe(name))
+        return recipe.replace(
+            name=name, init=recipe.name, init_modules=(),
+            description=f"{recipe.name} trained further at 10-90 % overlap ({OVERLAPS[name]})",
+            domain=dataclasses.replace(recipe.domain, overrides={**recipe.domain.overrides, **OVERLAPS[name]}),
+            primary=dataclasses.replace(recipe.primary, steps=300, lr=recipe.primary.lr / 3, val_every=100,
+                                        cpu_budget_hours=0.3))
     if name not in ABLATIONS:
         return get_recipe(name)
     base, tasks = ABLATIONS[name]
