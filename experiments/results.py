@@ -45,7 +45,7 @@ import torch
 from tqdm.auto import tqdm
 
 from _provenance import commit
-from train_seeds import ABLATIONS, CONTINUES, WIDTHS, get_training_recipe
+from train_seeds import ABLATIONS, CONTINUES, OVERLAPS, WIDTHS, get_training_recipe
 
 from pcr_tta._atomic import atomic_write
 from pcr_tta.data.folder import FolderPairs
@@ -223,6 +223,8 @@ _STAGE_QUESTION = {
 
 #: The conditions, in the order of the page. The indoor model, the DGR and DHVR models and ``pointdsc-outdoor-aux``
 #: carry TTA; ``pointdsc-outdoor`` (primary training only, no trained auxiliary heads) has no TTA rows.
+#: ``indoor-varied`` at low overlap: the training's scenes and view changes, the overlap held in 10-30 %.
+LOW_OVERLAP: dict[str, Any] = {"overlap_range": (0.1, 0.3)}
 CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("indoor", "In-domain, indoor (RGB-D rooms, 30-90 % overlap)", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta", "plain[norm=frozen]", *_CLASSICAL),
@@ -306,7 +308,7 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               question="`indoor-lomatch`'s pairs with `pointdsc-indoor-mid`: low overlap is where the paper's TTA "
                        "gains were largest; does a wider encoder leave TTA more to do, or less?"),
     Condition("indoor-lowoverlap", "Low overlap, indoor, the training's viewpoints (10-30 % overlap)", INDOOR,
-              "indoor-varied", "indoor", ("plain", "tta", "fpfh-ransac"), knobs={"overlap_range": (0.1, 0.3)},
+              "indoor-varied", "indoor", ("plain", "tta", "fpfh-ransac"), knobs=LOW_OVERLAP,
               question="`indoor`'s scenes and view changes (5-45 degrees, 0.1-1 m between views) with the overlap held "
                        "in 10-30 %. `indoor-lomatch` also turns the views 30-110 degrees apart, beyond the training's "
                        "5-45 and its 30-degree augmentation, and every method fails there (2-4 %; in a look at 30 of its "
@@ -314,7 +316,7 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                        "pairs: the model 6, FPFH + RANSAC 0). Does TTA help at low overlap where the model registers some pairs? "
                        "Declared before the run: TTA helps here only if its paired interval lies above 0."),
     Condition("indoor-mid-lowoverlap", "Low overlap, indoor, a wider encoder: the mid-width model at 10-30 % overlap",
-              MID, "indoor-varied", "indoor", ("plain", "tta"), knobs={"overlap_range": (0.1, 0.3)},
+              MID, "indoor-varied", "indoor", ("plain", "tta"), knobs=LOW_OVERLAP,
               versus="indoor-lowoverlap",
               question="`indoor-lowoverlap`'s pairs with `pointdsc-indoor-mid`: does the wider encoder register more "
                        "low-overlap pairs than `pointdsc-indoor`, and does TTA help it there?"),
@@ -636,6 +638,24 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                               "\"better\" over both its seeds." if key == "mid" else "")),
                 ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage="primary", family="indoor-width")
       for key in WIDTH_SEEDS for seed in WIDTH_SEEDS[key]],
+    *[Condition(name, f"Low-overlap training, {stage} stage: pointdsc-indoor trained further at 10-90 % overlap, on "
+                      f"{versus}'s pairs", f"{INDOOR}-lo-s0-{stage}", domain, "indoor", methods, knobs=knobs,
+                versus=versus, ablation=True, weights=SEED_WEIGHTS, training_seed=0, stage=stage, family="indoor-lo",
+                question=(f"`{versus}`'s pairs with `pointdsc-indoor` trained further through the three stages on "
+                          "`indoor-varied` with the overlap drawn from 10-90 % instead of 30-90 % "
+                          "(`python experiments/train_seeds.py --recipe pointdsc-indoor-lo --seeds 0`; nothing else "
+                          "changed). Declared before the runs: the low-overlap training helps at low overlap only if "
+                          "its plain recall on `indoor-lowoverlap`'s pairs is above `pointdsc-indoor`'s (paired "
+                          "interval above 0), and costs at 30-90 % overlap only if its plain recall on `indoor`'s "
+                          "pairs is below (interval below 0); TTA helps it only where TTA's paired interval lies "
+                          "above 0. One training seed: the rows describe this run, not the recipe."
+                          + (" The primary stage (the 300-step fine-tune alone): what the joint and meta stages add."
+                             if stage == "primary" else "")))
+      for name, versus, domain, knobs, stage, methods in (
+          ("indoor-lo-lowoverlap", "indoor-lowoverlap", "indoor-varied", LOW_OVERLAP, "meta", ("plain", "tta")),
+          ("indoor-lo-lowoverlap-primary", "indoor-lowoverlap", "indoor-varied", LOW_OVERLAP, "primary", ("plain",)),
+          ("indoor-lo", "indoor", "indoor-varied", {}, "meta", ("plain", "tta")),
+          ("indoor-lo-lomatch", "indoor-lomatch", "indoor-lomatch", {}, "meta", ("plain",)))],
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-3dmatch-dhvr", "Real scans, second backbone: 3DMatch (redkitchen), the DHVR model", DHVR,
@@ -1103,6 +1123,11 @@ def _verdict(ci) -> str:
     return "helps" if lo > 0 else "hurts" if hi < 0 else "no measurable effect"
 
 
+def _better(ci) -> str:
+    """A paired interval of one model against another: ``"better"``, ``"worse"`` or ``"no measurable difference"``."""
+    return "better" if ci[0] > 0 else "worse" if ci[1] < 0 else "no measurable difference"
+
+
 _WHY = {"helps": "interval above 0", "hurts": "interval below 0", "no measurable effect": "interval contains 0"}
 
 
@@ -1437,6 +1462,37 @@ def tasks_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
     return lines + [""]
 
 
+def overlap_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
+    """Low-overlap training (family ``indoor-lo``): per condition, the retrained model's plain recall against the
+    shipped model's on the same pairs (its ``versus``), and TTA against plain where it ran."""
+    conds = [c for c in CONDITIONS.values() if c.family == "indoor-lo" and c.name in records
+             and c.versus in records]
+    if not conds:
+        return []
+    lines = ["## Low-overlap training", "",
+             f"`{INDOOR}` trained further through the three stages with the overlap of its training pairs drawn from "
+             "10-90 % instead of 30-90 % (" + ", ".join(f"{k}: {v}" for k, v in OVERLAPS.items()) + "; "
+             "`python experiments/train_seeds.py --recipe " + " ".join(OVERLAPS) + " --seeds 0`, one training seed), "
+             "against the shipped model on the same pairs, plain inference; TTA against plain where it ran. The "
+             "rules were declared with the conditions, before their runs.", "",
+             "| pairs | stage | pairs tested | shipped plain RR % | retrained plain RR % | − shipped [paired 95 %] | "
+             "gained / lost | TTA − plain [paired 95 %] | condition |", "|---|---|---|---|---|---|---|---|---|"]
+    for c in conds:
+        other = {r["index"]: r for r in records[c.versus]["plain"]}
+        mine = [r for r in records[c.name]["plain"] if r["index"] in other]
+        if not mine:
+            continue
+        d = _summary(mine, [other[r["index"]] for r in mine])
+        tta = "—"
+        if "tta" in records[c.name]:
+            t = _summary(records[c.name]["tta"], records[c.name]["plain"])
+            tta = f"{100 * t['diff']:+.1f} {_interval(t['diff_ci'])}"
+        lines.append(f"| [{c.versus}](#{c.versus}) | {c.stage} | {d['pairs']} | {_pct(d['rr'] - d['diff'])} | "
+                     f"{_pct(d['rr'])} | {100 * d['diff']:+.1f} {_interval(d['diff_ci'])} ({_better(d['diff_ci'])}) "
+                     f"| {d['wins']} / {d['losses']} | {tta} | [{c.name}](#{c.name}) |")
+    return lines + [""]
+
+
 def widths_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
     """The encoder's width (:data:`WIDTH_ROWS`): per width, its encoder's parameters, plain recall per training
     seed, and the paired difference to the recipe's widths of the same seeds (outcomes averaged per pair over the
@@ -1479,7 +1535,7 @@ def widths_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
                 a = np.mean([[mine[s][i] for i in common] for s in ref_seeds], axis=0).astype(float)
                 b = np.mean([[done["recipe"][s][i] for i in common] for s in ref_seeds], axis=0).astype(float)
                 ci = bootstrap_interval(a, b, seed=1)
-                reading = "better" if ci[0] > 0 else "worse" if ci[1] < 0 else "no measurable difference"
+                reading = _better(ci)
                 cell = f"{100 * (a.mean() - b.mean()):+.1f} {_interval(ci)} ({reading})"
             else:
                 cell = "seeds missing"
@@ -1782,7 +1838,7 @@ def render() -> str:
         all_summ[name], all_recs[name] = summ, recs
         p = summ["plain"]
         if cond.training_seed is not None:  # in the seeds section, not the headline
-            sections += _condition_section(name, cond, state, methods, summ, recs)
+            sections += _condition_section(name, cond, state, methods, summ, recs, _versus_line(cond, recs, all_recs))
             continue
         bars.append((name, summ))
         t = summ.get("tta")
@@ -1809,6 +1865,7 @@ def render() -> str:
     out += seeds_section(all_recs, states)
     out += tasks_section(all_recs)
     out += widths_section(all_recs)
+    out += overlap_section(all_recs)
     out += sections
     for name, mcond in MULTIWAY.items():
         path = RECORDS / f"{name}.json"

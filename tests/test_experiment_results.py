@@ -52,6 +52,10 @@ def test_every_condition_is_well_formed(results):
                 assert c.recipe in train_seeds.WIDTHS and c.stage == "primary" and c.training_seed != 0
                 assert name in results.WIDTH_ROWS[c.recipe.removeprefix("pointdsc-indoor-")][1].values()
                 others = results.WIDTH_ROWS["recipe"][1].values()
+            elif c.family == "indoor-lo":  # not shipped, seed 0 trained here; compared with the shipped model
+                assert c.recipe in train_seeds.OVERLAPS and c.recipe in train_seeds.SEED_ZERO
+                assert c.versus is not None and results.CONDITIONS[c.versus].directory is None
+                others = [c.versus]
             else:  # seed 0 is the shipped model; only a stage it does not keep is retrained
                 assert c.family in results.SEED_FAMILIES and c.training_seed is not None
                 if c.training_seed == 0:
@@ -563,3 +567,28 @@ def test_threads_option_runs_the_model_on_that_many_threads_and_restores_the_cou
     for bad in ("0", "1.5", "true"):
         with pytest.raises(SystemExit, match="threads"):
             results.build(_tiny(results), f"plain[threads={bad}]")
+
+
+def test_overlap_section_compares_the_low_overlap_model_with_the_shipped_one_on_the_same_pairs(results):
+    recs = {"indoor-lowoverlap": {"plain": _records([1, 0, 0, 0, 0, 1])},
+            "indoor-lo-lowoverlap": {"plain": _records([1, 1, 1, 0, 0]), "tta": _records([1, 1, 1, 1, 0])}}
+    text = "\n".join(results.overlap_section(recs))
+    assert "python experiments/train_seeds.py --recipe pointdsc-indoor-lo --seeds 0" in text
+    row = next(line for line in text.splitlines() if "[indoor-lo-lowoverlap](#indoor-lo-lowoverlap)" in line)
+    # only the 5 pairs both finished: shipped 1 of 5, retrained 3 of 5, two gained, none lost
+    assert "| meta | 5 | 20.0 | 60.0 | +40.0 [" in row and "| 2 / 0 |" in row and "| +20.0 [" in row
+    assert results.overlap_section({"indoor-lo-lowoverlap": recs["indoor-lo-lowoverlap"]}) == []
+
+
+def test_low_overlap_recipe_changes_only_the_overlap_and_fine_tunes_the_shipped_model(results):
+    train_seeds = importlib.import_module("train_seeds")
+    from pcr_tta.recipes import get_recipe
+
+    base = get_recipe("pointdsc-indoor")
+    lo = train_seeds.get_training_recipe("pointdsc-indoor-lo")
+    assert lo.init == "pointdsc-indoor" and lo.init_modules == ()
+    assert lo.domain.config().overlap_range == (0.1, 0.9) and base.domain.config().overlap_range == (0.3, 0.9)
+    assert dataclasses.replace(lo.domain, overrides=base.domain.overrides) == base.domain
+    assert (lo.model, lo.joint, lo.meta, lo.tta) == (base.model, base.joint, base.meta, base.tta)
+    assert lo.primary.steps == 300 and lo.primary.lr < base.primary.lr
+    assert "pointdsc-indoor-lo" in train_seeds.SEED_ZERO
