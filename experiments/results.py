@@ -239,7 +239,12 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
               "indoor", ("plain", "tta"), knobs={"image_width": 80, "image_height": 60},
               question="Lower density than training."),
     Condition("indoor-lomatch", "Low overlap, indoor (10-30 %, the 3DLoMatch analogue)", INDOOR, "indoor-lomatch",
-              "indoor", ("plain", "tta"), question="Does TTA help at low overlap (the paper's largest gain)?"),
+              "indoor", ("plain", "tta"), question="Does TTA help at low overlap (the paper's largest gain)?",
+              correction="(2026-12-24, after the run) These pairs change more than the overlap. Their views are "
+                         "turned 30-110 degrees apart (training: 5-45, with a 30-degree augmentation); their scenes "
+                         "are the original ones (no door or window openings, sofas, beds or clutter) without the "
+                         "training's dropout and depth quantisation; and their measured overlap is not held in range "
+                         "(0-36 % in a look at 30 pairs). `indoor-lowoverlap` drops only the overlap."),
     Condition("indoor-to-outdoor", "Cross-domain: the indoor model on LiDAR streets (scaled 1/6)", INDOOR,
               "outdoor-varied", "outdoor", ("plain", "tta"), scale=1 / 6,
               question="Scenes and sensor the indoor model never saw (the paper's 3DMatch -> KITTI)."),
