@@ -643,24 +643,6 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                               "\"better\" over both its seeds." if key == "mid" else "")),
                 ablation=True, weights=SEED_WEIGHTS, training_seed=seed, stage="primary", family="indoor-width")
       for key in WIDTH_SEEDS for seed in WIDTH_SEEDS[key]],
-    *[Condition(name, f"Low-overlap training, {stage} stage: pointdsc-indoor trained further at 10-90 % overlap, on "
-                      f"{versus}'s pairs", f"{INDOOR}-lo-s0-{stage}", domain, "indoor", methods, knobs=knobs,
-                versus=versus, ablation=True, weights=SEED_WEIGHTS, training_seed=0, stage=stage, family="indoor-lo",
-                question=(f"`{versus}`'s pairs with `pointdsc-indoor` trained further through the three stages on "
-                          "`indoor-varied` with the overlap drawn from 10-90 % instead of 30-90 % "
-                          "(`python experiments/train_seeds.py --recipe pointdsc-indoor-lo --seeds 0`; nothing else "
-                          "changed). Declared before the runs: the low-overlap training helps at low overlap only if "
-                          "its plain recall on `indoor-lowoverlap`'s pairs is above `pointdsc-indoor`'s (paired "
-                          "interval above 0), and costs at 30-90 % overlap only if its plain recall on `indoor`'s "
-                          "pairs is below (interval below 0); TTA helps it only where TTA's paired interval lies "
-                          "above 0. One training seed: the rows describe this run, not the recipe."
-                          + (" The primary stage (the 300-step fine-tune alone): what the joint and meta stages add."
-                             if stage == "primary" else "")))
-      for name, versus, domain, knobs, stage, methods in (
-          ("indoor-lo-lowoverlap", "indoor-lowoverlap", "indoor-varied", LOW_OVERLAP, "meta", ("plain", "tta")),
-          ("indoor-lo-lowoverlap-primary", "indoor-lowoverlap", "indoor-varied", LOW_OVERLAP, "primary", ("plain",)),
-          ("indoor-lo", "indoor", "indoor-varied", {}, "meta", ("plain", "tta")),
-          ("indoor-lo-lomatch", "indoor-lomatch", "indoor-lomatch", {}, "meta", ("plain",)))],
     Condition("real-3dmatch", "Real scans: 3DMatch (redkitchen)", INDOOR, "real:3dmatch_redkitchen", "indoor",
               ("plain", "tta", *_CLASSICAL), question="Reality check."),
     Condition("real-3dmatch-dhvr", "Real scans, second backbone: 3DMatch (redkitchen), the DHVR model", DHVR,
@@ -678,6 +660,26 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("real-kitti-dhvr", "Real scans, second backbone: KITTI (sequence 00), the outdoor DHVR model",
               DHVR_OUTDOOR, "real:kitti_seq00", "outdoor", ("plain", "tta"), versus="real-kitti-aux",
               question="Reality check."),
+    # After the conditions they are compared with (the page's versus lines read those conditions' records).
+    *[Condition(name, f"Low-overlap training, {stage} stage: pointdsc-indoor trained further at 10-90 % overlap, on "
+                      f"{versus}'s pairs", f"{INDOOR}-lo-s0-{stage}", domain, "indoor", methods, knobs=knobs,
+                versus=versus, ablation=True, weights=SEED_WEIGHTS, training_seed=0, stage=stage, family="indoor-lo",
+                question=(f"`{versus}`'s pairs with `pointdsc-indoor` trained further through the three stages on "
+                          "`indoor-varied` with the overlap drawn from 10-90 % instead of 30-90 % "
+                          "(`python experiments/train_seeds.py --recipe pointdsc-indoor-lo --seeds 0`; nothing else "
+                          "changed). Declared before the runs: the low-overlap training helps at low overlap only if "
+                          "its plain recall on `indoor-lowoverlap`'s pairs is above `pointdsc-indoor`'s (paired "
+                          "interval above 0), and costs at 30-90 % overlap only if its plain recall on `indoor`'s "
+                          "pairs is below (interval below 0); TTA helps it only where TTA's paired interval lies "
+                          "above 0. One training seed: the rows describe this run, not the recipe."
+                          + (" The primary stage (the 300-step fine-tune alone): what the joint and meta stages add."
+                             if stage == "primary" else "")))
+      for name, versus, domain, knobs, stage, methods in (
+          ("indoor-lo-lowoverlap", "indoor-lowoverlap", "indoor-varied", LOW_OVERLAP, "meta", ("plain", "tta")),
+          ("indoor-lo-lowoverlap-primary", "indoor-lowoverlap", "indoor-varied", LOW_OVERLAP, "primary", ("plain",)),
+          ("indoor-lo", "indoor", "indoor-varied", {}, "meta", ("plain", "tta")),
+          ("indoor-lo-lomatch", "indoor-lomatch", "indoor-lomatch", {}, "meta", ("plain",)),
+          ("indoor-lo-real-3dmatch", "real-3dmatch", "real:3dmatch_redkitchen", {}, "meta", ("plain", "tta")))],
 ]}
 
 
