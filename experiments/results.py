@@ -225,6 +225,8 @@ _STAGE_QUESTION = {
 #: carry TTA; ``pointdsc-outdoor`` (primary training only, no trained auxiliary heads) has no TTA rows.
 #: ``indoor-varied`` at low overlap: the training's scenes and view changes, the overlap held in 10-30 %.
 LOW_OVERLAP: dict[str, Any] = {"overlap_range": (0.1, 0.3)}
+#: Training seeds of the low-overlap recipe (``pointdsc-indoor-lo``); seed 0 first, 1 and 2 after its result.
+LOW_OVERLAP_SEEDS = (0, 1, 2)
 CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("indoor", "In-domain, indoor (RGB-D rooms, 30-90 % overlap)", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta", "plain[norm=frozen]", *_CLASSICAL),
@@ -680,6 +682,19 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
           ("indoor-lo", "indoor", "indoor-varied", {}, "meta", ("plain", "tta")),
           ("indoor-lo-lomatch", "indoor-lomatch", "indoor-lomatch", {}, "meta", ("plain",)),
           ("indoor-lo-real-3dmatch", "real-3dmatch", "real:3dmatch_redkitchen", {}, "meta", ("plain", "tta")))],
+    *[Condition(f"indoor-lo-lowoverlap-seed{seed}",
+                f"Low-overlap training, seed {seed}: pointdsc-indoor trained further at 10-90 % overlap, on "
+                "indoor-lowoverlap's pairs", f"{INDOOR}-lo-s{seed}-meta", "indoor-varied", "indoor", ("plain",),
+                knobs=LOW_OVERLAP, versus="indoor-lowoverlap", ablation=True, weights=SEED_WEIGHTS,
+                training_seed=seed, stage="meta", family="indoor-lo",
+                question=("`indoor-lo-lowoverlap` with the low-overlap recipe trained again with another training "
+                          f"seed (`python experiments/train_seeds.py --recipe pointdsc-indoor-lo --seeds {seed}`; "
+                          "every seed starts from the shipped `pointdsc-indoor`, so the seed changes the fine-tune's "
+                          "augmentation and draws only). Declared 2026-12-24, after seed 0's result (+4.7 [+1.3, +8.3] "
+                          "over `pointdsc-indoor`) and before these runs: the recipe helps at low overlap only if its "
+                          "plain recall, averaged per pair over training seeds 0, 1 and 2, is above "
+                          "`pointdsc-indoor`'s (paired interval above 0)."))
+      for seed in LOW_OVERLAP_SEEDS[1:]],
 ]}
 
 
@@ -1471,7 +1486,9 @@ def tasks_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
 
 def overlap_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
     """Low-overlap training (family ``indoor-lo``): per condition, the retrained model's plain recall against the
-    shipped model's on the same pairs (its ``versus``), and TTA against plain where it ran."""
+    shipped model's on the same pairs (its ``versus``), and TTA against plain where it ran; where several training
+    seeds tested the same pairs at the same stage, a row with their outcomes averaged per pair over the seeds (on the
+    pairs all of them finished), as the seeds section does."""
     conds = [c for c in CONDITIONS.values() if c.family == "indoor-lo" and c.name in records
              and c.versus in records]
     if not conds:
@@ -1479,24 +1496,41 @@ def overlap_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
     lines = ["## Low-overlap training", "",
              f"`{INDOOR}` trained further through the three stages with the overlap of its training pairs drawn from "
              "10-90 % instead of 30-90 % (" + ", ".join(f"{k}: {v}" for k, v in OVERLAPS.items()) + "; "
-             "`python experiments/train_seeds.py --recipe " + " ".join(OVERLAPS) + " --seeds 0`, one training seed), "
-             "against the shipped model on the same pairs, plain inference; TTA against plain where it ran. The "
-             "rules were declared with the conditions, before their runs.", "",
-             "| pairs | stage | pairs tested | shipped plain RR % | retrained plain RR % | − shipped [paired 95 %] | "
-             "gained / lost | TTA − plain [paired 95 %] | condition |", "|---|---|---|---|---|---|---|---|---|"]
+             "`python experiments/train_seeds.py --recipe " + " ".join(OVERLAPS) + " --seeds "
+             + " ".join(str(x) for x in sorted({c.training_seed for c in conds})) + "`; every seed starts "
+             "from the shipped weights), against the shipped model on the same pairs, plain inference; TTA against "
+             "plain where it ran. The rules were declared with the conditions, before their runs.", "",
+             "| pairs | stage | training seed | pairs tested | shipped plain RR % | retrained plain RR % | "
+             "− shipped [paired 95 %] | gained / lost | TTA − plain [paired 95 %] | condition |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    groups: dict[tuple[str, str], list[Condition]] = {}
     for c in conds:
-        other = {r["index"]: r for r in records[c.versus]["plain"]}
-        mine = [r for r in records[c.name]["plain"] if r["index"] in other]
-        if not mine:
-            continue
-        d = _summary(mine, [other[r["index"]] for r in mine])
-        tta = "—"
-        if "tta" in records[c.name]:
-            t = _summary(records[c.name]["tta"], records[c.name]["plain"])
-            tta = f"{100 * t['diff']:+.1f} {_interval(t['diff_ci'])}"
-        lines.append(f"| [{c.versus}](#{c.versus}) | {c.stage} | {d['pairs']} | {_pct(d['rr'] - d['diff'])} | "
-                     f"{_pct(d['rr'])} | {100 * d['diff']:+.1f} {_interval(d['diff_ci'])} ({_better(d['diff_ci'])}) "
-                     f"| {d['wins']} / {d['losses']} | {tta} | [{c.name}](#{c.name}) |")
+        groups.setdefault((c.versus, c.stage), []).append(c)
+    for (versus, stage), group in groups.items():
+        other = _by_index(records[versus]["plain"])
+        for c in group:
+            mine = [r for r in records[c.name]["plain"] if r["index"] in other]
+            if not mine:
+                continue
+            d = _summary(mine, [{"success": other[r["index"]]} for r in mine])
+            tta = "—"
+            if "tta" in records[c.name]:
+                t = _summary(records[c.name]["tta"], records[c.name]["plain"])
+                tta = f"{100 * t['diff']:+.1f} {_interval(t['diff_ci'])}"
+            lines.append(f"| [{versus}](#{versus}) | {stage} | {c.training_seed} | {d['pairs']} | "
+                         f"{_pct(d['rr'] - d['diff'])} | {_pct(d['rr'])} | {100 * d['diff']:+.1f} "
+                         f"{_interval(d['diff_ci'])} ({_better(d['diff_ci'])}) | {d['wins']} / {d['losses']} | {tta} | "
+                         f"[{c.name}](#{c.name}) |")
+        if len(group) > 1:
+            outcome = {c.training_seed: _by_index(records[c.name]["plain"]) for c in group}
+            pairs = sorted(set(other).intersection(*(set(o) for o in outcome.values())))
+            if pairs:
+                a = np.mean([[o[i] for i in pairs] for o in outcome.values()], axis=0).astype(float)
+                b = np.array([other[i] for i in pairs], dtype=float)
+                ci = bootstrap_interval(a, b, seed=1)
+                lines.append(f"| [{versus}](#{versus}) | {stage} | {', '.join(map(str, sorted(outcome)))}, averaged "
+                             f"per pair | {len(pairs)} | {_pct(b.mean())} | {_pct(a.mean())} | "
+                             f"{100 * (a.mean() - b.mean()):+.1f} {_interval(ci)} ({_better(ci)}) | — | — | — |")
     return lines + [""]
 
 

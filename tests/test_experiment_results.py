@@ -576,8 +576,14 @@ def test_overlap_section_compares_the_low_overlap_model_with_the_shipped_one_on_
     assert "python experiments/train_seeds.py --recipe pointdsc-indoor-lo --seeds 0" in text
     row = next(line for line in text.splitlines() if "[indoor-lo-lowoverlap](#indoor-lo-lowoverlap)" in line)
     # only the 5 pairs both finished: shipped 1 of 5, retrained 3 of 5, two gained, none lost
-    assert "| meta | 5 | 20.0 | 60.0 | +40.0 [" in row and "| 2 / 0 |" in row and "| +20.0 [" in row
+    assert "| meta | 0 | 5 | 20.0 | 60.0 | +40.0 [" in row and "| 2 / 0 |" in row and "| +20.0 [" in row
+    assert "averaged per pair" not in text  # one seed: no across-seeds row
     assert results.overlap_section({"indoor-lo-lowoverlap": recs["indoor-lo-lowoverlap"]}) == []
+    # a second seed on pairs 0-3 only: the across-seeds row averages the two seeds on the 4 pairs both finished
+    recs["indoor-lo-lowoverlap-seed1"] = {"plain": _records([0, 1, 0, 0])}
+    text = "\n".join(results.overlap_section(recs))
+    both = next(line for line in text.splitlines() if "averaged per pair" in line)
+    assert "| meta | 0, 1, averaged per pair | 4 | 25.0 | 50.0 | +25.0 [" in both
 
 
 def test_low_overlap_recipe_changes_only_the_overlap_and_fine_tunes_the_shipped_model(results):
