@@ -246,7 +246,8 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
                          "turned 30-110 degrees apart (training: 5-45, with a 30-degree augmentation); their scenes "
                          "are the original ones (no door or window openings, sofas, beds or clutter) without the "
                          "training's dropout and depth quantisation; and their measured overlap is not held in range "
-                         "(0-36 % in a look at 30 pairs). `indoor-lowoverlap` drops only the overlap."),
+                         "(0-36 % in a look at 30 pairs, `experiments/overlap_diagnostics.py`). `indoor-lowoverlap` "
+                         "drops only the overlap."),
     Condition("indoor-to-outdoor", "Cross-domain: the indoor model on LiDAR streets (scaled 1/6)", INDOOR,
               "outdoor-varied", "outdoor", ("plain", "tta"), scale=1 / 6,
               question="Scenes and sensor the indoor model never saw (the paper's 3DMatch -> KITTI)."),
