@@ -221,12 +221,12 @@ _STAGE_QUESTION = {
     "meta": "After meta-auxiliary training, as the shipped model (seed 0): does TTA's effect hold across seeds?",
 }
 
-#: The conditions, in the order of the page. The indoor model, the DGR and DHVR models and ``pointdsc-outdoor-aux``
-#: carry TTA; ``pointdsc-outdoor`` (primary training only, no trained auxiliary heads) has no TTA rows.
 #: ``indoor-varied`` at low overlap: the training's scenes and view changes, the overlap held in 10-30 %.
 LOW_OVERLAP: dict[str, Any] = {"overlap_range": (0.1, 0.3)}
 #: Training seeds of the low-overlap recipe (``pointdsc-indoor-lo``); seed 0 first, 1 and 2 after its result.
 LOW_OVERLAP_SEEDS = (0, 1, 2)
+#: The conditions, in the order of the page. The indoor model, the DGR and DHVR models and ``pointdsc-outdoor-aux``
+#: carry TTA; ``pointdsc-outdoor`` (primary training only, no trained auxiliary heads) has no TTA rows.
 CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("indoor", "In-domain, indoor (RGB-D rooms, 30-90 % overlap)", INDOOR, "indoor-varied", "indoor",
               ("plain", "tta", "plain[norm=frozen]", *_CLASSICAL),
@@ -1510,10 +1510,9 @@ def overlap_section(records: dict[str, dict[str, list[dict]]]) -> list[str]:
     for (versus, stage), group in groups.items():
         other = _by_index(records[versus]["plain"])
         for c in group:
-            mine = [r for r in records[c.name]["plain"] if r["index"] in other]
-            if not mine:
+            d = _versus_summary(c, records[c.name], records)
+            if d is None:
                 continue
-            d = _summary(mine, [{"success": other[r["index"]]} for r in mine])
             tta = "—"
             if "tta" in records[c.name]:
                 t = _summary(records[c.name]["tta"], records[c.name]["plain"])
@@ -1655,15 +1654,22 @@ def _plot_bars(rows: list[tuple[str, dict[str, dict]]], path: Path) -> None:
     plt.close(fig)
 
 
-def _versus_line(cond: Condition, recs: dict[str, list[dict]], all_recs: dict[str, dict[str, list[dict]]]) -> str:
-    """``cond``'s plain model against the plain model of ``cond.versus`` on the pairs both finished (paired)."""
+def _versus_summary(cond: Condition, recs: dict[str, list[dict]],
+                    all_recs: dict[str, dict[str, list[dict]]]) -> dict[str, Any] | None:
+    """:func:`_summary` of ``cond``'s plain records against ``cond.versus``'s on the pairs both finished (paired);
+    None without a versus condition or common pairs."""
     if cond.versus is None or cond.versus not in all_recs:
-        return ""
+        return None
     other = {r["index"]: r for r in all_recs[cond.versus]["plain"]}
     mine = [r for r in recs["plain"] if r["index"] in other]
-    if not mine:
+    return _summary(mine, [other[r["index"]] for r in mine]) if mine else None
+
+
+def _versus_line(cond: Condition, recs: dict[str, list[dict]], all_recs: dict[str, dict[str, list[dict]]]) -> str:
+    """``cond``'s plain model against the plain model of ``cond.versus`` on the pairs both finished (paired)."""
+    d = _versus_summary(cond, recs, all_recs)
+    if d is None:
         return ""
-    d = _summary(mine, [other[r["index"]] for r in mine])
     return (f"Plain `{cond.model}` against plain `{CONDITIONS[cond.versus].model}` ([{cond.versus}](#{cond.versus})) "
             f"on the same {d['pairs']} pairs: {_pct(d['rr'])} vs {_pct(d['rr'] - d['diff'])} %, "
             f"{100 * d['diff']:+.1f} {_interval(d['diff_ci'])} (paired), {d['wins']} gained / {d['losses']} lost.")
