@@ -35,7 +35,7 @@ def main() -> None:
     from pcr_tta import pretrained
     from pcr_tta.data.synthetic import PairGenerationError, SyntheticPairs, get_domain, shift
     from pcr_tta.methods import build_method
-    from pcr_tta.metrics import PRESETS, rotation_error, translation_error
+    from pcr_tta.metrics import INDOOR, registration_success
     from pcr_tta.protocol import inlier_labels
 
     knobs = {}
@@ -43,15 +43,13 @@ def main() -> None:
         name, _, value = item.partition("=")
         knobs[name.strip()] = ast.literal_eval(value.strip())
     config = shift(get_domain(args.domain), **knobs) if knobs else get_domain(args.domain)
-    max_re, max_te = PRESETS["indoor"].rotation_deg, PRESETS["indoor"].translation_m
     wrapper = pretrained(args.model)
     wrapper.eval()
     model = wrapper.model
     ransac = build_method("fpfh-ransac", preset="indoor")
 
     def registered(T: torch.Tensor, gt: torch.Tensor) -> bool:
-        T = T.double()
-        return float(rotation_error(T, gt)) < max_re and float(translation_error(T, gt)) < max_te
+        return bool(registration_success(T.double(), gt.double(), INDOOR))
 
     pool = SyntheticPairs(config, 2 * args.pairs + 16, seed=args.seed)
     rows = []
